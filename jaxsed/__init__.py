@@ -1,0 +1,23 @@
+"""jaxsed — DEM + RANS simulation of non-suspended sediment transport in JAX.
+
+The model of Durán, Andreotti & Claudin (2012) as corrected by Pähtz & Durán (MODEL.md). Units:
+length d, density ρ_p, acceleration g̃ = (1 − 1/s) g.
+
+64-bit types are enabled on import: float64 dynamics and the float64 accumulators of long time
+averages need them. The precision of a run is chosen by `Numerics.dtype`, never globally.
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from . import presets  # noqa: E402
+from .bed import init, init_particles  # noqa: E402
+from .scene import Numerics, Scene  # noqa: E402
+from .simulate import SimulationError, Solution, simulate  # noqa: E402
+from .state import Contacts, ErrorCode, Particles, SimState  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = ["Scene", "Numerics", "presets", "init", "init_particles", "simulate", "Solution",
+           "SimulationError", "SimState", "Particles", "Contacts", "ErrorCode"]

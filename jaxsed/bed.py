@@ -1,0 +1,203 @@
+"""Building states: explicit particles (`init_particles`) and the settled erodible bed (`init`).
+
+The bed (MODEL.md Sec. 2.1–2.2): one glued row of polydisperse spheres resting on the wall z = 0,
+side by side with random gaps < 0.2 d (no mobile grain slips through); above it the mobile grains
+start on a loose hexagonal lattice without overlaps and settle under their buoyant weight with a
+background damping until the kinetic energy per particle is below 1e-6 m̄ g̃ d.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .contacts import contact_forces
+from .neighbors import Grid, new_contacts
+from .scene import Numerics, Scene
+from .state import Particles, SimState
+from .step import body_forces, make_constants, scene_arrays, time_step
+
+__all__ = ["init_particles", "init", "glued_row", "SETTLED_KINETIC_ENERGY"]
+
+log = logging.getLogger("jaxsed")
+
+SETTLED_KINETIC_ENERGY = 1e-6
+"""Kinetic energy per mobile particle (units m̄ g̃ d) below which a bed counts as settled."""
+_MAX_GAP = 0.2
+
+
+def _as_1d(name: str, value, n: int | None, default: float | None = None) -> np.ndarray:
+    if value is None:
+        if default is None or n is None:
+            raise ValueError(f"init_particles: {name} is required")
+        return np.full(n, default)
+    a = np.asarray(value, dtype=np.float64)
+    if a.ndim != 1 or (n is not None and a.shape[0] != n):
+        raise ValueError(f"init_particles: {name} must be a 1-D array of length {n}, "
+                         f"got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"init_particles: {name} contains non-finite values")
+    return a
+
+
+def init_particles(scene: Scene, numerics: Numerics | None = None, x=None, z=None, vx=None,
+                   vz=None, omega=None, diameter=None, fixed=None, seed: int = 0) -> SimState:
+    """A `SimState` from explicit particles (any count, zero included; no bed is built).
+
+    Arrays are 1-D of equal length (in d, sqrt(g̃ d), sqrt(g̃/d)); velocities and ω default to 0,
+    diameters to 1, `fixed` (glued) to False. x is wrapped into [0, length).
+    """
+    numerics = Numerics() if numerics is None else numerics
+    x = _as_1d("x", [] if x is None else x, None)
+    n = x.shape[0]
+    z = _as_1d("z", z, n, None if n else 0.0)
+    vx, vz, omega = (_as_1d(name, v, n, 0.0) for name, v in (("vx", vx), ("vz", vz),
+                                                              ("omega", omega)))
+    diameter = _as_1d("diameter", diameter, n, 1.0)
+    if np.any(diameter <= 0):
+        raise ValueError("init_particles: diameter must be > 0")
+    if np.any(z < 0):
+        raise ValueError("init_particles: z must be >= 0 (the bottom wall is at z = 0)")
+    fixed = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool)
+    if fixed.shape != (n,):
+        raise ValueError(f"init_particles: fixed must be a 1-D array of length {n}")
+    vx, vz, omega = (np.where(fixed, 0.0, v) for v in (vx, vz, omega))
+    if not scene.rotation:
+        omega = np.zeros(n)
+
+    max_d = float(diameter.max()) if n else 1.0 + scene.polydispersity
+    grid = Grid(scene.length, max_d, numerics.skin)
+    x = np.mod(x, scene.length)
+    cell = np.minimum(np.floor(x / grid.cell_width).astype(np.int32), grid.n_cells - 1)
+    dtype = jnp.dtype(numerics.dtype)
+    arr = lambda a: jnp.asarray(a, dtype)  # noqa: E731
+    particles = Particles(cell=jnp.asarray(cell, jnp.int32), x_local=arr(x - cell * grid.cell_width),
+                          z=arr(z), vx=arr(vx), vz=arr(vz), omega=arr(omega), ax=arr(np.zeros(n)),
+                          az=arr(np.zeros(n)), alpha=arr(np.zeros(n)), diameter=arr(diameter),
+                          fixed=jnp.asarray(fixed), cell_width=grid.cell_width,
+                          n_cells=grid.n_cells)
+    contacts = new_contacts(particles, grid.cell_height, numerics.skin,
+                            numerics.capacity_safety)
+    state = SimState(particles=particles, contacts=contacts, fluid=None,
+                     t=jnp.zeros((), jnp.float64), key=jax.random.key(seed),
+                     error=jnp.zeros((), jnp.int32), error_particle=jnp.full((), -1, jnp.int32),
+                     error_time=jnp.full((), jnp.nan, jnp.float64),
+                     max_overlap=jnp.zeros((), dtype))
+    return with_accelerations(scene, numerics, state)
+
+
+def with_accelerations(scene: Scene, numerics: Numerics, state: SimState) -> SimState:
+    """Set the accelerations that velocity Verlet carries from the current positions/velocities."""
+    if state.particles.count == 0:
+        return state
+    return _with_accelerations(scene_arrays(scene, numerics.dtype), numerics, state)
+
+
+@eqx.filter_jit
+def _with_accelerations(scene: Scene, numerics: Numerics, state: SimState) -> SimState:
+    p = state.particles
+    k = make_constants(scene, numerics, p, 0.0)
+    res = contact_forces(k.contact, p, state.contacts, k.radius, k.inv_mass, k.dt)
+    bx, bz = body_forces(k, p, p.vx, p.vz)
+    accel = ((res.fx + bx) * k.inv_mass, (res.fz + bz) * k.inv_mass, res.torque * k.inv_inertia)
+    return eqx.tree_at(lambda s: (s.particles.ax, s.particles.az, s.particles.alpha), state, accel)
+
+
+def glued_row(length: float, polydispersity: float, rng: np.random.Generator):
+    """(x, diameter) of a row of touching-or-nearly polydisperse spheres filling [0, length).
+
+    Gaps are random in [0, 0.2) d, the last one closing the periodic row."""
+    lo, hi = 1.0 - polydispersity, 1.0 + polydispersity
+    n = int(math.floor(length / (1.0 + 0.5 * _MAX_GAP)))
+    for _ in range(1000):
+        d = rng.uniform(lo, hi, n)
+        slack = length - d.sum()
+        if slack <= 0:
+            n -= 1
+            continue
+        weights = rng.uniform(0.0, 1.0, n)
+        gaps = slack * weights / weights.sum()
+        if gaps.max() < _MAX_GAP:
+            break
+        if slack / n > 0.5 * _MAX_GAP:
+            n += 1
+    else:  # pragma: no cover - only for pathological lengths
+        raise RuntimeError("could not build the glued row")
+    x = np.cumsum(np.concatenate([[0.0], 0.5 * d[:-1] + gaps[:-1] + 0.5 * d[1:]])) + 0.5 * d[0]
+    return x, d
+
+
+def _lattice(length: float, count: int, polydispersity: float, z_start: float,
+             rng: np.random.Generator):
+    """`count` non-overlapping positions on a loose hexagonal lattice above z_start."""
+    reach = 1.0 + polydispersity + 0.05
+    per_row = max(int(math.floor(length / reach)), 1)
+    ax = length / per_row
+    h = math.sqrt(max(reach**2 - (0.5 * ax) ** 2, 0.0)) + 0.02
+    rows = math.ceil(count / per_row)
+    i = np.arange(rows * per_row)[:count]
+    row, col = np.divmod(i, per_row)
+    x = (col + 0.5 * (row % 2)) * ax + rng.uniform(-0.01, 0.01, count)
+    z = z_start + row * h
+    return np.mod(x, length), z
+
+
+def init(scene: Scene, numerics: Numerics | None = None, seed: int = 0,
+         max_settle_time: float = 400.0, settle_friction: float = 0.0) -> SimState:
+    """A settled bed for `scene`: glued row + N = bed_layers × length grains at rest, t = 0.
+
+    The grains are deposited with contact friction `settle_friction` (default 0: a dense random
+    packing, interior φ ≈ 0.575 like the quasistatic bed φ ≈ 0.58 of PD18-PRF; with μ_c = 0.5 it
+    is ≈ 0.555) and the scene's friction then holds the packing in place.
+    """
+    numerics = Numerics() if numerics is None else numerics
+    rng = np.random.default_rng(seed)
+    xg, dg = glued_row(scene.length, scene.polydispersity, rng)
+    n_total = int(round(scene.bed_layers * scene.length))
+    n_mobile = max(n_total - xg.size, 0)
+    dm = rng.uniform(1.0 - scene.polydispersity, 1.0 + scene.polydispersity, n_mobile)
+    xm, zm = _lattice(scene.length, n_mobile, scene.polydispersity,
+                      1.5 * (1.0 + scene.polydispersity) + 0.05, rng)
+    state = init_particles(
+        scene, numerics, x=np.concatenate([xg, xm]), z=np.concatenate([0.5 * dg, zm]),
+        diameter=np.concatenate([dg, dm]),
+        fixed=np.concatenate([np.ones(xg.size, bool), np.zeros(n_mobile, bool)]), seed=seed)
+    return settle(scene, numerics, state, max_settle_time, friction=settle_friction)
+
+
+def settle(scene: Scene, numerics: Numerics, state: SimState, max_time: float = 400.0,
+           damping: float = 2.0, friction: float | None = None) -> SimState:
+    """Relax `state` under gravity with background damping until it is at rest; returns t = 0.
+
+    Raises RuntimeError if the kinetic energy per particle is still above SETTLED_KINETIC_ENERGY
+    after `max_time`. `friction` replaces the scene's μ_c while settling (None: keep it).
+    """
+    from .simulate import SimulationError, run_checked
+
+    dt = time_step(scene, numerics, float(jnp.min(state.particles.diameter)))
+    n = max(1, int(round(1.0 / dt)))
+    settling = scene.replace(fluid=False) if friction is None else scene.replace(
+        fluid=False, mu_c=friction)
+    scene_arr = scene_arrays(settling, numerics.dtype)
+    elapsed = 0.0
+    while True:
+        state, sample, code = run_checked(scene_arr, numerics, state, n, dt, damping)
+        if code:
+            _, particle, when = jax.device_get((state.error, state.error_particle,
+                                                state.error_time))
+            raise SimulationError(code, int(particle), float(when), " (while settling the bed)")
+        elapsed += n * dt
+        energy = float(sample["kinetic_energy"])
+        if energy < SETTLED_KINETIC_ENERGY:
+            break
+        if elapsed > max_time:
+            raise RuntimeError(f"bed not settled after t = {elapsed:.0f}: kinetic energy per "
+                               f"particle {energy:.3g} > {SETTLED_KINETIC_ENERGY:g} m̄ g̃ d")
+    log.info("jaxsed: bed settled in t = %.1f (kinetic energy %.2g)", elapsed, energy)
+    state = eqx.tree_at(lambda s: s.t, state, jnp.zeros_like(state.t))
+    return with_accelerations(scene, numerics, state)

@@ -1,0 +1,85 @@
+"""Scalar laws of the linear spring-dashpot contact: damping ratio from e, contact time, time step.
+
+MODEL.md Sec. 3.1. With reduced mass m, stiffness k and damping γ the normal overlap obeys
+m δ̈ = −k δ − γ δ̇. Write ω0 = sqrt(k/m) and the damping ratio ζ = γ / (2 sqrt(k m)).
+
+* Unclamped law (force may pull at separation): e = exp(−π ζ / sqrt(1 − ζ²)), hence
+  ζ = −ln e / sqrt(π² + ln² e) — the formula of MODEL.md 3.1.
+* Clamped law f_n ≥ 0 (no adhesion, the default): the grains separate when k δ + γ δ̇ = 0, before
+  δ returns to zero, so the same ζ gives a larger e (0.902 for a target 0.9, 0.17 for 0.01) and
+  e < e^(-2) needs an overdamped contact. `restitution` gives e(ζ) in closed form for both branches
+  (Schwager & Pöschel 2008, PRE 78, 051304) and `damping_ratio` inverts it, so that the dry binary
+  collision has exactly the target e (docs/model-notes.md).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["restitution", "damping_ratio", "contact_time_unclamped", "MEAN_MASS",
+           "DURAN_DAMPING"]
+
+MEAN_MASS = math.pi / 6.0
+"""m̄, mass of a sphere of the mean diameter d in units ρ_p d³."""
+DURAN_DAMPING = 4.7 * MEAN_MASS
+"""D12's constant normal damping γ_n = 4.7 m̄ sqrt(g̃/d) (MODEL.md 3.1)."""
+
+
+def restitution(zeta, clamped: bool = True):
+    """Restitution coefficient of a binary collision with damping ratio `zeta` (≥ 0)."""
+    zeta = jnp.asarray(zeta)
+    if not clamped:
+        w = jnp.sqrt(jnp.maximum(1.0 - zeta**2, 1e-30))
+        return jnp.where(zeta < 1.0, jnp.exp(-jnp.pi * zeta / w), 0.0)
+    # underdamped, ζ < 1: δ ∝ e^{-ζτ} sin(wτ) (τ = ω0 t); force zero at wτ_f = π − atan2(2ζw, 1 − 2ζ²)
+    zu = jnp.minimum(zeta, 1.0 - 1e-6)
+    w = jnp.sqrt(1.0 - zu**2)
+    phase = jnp.pi - jnp.arctan2(2.0 * zu * w, 1.0 - 2.0 * zu**2)
+    e_under = jnp.exp(-zu * phase / w) * (-jnp.cos(phase) + zu / w * jnp.sin(phase))
+    # overdamped, ζ > 1: roots λ± = −ζ ± q; force zero at e^{2qτ} = (1 + 2ζλ−)/(1 + 2ζλ+)
+    zo = jnp.maximum(zeta, 1.0 + 1e-6)
+    q = jnp.sqrt(zo**2 - 1.0)
+    lp, lm = -zo + q, -zo - q
+    tau = jnp.log((1.0 + 2.0 * zo * lm) / (1.0 + 2.0 * zo * lp)) / (2.0 * q)
+    e_over = -(lp * jnp.exp(lp * tau) - lm * jnp.exp(lm * tau)) / (2.0 * q)
+    return jnp.where(zeta < 1.0, e_under, e_over)
+
+
+def damping_ratio(e, clamped: bool = True):
+    """Damping ratio ζ whose binary collision has restitution `e` (0 < e ≤ 1); differentiable in e."""
+    e = jnp.asarray(e)
+    log_e = jnp.log(e)
+    if not clamped:
+        return -log_e / jnp.sqrt(jnp.pi**2 + log_e**2)
+
+    def log_restitution(log_zeta):
+        return jnp.log(restitution(jnp.exp(log_zeta), clamped=True))
+
+    # e(ζ) decreases monotonically from 1 (ζ = 0) to 0 (ζ → ∞): bisect in log ζ, then one Newton
+    # step whose derivative carries the implicit-function gradient d ζ / d e.
+    def bisect(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        too_elastic = log_restitution(mid) > log_e
+        return jnp.where(too_elastic, mid, lo), jnp.where(too_elastic, hi, mid)
+
+    lo = jnp.full_like(log_e, math.log(1e-9))
+    hi = jnp.full_like(log_e, math.log(1e6))
+    lo, hi = jax.lax.fori_loop(0, 80, bisect, (lo, hi))
+    u = jax.lax.stop_gradient(0.5 * (lo + hi))
+    residual, slope = jax.jvp(log_restitution, (u,), (jnp.ones_like(u),))
+    u = u - (residual - log_e) / slope
+    return jnp.where(e >= 1.0, 0.0, jnp.exp(u))
+
+
+def contact_time_unclamped(k, m_red, gamma):
+    """Luding's contact time π / sqrt(k/m − (γ/2m)²) of the unclamped law (MODEL.md 3.1)."""
+    return math.pi / math.sqrt(k / m_red - (gamma / (2.0 * m_red)) ** 2)
+
+
+def undamped_contact_time(k, m_red):
+    """π sqrt(m/k): the half period of the undamped pair, a lower bound of every contact time."""
+    return math.pi * math.sqrt(m_red / k)

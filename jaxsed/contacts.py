@@ -1,0 +1,121 @@
+"""Contact forces: linear spring-dashpot normal force, Coulomb-capped tangential force, torques.
+
+MODEL.md Sec. 3. For a pair (i, j) with unit normal n from i to j, overlap δ = R_i + R_j − |r_ij|
+and approach rate δ̇ = −(v_j − v_i)·n:
+
+    f_n = k_n δ + γ_n δ̇            (clamped at 0 when Scene.clamp_normal: no adhesion)
+    γ_n = 2 ζ(e) sqrt(k_n m_red),   m_red = m_i m_j/(m_i + m_j)   (m_red = m_i against a glued body)
+
+In the plane the tangent is t = ŷ × n = (n_z, −n_x), and the contact-point slip rate is the scalar
+v_t = (v_j − v_i)·t − (R_i ω_i + R_j ω_j). It is the same in the two slots of a pair (t flips with n),
+so one scalar spring ξ per slot describes the pair:
+
+    "spring"  (Cundall–Strack): ξ ← ξ + v_t Δt;  f_t = k_t ξ capped at μ_c f_n (ξ = f_t/k_t on slip)
+    "viscous" (Luding):         f_t = γ_t v_t capped at μ_c f_n
+
+Force on i: −f_n n + f_t t; torque on i: R_i f_t (about +y). The bottom wall z = 0 is an immovable
+frictional plane with its own spring per particle.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .neighbors import branch
+from .state import Contacts, Particles
+
+__all__ = ["ContactParams", "contact_forces"]
+
+
+class ContactParams(eqx.Module):
+    """Contact constants of a run, resolved once per chunk from Scene and Numerics."""
+
+    k_n: jax.Array
+    """Normal stiffness (force per overlap)."""
+    zeta: jax.Array
+    """Damping ratio giving the target restitution e for every pair."""
+    gamma_const: jax.Array | None
+    """Constant normal damping (D12 switch), or None for per-pair γ_n = 2 ζ sqrt(k_n m_red)."""
+    k_t: jax.Array
+    mu_c: jax.Array
+    gamma_t_ratio: jax.Array
+    tangential: str = eqx.field(static=True)
+    clamp_normal: bool = eqx.field(static=True)
+    rotation: bool = eqx.field(static=True)
+
+
+class ContactResult(eqx.Module):
+    fx: jax.Array
+    fz: jax.Array
+    torque: jax.Array
+    xi: jax.Array
+    xi_wall: jax.Array
+    overlap: jax.Array
+    """Largest overlap of each particle (pairs and wall)."""
+    n_contacts: jax.Array
+    """Number of touching pairs (each counted once) plus wall contacts."""
+
+
+def _pair_law(cp: ContactParams, dt, delta, delta_dot, v_t, xi, inv_mass_sum, touching):
+    """Normal and tangential force magnitudes of the touching slots and the updated springs."""
+    if cp.gamma_const is None:
+        gamma = 2.0 * cp.zeta * jnp.sqrt(cp.k_n / inv_mass_sum)
+    else:
+        gamma = cp.gamma_const
+    f_n = cp.k_n * delta + gamma * delta_dot
+    if cp.clamp_normal:
+        f_n = jnp.maximum(f_n, 0.0)
+    f_n = jnp.where(touching, f_n, 0.0)
+    cap = cp.mu_c * f_n
+    if cp.tangential == "spring":
+        trial = cp.k_t * (xi + v_t * dt)
+        f_t = jnp.clip(trial, -cap, cap)
+        xi = jnp.where(touching, f_t / cp.k_t, 0.0)
+    else:
+        f_t = jnp.clip(cp.gamma_t_ratio * gamma * v_t, -cap, cap)
+    return f_n, f_t, xi
+
+
+def contact_forces(cp: ContactParams, p: Particles, c: Contacts, radius, inv_mass, dt):
+    """Forces and torques of all contacts at the current positions and (half-step) velocities."""
+    n = p.count
+    nbr = c.nbr
+    valid = nbr < n
+    j = jnp.where(valid, nbr, 0)
+    dx, dz = branch(p.cell[:, None], p.x_local[:, None], p.z[:, None],
+                    p.cell[j], p.x_local[j], p.z[j], p.cell_width, p.n_cells)
+    dist = jnp.sqrt(dx * dx + dz * dz)
+    delta = radius[:, None] + radius[j] - dist
+    touching = valid & (delta > 0.0)
+    inv_dist = jnp.where(touching, 1.0 / jnp.where(touching, dist, 1.0), 0.0)
+    nx, nz = dx * inv_dist, dz * inv_dist
+    dvx = p.vx[j] - p.vx[:, None]
+    dvz = p.vz[j] - p.vz[:, None]
+    delta_dot = -(dvx * nx + dvz * nz)
+    v_t = dvx * nz - dvz * nx
+    if cp.rotation:
+        v_t = v_t - (radius[:, None] * p.omega[:, None] + radius[j] * p.omega[j])
+    inv_mass_sum = jnp.where(touching, inv_mass[:, None] + inv_mass[j], 1.0)
+    f_n, f_t, xi = _pair_law(cp, dt, delta, delta_dot, v_t, c.xi, inv_mass_sum, touching)
+    fx = jnp.sum(-f_n * nx + f_t * nz, axis=1)
+    fz = jnp.sum(-f_n * nz - f_t * nx, axis=1)
+    torque = radius * jnp.sum(f_t, axis=1)
+    overlap = jnp.max(jnp.where(touching, delta, 0.0), axis=1)
+    n_contacts = jnp.sum(touching) // 2
+
+    # bottom wall: partner at rest below, n = (0, −1), t = (−1, 0)
+    mobile = inv_mass > 0.0
+    delta_w = radius - p.z
+    touching_w = mobile & (delta_w > 0.0)
+    v_t_w = p.vx - radius * p.omega if cp.rotation else p.vx
+    f_n_w, f_t_w, xi_wall = _pair_law(cp, dt, delta_w, -p.vz, v_t_w, c.xi_wall,
+                                      jnp.where(mobile, inv_mass, 1.0), touching_w)
+    fx = fx - f_t_w
+    fz = fz + f_n_w
+    torque = torque + radius * f_t_w
+    overlap = jnp.maximum(overlap, jnp.where(touching_w, delta_w, 0.0))
+    n_contacts = n_contacts + jnp.sum(touching_w)
+    return ContactResult(fx=fx, fz=fz, torque=torque, xi=xi, xi_wall=xi_wall, overlap=overlap,
+                         n_contacts=n_contacts)

@@ -1,0 +1,159 @@
+"""Fixed-capacity Verlet neighbour table, periodic in x, walled at z = 0, unbounded in z.
+
+No dense grid: particles are sorted by the key (column, z-cell) with z the fast index, so the 3×3
+stencil of a particle is three contiguous windows of the sorted order, found by binary search.
+Empty space high above the bed costs nothing, and a grain at z = 500 d is found like any other.
+
+Two capacities are static (they are array shapes): `window`, the most particles in one 3-cell
+column window, and the table width K. Both are sized on the host from the configuration
+(`required_capacity`); when a rebuild inside jit finds more, it sets an overflow bit instead of
+dropping a contact, and the driver grows the capacity and re-runs the chunk.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from .state import Contacts, ErrorCode, Particles
+
+__all__ = ["Grid", "branch", "build_table", "rebuild", "needs_rebuild",
+           "required_capacity", "new_contacts"]
+
+_KEY_SPACE = 2**31 - 1
+
+
+class Grid:
+    """Geometry of the neighbour grid: `n_cells` columns of `cell_width` (≥ cutoff) along x."""
+
+    def __init__(self, length: float, max_diameter: float, skin: float):
+        cutoff = max_diameter + skin
+        self.n_cells = int(math.floor(length / cutoff))
+        if self.n_cells < 3:
+            raise ValueError(f"Scene.length = {length!r} is too short: the neighbour stencil needs "
+                             f"length >= 3 × (largest diameter + skin) = {3 * cutoff:g} d")
+        self.cell_width = length / self.n_cells
+        self.cell_height = cutoff
+        self.nz = _KEY_SPACE // self.n_cells
+        """z-cells per column in the sort key; grains above nz × cell_height share the top cell."""
+
+
+def branch(cell_i, xl_i, z_i, cell_j, xl_j, z_j, cell_width, n_cells):
+    """Minimum-image branch vector r_j − r_i from (column, offset, z) coordinates."""
+    dc = cell_j - cell_i
+    dc = (dc + n_cells // 2) % n_cells - n_cells // 2
+    return dc * cell_width + (xl_j - xl_i), z_j - z_i
+
+
+def _z_cell(z, cell_height, nz):
+    return jnp.clip(jnp.floor(z / cell_height), 0, nz - 1).astype(jnp.int32)
+
+
+def _candidates(p: Particles, cell_height: float, window: int):
+    """Indices [N, 3·window] of the particles in the 3×3 cells around each particle, and overflow."""
+    n = p.count
+    nz = _KEY_SPACE // p.n_cells
+    cz = _z_cell(p.z, cell_height, nz)
+    keys = p.cell * nz + cz
+    order = jnp.argsort(keys)
+    sorted_keys = keys[order]
+    cols = (p.cell[:, None] + jnp.arange(-1, 2, dtype=jnp.int32)[None, :]) % p.n_cells  # [N, 3]
+    lo = cols * nz + jnp.maximum(cz - 1, 0)[:, None]
+    hi = cols * nz + jnp.minimum(cz + 1, nz - 1)[:, None]
+    start = jnp.searchsorted(sorted_keys, lo, side="left")
+    stop = jnp.searchsorted(sorted_keys, hi, side="right")
+    largest_window = jnp.max(stop - start)
+    pos = start[:, :, None] + jnp.arange(window, dtype=start.dtype)[None, None, :]
+    valid = pos < stop[:, :, None]
+    cand = order[jnp.minimum(pos, n - 1)]
+    cand = jnp.where(valid, cand, n).reshape(n, 3 * window)
+    return cand, largest_window
+
+
+def build_table(p: Particles, cell_height: float, skin: float, window: int, capacity: int):
+    """Neighbour table [N, capacity] of pairs closer than R_i + R_j + skin, and the largest window
+    and neighbour count found (for overflow detection and sizing). Glued–glued pairs are left out:
+    their forces act on nothing."""
+    n = p.count
+    cand, largest_window = _candidates(p, cell_height, window)
+    j = jnp.minimum(cand, n - 1)
+    dx, dz = branch(p.cell[:, None], p.x_local[:, None], p.z[:, None],
+                    p.cell[j], p.x_local[j], p.z[j], p.cell_width, p.n_cells)
+    reach = 0.5 * (p.diameter[:, None] + p.diameter[j]) + skin
+    keep = (cand < n) & (cand != jnp.arange(n)[:, None]) & (dx * dx + dz * dz < reach * reach)
+    keep = keep & ~(p.fixed[:, None] & p.fixed[j])
+    slot = jnp.cumsum(keep, axis=1) - 1
+    largest_count = jnp.max(slot[:, -1] + 1) if cand.shape[1] else jnp.zeros((), jnp.int32)
+    slot = jnp.where(keep & (slot < capacity), slot, capacity)
+    rows = jnp.broadcast_to(jnp.arange(n)[:, None], slot.shape)
+    table = jnp.full((n, capacity + 1), n, jnp.int32).at[rows, slot].set(cand.astype(jnp.int32))
+    return table[:, :capacity], largest_window, largest_count
+
+
+def _remap_history(old_nbr, old_xi, new_nbr):
+    """Carry each pair's tangential spring from its old slot to its new slot (0 for new pairs)."""
+    n = old_nbr.shape[0]
+    match = (new_nbr[:, :, None] == old_nbr[:, None, :]) & (new_nbr[:, :, None] < n)
+    return jnp.sum(jnp.where(match, old_xi[:, None, :], 0.0), axis=2)
+
+
+def rebuild(p: Particles, c: Contacts):
+    """A fresh table at the current positions, history remapped; returns (contacts, error bits)."""
+    nbr, largest_window, largest_count = build_table(p, c.cell_height, c.skin, c.window,
+                                                     c.capacity)
+    error = jnp.where(largest_window > c.window, ErrorCode.WINDOW_OVERFLOW, 0)
+    error = error | jnp.where(largest_count > c.capacity, ErrorCode.NEIGHBOR_OVERFLOW, 0)
+    xi = _remap_history(c.nbr, c.xi, nbr)
+    new = Contacts(nbr=nbr, xi=xi, xi_wall=c.xi_wall, ref_cell=p.cell, ref_x_local=p.x_local,
+                   ref_z=p.z, n_rebuilds=c.n_rebuilds + 1, window=c.window,
+                   cell_height=c.cell_height, skin=c.skin)
+    return new, error.astype(jnp.int32)
+
+
+def needs_rebuild(p: Particles, c: Contacts):
+    """True once any particle moved more than skin/2 since the last rebuild."""
+    dx, dz = branch(c.ref_cell, c.ref_x_local, c.ref_z, p.cell, p.x_local, p.z,
+                    p.cell_width, p.n_cells)
+    return jnp.max(dx * dx + dz * dz) > (0.5 * c.skin) ** 2
+
+
+def required_capacity(p: Particles, cell_height: float, skin: float) -> tuple[int, int]:
+    """(window, neighbours): the largest cell window and neighbour count of this configuration."""
+    n = p.count
+    window = max(int(_largest_window(p, cell_height)), 1)
+    _, _, count = jax.jit(build_table, static_argnums=(1, 2, 3, 4))(
+        p, cell_height, skin, window, max(3 * window, 1))
+    return window, int(count) if n else 0
+
+
+def _largest_window(p: Particles, cell_height: float) -> int:
+    if p.count == 0:
+        return 0
+    _, largest = jax.jit(_candidates, static_argnums=(1, 2))(p, cell_height, 1)
+    return int(largest)
+
+
+def new_contacts(p: Particles, cell_height: float, skin: float, safety: float,
+                 previous: Contacts | None = None, at_least: tuple[int, int] = (0, 0)) -> Contacts:
+    """Contacts sized for `p` with headroom `safety` (and at least `at_least` = (window, K)).
+
+    The springs of `previous` are carried over, so growing the buffers keeps the contact history.
+    """
+    n = p.count
+    window, count = required_capacity(p, cell_height, skin)
+    window = max(int(math.ceil(window * safety)) + 1, at_least[0])
+    capacity = max(int(math.ceil(count * safety)) + 1, at_least[1])
+    nbr, _, _ = jax.jit(build_table, static_argnums=(1, 2, 3, 4))(p, cell_height, skin, window,
+                                                                 capacity)
+    if previous is None:
+        xi = jnp.zeros(nbr.shape, p.z.dtype)
+        xi_wall = jnp.zeros((n,), p.z.dtype)
+        n_rebuilds = jnp.zeros((), jnp.int32)
+    else:
+        xi = _remap_history(previous.nbr, previous.xi, nbr)
+        xi_wall, n_rebuilds = previous.xi_wall, previous.n_rebuilds
+    return Contacts(nbr=nbr, xi=xi, xi_wall=xi_wall, ref_cell=p.cell, ref_x_local=p.x_local,
+                    ref_z=p.z, n_rebuilds=n_rebuilds, window=window, cell_height=cell_height,
+                    skin=skin)

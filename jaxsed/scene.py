@@ -1,0 +1,177 @@
+"""What is simulated (`Scene`) and how (`Numerics`), with validation and named presets.
+
+Everything is in the model's units (MODEL.md Sec. 1.2): length d (mean diameter), density ρ_p,
+acceleration g̃ = (1 − 1/s) g. Physical floats are pytree leaves, so `jax.vmap` / `jax.grad` over
+`theta`, `e`, `s`, `Ga` need no special code; sizes and physics switches are static fields.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import equinox as eqx
+import jax
+
+__all__ = ["Scene", "Numerics", "presets"]
+
+TANGENTIAL_LAWS = ("spring", "viscous")
+DTYPES = ("float32", "float64")
+
+
+def _concrete(value: Any) -> bool:
+    """True when `value` is a plain number we can check on the host (not a tracer inside jit/vmap)."""
+    return not isinstance(value, jax.core.Tracer) and getattr(value, "ndim", 0) == 0
+
+
+def _check_range(name: str, value: Any, lo: float, hi: float, lo_open: bool, hi_open: bool,
+                 allowed: str) -> None:
+    """Raise `ValueError` naming the field when a concrete `value` is non-finite or out of range."""
+    if not _concrete(value):
+        return
+    v = float(value)
+    bad = not math.isfinite(v)
+    bad = bad or (v <= lo if lo_open else v < lo) or (v >= hi if hi_open else v > hi)
+    if bad:
+        raise ValueError(f"Scene.{name} = {v!r} is invalid: allowed range is {allowed}")
+
+
+class Scene(eqx.Module):
+    """The physics of one run (MODEL.md Sec. 1, 2, 3, 11).
+
+    The five dimensionless controls of the paper plus the geometry of the bed and the switches that
+    say which physics the scene needs. A switched-off term is not traced at all.
+    """
+
+    s: float = 2.65
+    """Density ratio ρ_p/ρ_f (> 1)."""
+    Ga: float = 20.0
+    """Galileo number sqrt((s − 1) g d³)/ν (> 0)."""
+    theta: float = 0.1
+    """Shields number Θ = τ/((ρ_p − ρ_f) g d) of the imposed fluid shear stress (≥ 0)."""
+    e: float = 0.9
+    """Normal restitution coefficient of a dry binary collision (0 < e ≤ 1)."""
+    mu_c: float = 0.5
+    """Contact (Coulomb) friction coefficient (≥ 0)."""
+    k_t_ratio: float = 2.0 / 7.0
+    """Tangential over normal stiffness k_t/k_n of the Cundall–Strack spring (> 0)."""
+    gamma_t_ratio: float = 1.0
+    """Viscous tangential damping over the pair's normal damping, γ_t/γ_n (viscous law only, > 0)."""
+    length: float = eqx.field(static=True, default=1181.0)
+    """Periodic domain length L_x in d (paper: 1181)."""
+    bed_layers: float = eqx.field(static=True, default=12.7)
+    """Particles per unit length N/L_x, glued row included (≈ number of bed layers; paper ≈ 12.7)."""
+    polydispersity: float = eqx.field(static=True, default=0.2)
+    """Half-width of the uniform diameter distribution: 0.2 ⇒ d_n ∈ [0.8, 1.2] d."""
+    fluid: bool = eqx.field(static=True, default=True)
+    """Couple the particles to the 1-D RANS fluid column (MODEL.md Sec. 4–5)."""
+    turbulence: bool = eqx.field(static=True, default=True)
+    """Mixing-length turbulent viscosity in the fluid (MODEL.md Sec. 5.3)."""
+    added_mass: bool = eqx.field(static=True, default=True)
+    """Added mass C_m = 1/2 as an implicit effective mass (MODEL.md Sec. 4.4)."""
+    gravity: bool = eqx.field(static=True, default=True)
+    """Buoyant weight −m g̃ ẑ (switch off only for unit scenes such as a binary collision)."""
+    rotation: bool = eqx.field(static=True, default=True)
+    """Rotational degree of freedom ω about y (False: ω ≡ 0, no torques computed)."""
+    tangential: str = eqx.field(static=True, default="spring")
+    """Tangential contact law: "spring" (Cundall–Strack, static friction) or "viscous" (Luding)."""
+    clamp_normal: bool = eqx.field(static=True, default=True)
+    """Clamp the normal force at zero (no adhesion); γ_n is then chosen for the clamped law."""
+    duran_constant_damping: bool = eqx.field(static=True, default=False)
+    """Use D12's constant γ_n = 4.7 m̄ sqrt(g̃/d) instead of the per-pair γ_n(e, m_red)."""
+
+    def __check_init__(self):
+        _check_range("s", self.s, 1.0, math.inf, True, True, "s > 1")
+        _check_range("Ga", self.Ga, 0.0, math.inf, True, True, "Ga > 0")
+        _check_range("theta", self.theta, 0.0, math.inf, False, True, "theta >= 0")
+        _check_range("e", self.e, 0.0, 1.0, True, False, "0 < e <= 1")
+        _check_range("mu_c", self.mu_c, 0.0, math.inf, False, True, "mu_c >= 0")
+        _check_range("k_t_ratio", self.k_t_ratio, 0.0, math.inf, True, True, "k_t_ratio > 0")
+        _check_range("gamma_t_ratio", self.gamma_t_ratio, 0.0, math.inf, True, True,
+                     "gamma_t_ratio > 0")
+        _check_range("polydispersity", self.polydispersity, 0.0, 0.5, False, True,
+                     "0 <= polydispersity < 0.5")
+        min_length = 3.0 * (1.0 + self.polydispersity) + 1.0
+        _check_range("length", self.length, min_length, math.inf, False, True,
+                     f"length >= {min_length:g} d (three neighbour cells of the largest pair)")
+        _check_range("bed_layers", self.bed_layers, 1.0, 1000.0, False, False,
+                     "1 <= bed_layers <= 1000")
+        if self.tangential not in TANGENTIAL_LAWS:
+            raise ValueError(f"Scene.tangential = {self.tangential!r} is invalid: allowed values "
+                             f"are {TANGENTIAL_LAWS}")
+        for name in ("fluid", "turbulence", "added_mass", "gravity", "rotation", "clamp_normal",
+                     "duran_constant_damping"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"Scene.{name} = {getattr(self, name)!r} is invalid: must be a bool")
+
+    def replace(self, **changes) -> "Scene":
+        """A copy with the given fields changed (validated like the constructor)."""
+        unknown = set(changes) - set(self.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"Scene has no field(s) {sorted(unknown)}")
+        values = {name: getattr(self, name) for name in self.__dataclass_fields__}
+        values.update(changes)
+        return Scene(**values)
+
+    @property
+    def nu(self):
+        """Kinematic viscosity ν = sqrt(s)/Ga in units d sqrt(g̃ d) (MODEL.md 1.2)."""
+        return self.s ** 0.5 / self.Ga
+
+    @property
+    def rho_f(self):
+        """Fluid density ρ_f = 1/s in units ρ_p."""
+        return 1.0 / self.s
+
+    @property
+    def u_star(self):
+        """Shear velocity u* = sqrt(s Θ) in units sqrt(g̃ d)."""
+        return (self.s * self.theta) ** 0.5
+
+
+class Numerics(eqx.Module):
+    """How a scene is integrated: precision, step, stiffness and buffer sizes.
+
+    Every field trades speed for error; the defaults are the safe side of each trade.
+    """
+
+    dtype: str = eqx.field(static=True, default="float64")
+    """Precision of the dynamics, "float32" (≈ 2× faster) or "float64". Long-time averages are
+    always accumulated in float64. Positions are stored as (cell index, local offset), so float32
+    keeps 1e-7 d resolution anywhere along the 1181 d domain."""
+    dt: float | None = eqx.field(static=True, default=None)
+    """Time step in sqrt(d/g̃); None = t_c,min / dt_fraction from the smallest pair's contact time."""
+    dt_fraction: float = eqx.field(static=True, default=50.0)
+    """Steps per contact time of the smallest pair when dt is None (20 = fast, 50 = default)."""
+    stiffness: float = eqx.field(static=True, default=5000.0)
+    """Normal contact stiffness k_n in m̄ g̃/d (m̄ = π/6; D12: 5000). Stiffer = smaller overlaps,
+    smaller Δt (Δt ∝ k_n^(-1/2))."""
+    skin: float = eqx.field(static=True, default=0.15)
+    """Verlet skin in d: larger = fewer neighbour rebuilds but more candidate pairs per step."""
+    capacity_safety: float = eqx.field(static=True, default=1.25)
+    """Neighbour slots and cell windows are sized as the current maximum times this factor."""
+    max_overlap: float = eqx.field(static=True, default=0.35)
+    """Overlap (in d) beyond which the run stops with a SimulationError."""
+
+    def __check_init__(self):
+        if self.dtype not in DTYPES:
+            raise ValueError(f"Numerics.dtype = {self.dtype!r} is invalid: allowed values are {DTYPES}")
+        if self.dt is not None and not (math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"Numerics.dt = {self.dt!r} is invalid: allowed is None or dt > 0")
+        checks = (("dt_fraction", self.dt_fraction, 5.0, "dt_fraction >= 5"),
+                  ("stiffness", self.stiffness, 1e-300, "stiffness > 0"),
+                  ("skin", self.skin, 0.01, "skin >= 0.01"),
+                  ("capacity_safety", self.capacity_safety, 1.0, "capacity_safety >= 1"),
+                  ("max_overlap", self.max_overlap, 1e-6, "0 < max_overlap < 1"))
+        for name, value, lo, allowed in checks:
+            if not (math.isfinite(value) and value >= lo) or (name == "max_overlap" and value >= 1):
+                raise ValueError(f"Numerics.{name} = {value!r} is invalid: allowed is {allowed}")
+
+    def replace(self, **changes) -> "Numerics":
+        """A copy with the given fields changed (validated like the constructor)."""
+        values = {name: getattr(self, name) for name in self.__dataclass_fields__}
+        unknown = set(changes) - set(values)
+        if unknown:
+            raise ValueError(f"Numerics has no field(s) {sorted(unknown)}")
+        values.update(changes)
+        return Numerics(**values)

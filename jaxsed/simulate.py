@@ -1,0 +1,171 @@
+"""`js.simulate`: the host driver that runs jitted chunks, samples, checks errors, grows buffers.
+
+One chunk = the steps between two samples. After each chunk the driver reads the error code once
+(one device sync per chunk). Capacity overflows are repaired here: the chunk is re-run from its
+start with larger buffers (contact history carried), so a run that overflowed gives the same result
+as one that never did. Any other error raises `SimulationError` naming the time, the particle and
+what to change — or, with ``throw=False``, is returned in ``Solution.status``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import sys
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from .contacts import contact_forces
+from .neighbors import new_contacts
+from .scene import Numerics, Scene
+from .state import ErrorCode, SimState, describe_error
+from .step import kinetic_energy, make_constants, run_steps, scene_arrays, time_step
+
+__all__ = ["simulate", "Solution", "SimulationError", "run_chunk"]
+
+log = logging.getLogger("jaxsed")
+
+SAMPLE_FIELDS = ("t", "Q", "kinetic_energy", "max_overlap", "n_contacts", "n_rebuilds")
+
+
+class SimulationError(RuntimeError):
+    """A run went unstable. Attributes: `code` (ErrorCode bits), `particle`, `time`."""
+
+    def __init__(self, code: int, particle: int, time: float, detail: str = ""):
+        self.code, self.particle, self.time = code, particle, time
+        super().__init__(f"simulation stopped at t = {time:.6g} (particle {particle}): "
+                         f"{describe_error(code)}{detail}")
+
+
+@dataclasses.dataclass
+class Solution:
+    """What `simulate` returns."""
+
+    state: SimState
+    """Final state (continue from it)."""
+    samples: dict[str, np.ndarray]
+    """Time series, one entry per save: t, Q (ρ_p d sqrt(g̃ d)), kinetic_energy (per mobile particle,
+    in m̄ g̃ d), max_overlap (largest since the previous sample, in d), n_contacts, n_rebuilds."""
+    status: int
+    """ErrorCode bits of the final state; 0 = completed."""
+    n_steps: int
+    dt: float
+    wall_time: float
+    """Seconds spent in the run, compilation included."""
+    particle_steps_per_second: float
+    profiles: object = None
+    """Time-averaged profiles (diagnostics; None until they are accumulated)."""
+
+
+@eqx.filter_jit
+@eqx.debug.assert_max_traces(max_traces=None)
+def run_chunk(scene: Scene, numerics: Numerics, state: SimState, n_steps, dt,
+              damping: float | None = None):
+    """Run `n_steps` steps and return (state, sample). `scene` holds arrays (see scene_arrays)."""
+    k = make_constants(scene, numerics, state.particles, dt, damping)
+    state = eqx.tree_at(lambda s: s.max_overlap, state, jnp.zeros_like(state.max_overlap))
+    state = run_steps(k, state, n_steps)
+    return state, _sample(k, scene, state)
+
+
+def _sample(k, scene: Scene, state: SimState) -> dict:
+    p = state.particles
+    mass = jnp.pi / 6.0 * p.diameter**3
+    mobile = ~p.fixed
+    n_mobile = jnp.maximum(jnp.sum(mobile), 1)
+    if p.count:
+        n_contacts = contact_forces(k.contact, p, state.contacts, k.radius, k.inv_mass,
+                                    k.dt).n_contacts
+    else:
+        n_contacts = jnp.zeros((), jnp.int32)
+    return dict(t=state.t, Q=jnp.sum(jnp.where(mobile, mass * p.vx, 0.0)) / scene.length,
+                kinetic_energy=kinetic_energy(k, p) / (n_mobile * jnp.pi / 6.0),
+                max_overlap=state.max_overlap, n_contacts=n_contacts,
+                n_rebuilds=state.contacts.n_rebuilds)
+
+
+def _check_state(state: SimState, numerics: Numerics):
+    dtype = state.particles.z.dtype
+    if dtype != jnp.dtype(numerics.dtype):
+        raise ValueError(f"Numerics.dtype = {numerics.dtype!r} does not match the state's dtype "
+                         f"{dtype}; build the state with the same Numerics")
+
+
+def grow_capacity(state: SimState, numerics: Numerics, code: int) -> SimState:
+    """The same state with larger neighbour buffers (history kept) after an overflow `code`."""
+    c = state.contacts
+    at_least = (math.ceil(c.window * 1.5) if code & ErrorCode.WINDOW_OVERFLOW else c.window,
+                math.ceil(c.capacity * 1.5) if code & ErrorCode.NEIGHBOR_OVERFLOW else c.capacity)
+    contacts = new_contacts(state.particles, c.cell_height, c.skin, numerics.capacity_safety,
+                            previous=c, at_least=at_least)
+    log.info("jaxsed: neighbour buffers grown from (window %d, slots %d) to (%d, %d); chunk re-run",
+             c.window, c.capacity, contacts.window, contacts.capacity)
+    return eqx.tree_at(lambda s: s.contacts, state, contacts)
+
+
+def run_checked(scene_arr: Scene, numerics: Numerics, state: SimState, n: int, dt: float,
+                damping: float | None = None):
+    """One chunk with overflow repair; returns (state, sample, error code of the result)."""
+    while True:
+        new_state, sample = run_chunk(scene_arr, numerics, state, jnp.asarray(n, jnp.int32),
+                                      jnp.asarray(dt, numerics.dtype), damping)
+        code = int(jax.device_get(new_state.error))
+        if code & ErrorCode.CAPACITY and not code & ~ErrorCode.CAPACITY:
+            state = grow_capacity(state, numerics, code)
+            continue
+        return new_state, sample, code
+
+
+def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics | None = None,
+             save_every: float | None = None, progress: bool | None = None,
+             throw: bool = True) -> Solution:
+    """Integrate `state` for `duration` (in sqrt(d/g̃)), sampling every `save_every`.
+
+    Raises `SimulationError` on instability unless ``throw=False``; grows the neighbour buffers
+    and re-runs the chunk by itself on overflow. `progress` None shows a bar on a terminal.
+    """
+    numerics = Numerics() if numerics is None else numerics
+    _check_state(state, numerics)
+    if not (math.isfinite(duration) and duration >= 0):
+        raise ValueError(f"duration = {duration!r} is invalid: allowed is duration >= 0")
+    if save_every is not None and not (math.isfinite(save_every) and save_every > 0):
+        raise ValueError(f"save_every = {save_every!r} is invalid: allowed is save_every > 0")
+    if scene.fluid and state.particles.count and state.fluid is None:
+        raise NotImplementedError(
+            "the fluid coupling is not implemented yet (issue 3): use Scene(fluid=False)")
+    p = state.particles
+    dt = time_step(scene, numerics, float(jnp.min(p.diameter)) if p.count else 1.0)
+    n_total = int(round(duration / dt))
+    per_chunk = n_total if save_every is None else max(1, int(round(save_every / dt)))
+    per_chunk = max(per_chunk, 1)
+    scene_arr = scene_arrays(scene, numerics.dtype)
+    n_chunks = math.ceil(n_total / per_chunk) if n_total else 0
+    show = (sys.stderr.isatty() and n_chunks > 1) if progress is None else progress
+    bar = tqdm(total=n_total * dt, unit="t", disable=not show, desc="jaxsed",
+               bar_format="{l_bar}{bar}| t={n:.1f}/{total:.1f} [{elapsed}<{remaining}{postfix}]")
+    samples, code, done = [], 0, 0
+    start = time.perf_counter()
+    with bar:
+        while done < n_total:
+            n = min(per_chunk, n_total - done)
+            tic = time.perf_counter()
+            state, sample, code = run_checked(scene_arr, numerics, state, n, dt)
+            samples.append(jax.device_get(sample))
+            if code:
+                break
+            done += n
+            bar.update(n * dt)
+            bar.set_postfix_str(f"{p.count * n / (time.perf_counter() - tic):.3g} particle-steps/s")
+    wall = time.perf_counter() - start
+    stacked = {name: np.asarray([s[name] for s in samples]) for name in SAMPLE_FIELDS}
+    if code and throw:
+        _, particle, when = jax.device_get((state.error, state.error_particle, state.error_time))
+        raise SimulationError(code, int(particle), float(when))
+    return Solution(state=state, samples=stacked, status=code, n_steps=done, dt=dt,
+                    wall_time=wall, particle_steps_per_second=p.count * done / max(wall, 1e-12))

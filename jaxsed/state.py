@@ -1,0 +1,144 @@
+"""Fixed-shape simulation state: `Particles`, `Contacts`, `SimState`, and the error-code bits.
+
+Positions along the periodic direction are stored as an integer column index of the neighbour
+grid plus a local offset in [0, cell_width): branch vectors are then differences of small numbers,
+so float32 keeps ≈ 1e-7 d resolution on a 1181 d domain (absolute float32 x near 1024 d has a
+spacing of 1.2e-4 d, ≈ 10 % of a typical overlap — ../shared/PERF.md).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import numpy as np
+
+__all__ = ["Particles", "Contacts", "SimState", "ErrorCode", "describe_error"]
+
+
+class ErrorCode:
+    """Bits of `SimState.error` (OR-combined; 0 = healthy)."""
+
+    NEIGHBOR_OVERFLOW = 1
+    """A particle has more neighbours than the slots of the neighbour table."""
+    WINDOW_OVERFLOW = 2
+    """A 3-cell column window holds more particles than the candidate window."""
+    NON_FINITE = 4
+    """A position or velocity became NaN or infinite."""
+    OVERLAP = 8
+    """An overlap exceeded Numerics.max_overlap."""
+    BELOW_WALL = 16
+    """A mobile particle's centre went below the bottom wall z = 0."""
+
+    CAPACITY = NEIGHBOR_OVERFLOW | WINDOW_OVERFLOW
+    """Bits the driver repairs by itself: grow the buffers and re-run the chunk."""
+
+
+_ERROR_TEXT = {
+    ErrorCode.NEIGHBOR_OVERFLOW: "neighbour table overflow (grown and retried automatically)",
+    ErrorCode.WINDOW_OVERFLOW: "cell window overflow (grown and retried automatically)",
+    ErrorCode.NON_FINITE: ("non-finite position or velocity: the step is too large for the "
+                           "forces; reduce Numerics.dt / raise Numerics.dt_fraction"),
+    ErrorCode.OVERLAP: ("overlap beyond Numerics.max_overlap: contacts too soft for the impact "
+                        "speeds; raise Numerics.stiffness (and the step shrinks with it)"),
+    ErrorCode.BELOW_WALL: ("a particle passed through the bottom wall: impacts too violent for "
+                           "the stiffness or the step; raise Numerics.stiffness or dt_fraction"),
+}
+
+
+def describe_error(code: int) -> str:
+    """Human-readable list of the problems encoded in `code`."""
+    parts = [text for bit, text in _ERROR_TEXT.items() if code & bit]
+    return "; ".join(parts) if parts else "no error"
+
+
+class Particles(eqx.Module):
+    """Per-particle arrays, all of shape [N], in the order given to `init_particles`."""
+
+    cell: jax.Array
+    """int32 column index of the neighbour grid along x (0 … n_cells − 1)."""
+    x_local: jax.Array
+    """Offset of the centre inside its column, in [0, cell_width)."""
+    z: jax.Array
+    """Height of the centre above the bottom wall."""
+    vx: jax.Array
+    vz: jax.Array
+    omega: jax.Array
+    """Angular velocity about +y (surface velocity ω ŷ × r)."""
+    ax: jax.Array
+    """Accelerations of the last force evaluation (velocity Verlet carries them)."""
+    az: jax.Array
+    alpha: jax.Array
+    diameter: jax.Array
+    fixed: jax.Array
+    """bool: glued particles (infinite mass, zero velocity)."""
+    cell_width: float = eqx.field(static=True)
+    n_cells: int = eqx.field(static=True)
+
+    @property
+    def x(self) -> jax.Array:
+        """Absolute position along the periodic direction, in [0, length)."""
+        return self.cell * self.cell_width + self.x_local
+
+    @property
+    def count(self) -> int:
+        return self.z.shape[0]
+
+
+class Contacts(eqx.Module):
+    """Verlet neighbour table with the tangential spring history of each slot.
+
+    The table is full (each pair stored in both rows); `nbr == N` marks an empty slot. The scalar
+    spring ξ of a pair is the same in both of its slots (the tangent flips with the normal).
+    """
+
+    nbr: jax.Array
+    """int32 [N, K] partner indices, N for empty."""
+    xi: jax.Array
+    """[N, K] tangential spring elongation of each slot."""
+    xi_wall: jax.Array
+    """[N] tangential spring of the contact with the bottom wall."""
+    ref_cell: jax.Array
+    """Positions at the last rebuild (the list is valid while no one moved more than skin/2)."""
+    ref_x_local: jax.Array
+    ref_z: jax.Array
+    n_rebuilds: jax.Array
+    """int32 number of rebuilds so far (reported, never used for control)."""
+    window: int = eqx.field(static=True)
+    """Candidate slots per 3-cell column window of the search."""
+    cell_height: float = eqx.field(static=True)
+    skin: float = eqx.field(static=True)
+
+    @property
+    def capacity(self) -> int:
+        return self.nbr.shape[1]
+
+
+class SimState(eqx.Module):
+    """Everything needed to continue a run exactly."""
+
+    particles: Particles
+    contacts: Contacts
+    fluid: Any
+    """Fluid column state (None for a dry scene)."""
+    t: jax.Array
+    """float64 simulated time in sqrt(d/g̃)."""
+    key: jax.Array
+    """PRNG key carried with the state (for stochastic forcing)."""
+    error: jax.Array
+    """int32 OR of ErrorCode bits; 0 = healthy. The integration stops at the first error."""
+    error_particle: jax.Array
+    """int32 index of the particle that raised the first error (−1 if none)."""
+    error_time: jax.Array
+    """float64 time of the first error (NaN if none)."""
+    max_overlap: jax.Array
+    """Largest overlap seen since the last sample (in d)."""
+
+
+def host_error(state: SimState) -> tuple[int, int, float]:
+    """The error code, particle and time of `state` as Python numbers (one device sync)."""
+    code, particle, time = jax.device_get((state.error, state.error_particle, state.error_time))
+    return int(np.max(code)), int(np.max(particle)), float(np.nanmax(np.atleast_1d(time))) \
+        if np.any(np.isfinite(time)) else float("nan")
+

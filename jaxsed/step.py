@@ -1,0 +1,191 @@
+"""One DEM step (velocity Verlet) and the jitted chunk loop that runs many of them.
+
+MODEL.md Sec. 6. Kick–drift–kick: v½ = v + a Δt/2; x ← x + v½ Δt; forces at (x, v½) — the
+velocity-dependent ones (dashpot, friction, and later drag) use the half-step velocity; v ← v½ + a Δt/2.
+
+The loop is two nested `while_loop`s: the inner one steps while the Verlet list is valid, the outer
+one rebuilds it. Leaving the inner loop for a rebuild is cheaper on CPU than a `cond` in every step
+(../shared/PERF.md), and the loop stops at the first error so the state shows where it went wrong.
+
+Forces that are not contacts come from `body_forces` (gravity and buoyancy now; the fluid coupling
+adds drag and the ∂τ_f/∂z force there) and the effective mass from `particle_constants`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .contact_law import DURAN_DAMPING, MEAN_MASS, damping_ratio, undamped_contact_time
+from .contacts import ContactParams, contact_forces
+from .neighbors import needs_rebuild, rebuild
+from .scene import Numerics, Scene
+from .state import ErrorCode, Particles, SimState
+
+__all__ = ["StepConstants", "make_constants", "time_step", "run_steps", "kinetic_energy"]
+
+
+class StepConstants(eqx.Module):
+    """Per-run constants resolved once per chunk (not in the step)."""
+
+    dt: jax.Array
+    radius: jax.Array
+    inv_mass: jax.Array
+    """1/m_eff for mobile particles (added mass included when switched on), 0 for glued ones."""
+    inv_inertia: jax.Array
+    contact: ContactParams
+    max_overlap: float = eqx.field(static=True)
+    gravity: bool = eqx.field(static=True)
+    damping: float | None = eqx.field(static=True)
+    """Background damping rate (settling only): F −= damping · m v. None = off, not traced."""
+
+
+def scene_arrays(scene: Scene, dtype) -> Scene:
+    """The scene with every float leaf as an array of the run's dtype (jit sees values, not
+    constants, so a new Θ or e does not recompile, and float32 runs stay float32)."""
+    return jax.tree.map(lambda leaf: jnp.asarray(leaf, dtype), scene)
+
+
+def time_step(scene: Scene, numerics: Numerics, min_diameter: float) -> float:
+    """Δt = t_c,min / dt_fraction (or Numerics.dt), t_c,min of the two smallest grains (MODEL.md 6).
+
+    The contact time is bounded by the undamped half period π sqrt(m_red/k_n), shortened by the
+    dashpot time m_red/γ_n when the clamped law is overdamped (e ≲ 0.135).
+    """
+    if numerics.dt is not None:
+        return float(numerics.dt)
+    k_n = numerics.stiffness * MEAN_MASS
+    m_red = 0.5 * math.pi / 6.0 * min_diameter**3
+    t_c = undamped_contact_time(k_n, m_red)
+    if not scene.duran_constant_damping:
+        zeta = float(damping_ratio(float(scene.e), scene.clamp_normal))
+        t_c = min(t_c, t_c / (2.0 * zeta) if zeta > 0 else t_c)
+    else:
+        t_c = min(t_c, math.pi * m_red / DURAN_DAMPING)
+    return t_c / numerics.dt_fraction
+
+
+def make_constants(scene: Scene, numerics: Numerics, p: Particles, dt,
+                   damping: float | None = None) -> StepConstants:
+    """Resolve masses, inertias and contact parameters for one chunk (inside jit)."""
+    dtype = p.z.dtype
+    radius = 0.5 * p.diameter
+    mass = jnp.pi / 6.0 * p.diameter**3
+    inv_mass = jnp.where(p.fixed, 0.0, 1.0 / mass)
+    inv_inertia = jnp.where(p.fixed | (not scene.rotation), 0.0, 10.0 / (mass * p.diameter**2))
+    k_n = jnp.asarray(numerics.stiffness * MEAN_MASS, dtype)
+    contact = ContactParams(
+        k_n=k_n,
+        zeta=damping_ratio(scene.e, scene.clamp_normal).astype(dtype),
+        gamma_const=jnp.asarray(DURAN_DAMPING, dtype) if scene.duran_constant_damping else None,
+        k_t=scene.k_t_ratio * k_n, mu_c=scene.mu_c, gamma_t_ratio=scene.gamma_t_ratio,
+        tangential=scene.tangential, clamp_normal=scene.clamp_normal, rotation=scene.rotation)
+    return StepConstants(dt=jnp.asarray(dt, dtype), radius=radius, inv_mass=inv_mass,
+                         inv_inertia=inv_inertia, contact=contact,
+                         max_overlap=numerics.max_overlap, gravity=scene.gravity,
+                         damping=damping)
+
+
+def body_forces(k: StepConstants, p: Particles, vx, vz):
+    """Non-contact forces: buoyant weight −m g̃ ẑ (MODEL.md 4.1), and settling damping if on."""
+    mass = jnp.pi / 6.0 * p.diameter**3
+    fx = jnp.zeros_like(vx)
+    fz = -mass if k.gravity else jnp.zeros_like(vz)
+    if k.damping is not None:
+        fx = fx - k.damping * mass * vx
+        fz = fz - k.damping * mass * vz
+    return fx, fz
+
+
+def _drift(p: Particles, dt, vx, vz):
+    """x ← x + v Δt in (column, offset) coordinates, re-normalising the offset into its column."""
+    x_local = p.x_local + vx * dt
+    shift = jnp.floor(x_local / p.cell_width)
+    x_local = x_local - shift * p.cell_width
+    cell = (p.cell + shift.astype(p.cell.dtype)) % p.n_cells
+    return cell, x_local, p.z + vz * dt
+
+
+def _check(state: SimState, k: StepConstants, p: Particles, overlap, t):
+    """OR the error bits raised by this step into the state; remember the first culprit."""
+    codes = (jnp.where(~(jnp.isfinite(p.z) & jnp.isfinite(p.x_local) & jnp.isfinite(p.vx)
+                         & jnp.isfinite(p.vz)), ErrorCode.NON_FINITE, 0)
+             | jnp.where(overlap > k.max_overlap, ErrorCode.OVERLAP, 0)
+             | jnp.where((p.z < 0.0) & ~p.fixed, ErrorCode.BELOW_WALL, 0)).astype(jnp.int32)
+    raised = jax.lax.reduce(codes, jnp.int32(0), jax.lax.bitwise_or, (0,))
+    first = (state.error == 0) & (raised != 0)
+    return (state.error | raised,
+            jnp.where(first, jnp.argmax(codes != 0).astype(jnp.int32), state.error_particle),
+            jnp.where(first, t, state.error_time))
+
+
+def step(k: StepConstants, state: SimState) -> SimState:
+    """Advance one velocity-Verlet step."""
+    p, c, dt = state.particles, state.contacts, k.dt
+    half = 0.5 * dt
+    vx = p.vx + half * p.ax
+    vz = p.vz + half * p.az
+    omega = p.omega + half * p.alpha
+    cell, x_local, z = _drift(p, dt, vx, vz)
+    moved = eqx.tree_at(lambda q: (q.cell, q.x_local, q.z, q.vx, q.vz, q.omega), p,
+                        (cell, x_local, z, vx, vz, omega))
+    res = contact_forces(k.contact, moved, c, k.radius, k.inv_mass, dt)
+    bx, bz = body_forces(k, moved, vx, vz)
+    ax = (res.fx + bx) * k.inv_mass
+    az = (res.fz + bz) * k.inv_mass
+    alpha = res.torque * k.inv_inertia
+    vx = vx + half * ax
+    vz = vz + half * az
+    omega = omega + half * alpha
+    t = state.t + dt.astype(state.t.dtype)
+
+    particles = eqx.tree_at(lambda q: (q.vx, q.vz, q.omega, q.ax, q.az, q.alpha), moved,
+                            (vx, vz, omega, ax, az, alpha))
+    error, culprit, when = _check(state, k, particles, res.overlap, t)
+    contacts = eqx.tree_at(lambda q: (q.xi, q.xi_wall), c, (res.xi, res.xi_wall))
+    return eqx.tree_at(
+        lambda s: (s.particles, s.contacts, s.t, s.error, s.error_particle, s.error_time,
+                   s.max_overlap),
+        state, (particles, contacts, t, error, culprit, when,
+                jnp.maximum(state.max_overlap, jnp.max(res.overlap, initial=0.0))))
+
+
+def _rebuild(state: SimState) -> SimState:
+    contacts, error = rebuild(state.particles, state.contacts)
+    return eqx.tree_at(lambda s: (s.contacts, s.error), state, (contacts, state.error | error))
+
+
+def run_steps(k: StepConstants, state: SimState, n_steps) -> SimState:
+    """Run `n_steps` steps (a traced integer), rebuilding the neighbour table when due.
+
+    Stops early at the first error; `state.t` then tells how far it got.
+    """
+    if state.particles.count == 0:
+        return eqx.tree_at(lambda s: s.t, state, state.t + n_steps * k.dt.astype(state.t.dtype))
+
+    def healthy(s, i):
+        return (i < n_steps) & (s.error == 0)
+
+    def inner(carry):
+        s, i = carry
+        return step(k, s), i + 1
+
+    def outer(carry):
+        s, i = carry
+        s = jax.lax.cond(needs_rebuild(s.particles, s.contacts), _rebuild, lambda q: q, s)
+        return jax.lax.while_loop(
+            lambda cr: healthy(*cr) & ~needs_rebuild(cr[0].particles, cr[0].contacts),
+            inner, (s, i))
+
+    state, _ = jax.lax.while_loop(lambda cr: healthy(*cr), outer, (state, jnp.zeros((), jnp.int32)))
+    return state
+
+
+def kinetic_energy(k: StepConstants, p: Particles):
+    """Translational + rotational kinetic energy of the mobile particles (dry masses)."""
+    mass = jnp.pi / 6.0 * p.diameter**3
+    rot = 0.1 * mass * p.diameter**2 * p.omega**2
+    return 0.5 * jnp.sum(jnp.where(p.fixed, 0.0, mass * (p.vx**2 + p.vz**2) + rot))

@@ -22,7 +22,7 @@ from .scene import Numerics, Scene
 from .state import Particles, SimState
 from .step import body_forces, make_constants, scene_arrays, time_step
 
-__all__ = ["init_particles", "init", "glued_row", "SETTLED_KINETIC_ENERGY"]
+__all__ = ["init_particles", "init", "settle", "tile", "glued_row", "SETTLED_KINETIC_ENERGY"]
 
 log = logging.getLogger("jaxsed")
 
@@ -201,3 +201,23 @@ def settle(scene: Scene, numerics: Numerics, state: SimState, max_time: float = 
     log.info("jaxsed: bed settled in t = %.1f (kinetic energy %.2g)", elapsed, energy)
     state = eqx.tree_at(lambda s: s.t, state, jnp.zeros_like(state.t))
     return with_accelerations(scene, numerics, state)
+
+
+def tile(scene: Scene, numerics: Numerics, state: SimState, copies: int) -> SimState:
+    """`copies` periodic copies of `state` side by side: a bed of `copies` × its length.
+
+    A settled periodic bed tiles into a settled longer bed (every contact across a tile edge is the
+    one across the original periodic edge), so a 1181 d bed costs the settling of a 107 d one.
+    `scene.length` must equal `copies` × the state's length. Contact history restarts at zero.
+    """
+    p = state.particles
+    tile_length = p.n_cells * p.cell_width
+    if not math.isclose(scene.length, copies * tile_length, rel_tol=1e-9):
+        raise ValueError(f"Scene.length = {scene.length!r} must equal copies × tile length = "
+                         f"{copies} × {tile_length!r}")
+    x = np.asarray(p.cell, np.float64) * p.cell_width + np.asarray(p.x_local, np.float64)
+    shifts = np.repeat(np.arange(copies) * tile_length, p.count)
+    rep = lambda a: np.tile(np.asarray(a, np.float64), copies)  # noqa: E731
+    return init_particles(scene, numerics, x=rep(x) + shifts, z=rep(p.z), vx=rep(p.vx),
+                          vz=rep(p.vz), omega=rep(p.omega), diameter=rep(p.diameter),
+                          fixed=np.tile(np.asarray(p.fixed), copies))

@@ -19,13 +19,37 @@ import math
 import jax
 import jax.numpy as jnp
 
-__all__ = ["restitution", "damping_ratio", "contact_time_unclamped", "MEAN_MASS",
-           "DURAN_DAMPING"]
+__all__ = ["restitution", "damping_ratio", "force_duration", "overlap_duration",
+           "contact_time_unclamped", "MEAN_MASS", "DURAN_DAMPING"]
 
 MEAN_MASS = math.pi / 6.0
 """m̄, mass of a sphere of the mean diameter d in units ρ_p d³."""
 DURAN_DAMPING = 4.7 * MEAN_MASS
 """D12's constant normal damping γ_n = 4.7 m̄ sqrt(g̃/d) (MODEL.md 3.1)."""
+
+
+def _release(zeta):
+    """Release of the clamped law in units of 1/ω0 and the impact speed v0, both branches:
+    (τ_f, δ_f, δ̇_f) = time, overlap and overlap rate when k δ + γ δ̇ first reaches 0."""
+    zeta = jnp.asarray(zeta)
+    # underdamped, ζ < 1: δ = e^{-ζτ} sin(wτ)/w, force zero at wτ_f = π − atan2(2ζw, 1 − 2ζ²)
+    zu = jnp.minimum(zeta, 1.0 - 1e-6)
+    w = jnp.sqrt(1.0 - zu**2)
+    phase = jnp.pi - jnp.arctan2(2.0 * zu * w, 1.0 - 2.0 * zu**2)
+    tau_u = phase / w
+    decay = jnp.exp(-zu * tau_u)
+    delta_u = decay * jnp.sin(phase) / w
+    rate_u = decay * (jnp.cos(phase) - zu / w * jnp.sin(phase))
+    # overdamped, ζ > 1: roots λ± = −ζ ± q; force zero at e^{2qτ} = (1 + 2ζλ−)/(1 + 2ζλ+)
+    zo = jnp.maximum(zeta, 1.0 + 1e-6)
+    q = jnp.sqrt(zo**2 - 1.0)
+    lp, lm = -zo + q, -zo - q
+    tau_o = jnp.log((1.0 + 2.0 * zo * lm) / (1.0 + 2.0 * zo * lp)) / (2.0 * q)
+    delta_o = (jnp.exp(lp * tau_o) - jnp.exp(lm * tau_o)) / (2.0 * q)
+    rate_o = (lp * jnp.exp(lp * tau_o) - lm * jnp.exp(lm * tau_o)) / (2.0 * q)
+    under = zeta < 1.0
+    return (jnp.where(under, tau_u, tau_o), jnp.where(under, delta_u, delta_o),
+            jnp.where(under, rate_u, rate_o))
 
 
 def restitution(zeta, clamped: bool = True):
@@ -34,18 +58,27 @@ def restitution(zeta, clamped: bool = True):
     if not clamped:
         w = jnp.sqrt(jnp.maximum(1.0 - zeta**2, 1e-30))
         return jnp.where(zeta < 1.0, jnp.exp(-jnp.pi * zeta / w), 0.0)
-    # underdamped, ζ < 1: δ ∝ e^{-ζτ} sin(wτ) (τ = ω0 t); force zero at wτ_f = π − atan2(2ζw, 1 − 2ζ²)
-    zu = jnp.minimum(zeta, 1.0 - 1e-6)
-    w = jnp.sqrt(1.0 - zu**2)
-    phase = jnp.pi - jnp.arctan2(2.0 * zu * w, 1.0 - 2.0 * zu**2)
-    e_under = jnp.exp(-zu * phase / w) * (-jnp.cos(phase) + zu / w * jnp.sin(phase))
-    # overdamped, ζ > 1: roots λ± = −ζ ± q; force zero at e^{2qτ} = (1 + 2ζλ−)/(1 + 2ζλ+)
-    zo = jnp.maximum(zeta, 1.0 + 1e-6)
-    q = jnp.sqrt(zo**2 - 1.0)
-    lp, lm = -zo + q, -zo - q
-    tau = jnp.log((1.0 + 2.0 * zo * lm) / (1.0 + 2.0 * zo * lp)) / (2.0 * q)
-    e_over = -(lp * jnp.exp(lp * tau) - lm * jnp.exp(lm * tau)) / (2.0 * q)
-    return jnp.where(zeta < 1.0, e_under, e_over)
+    return -_release(zeta)[2]
+
+
+def force_duration(zeta, clamped: bool = True):
+    """Time during which the pair exerts a force, in units 1/ω0 = sqrt(m_red/k).
+
+    Unclamped: Luding's π/sqrt(1 − ζ²). Clamped: the release time τ_f (shorter; 0.94 at e = 0.01).
+    """
+    zeta = jnp.asarray(zeta)
+    if not clamped:
+        return jnp.pi / jnp.sqrt(1.0 - jnp.minimum(zeta, 1.0 - 1e-12) ** 2)
+    return _release(zeta)[0]
+
+
+def overlap_duration(zeta, clamped: bool = True):
+    """Time during which the spheres overlap geometrically, in units 1/ω0. For the clamped law
+    the spheres drift apart force-free after the release, for δ_f/|δ̇_f| more."""
+    if not clamped:
+        return force_duration(zeta, clamped=False)
+    tau, delta, rate = _release(zeta)
+    return tau + delta / jnp.abs(rate)
 
 
 def damping_ratio(e, clamped: bool = True):
@@ -78,8 +111,3 @@ def damping_ratio(e, clamped: bool = True):
 def contact_time_unclamped(k, m_red, gamma):
     """Luding's contact time π / sqrt(k/m − (γ/2m)²) of the unclamped law (MODEL.md 3.1)."""
     return math.pi / math.sqrt(k / m_red - (gamma / (2.0 * m_red)) ** 2)
-
-
-def undamped_contact_time(k, m_red):
-    """π sqrt(m/k): the half period of the undamped pair, a lower bound of every contact time."""
-    return math.pi * math.sqrt(m_red / k)

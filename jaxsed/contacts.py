@@ -10,8 +10,13 @@ In the plane the tangent is t = ŷ × n = (n_z, −n_x), and the contact-point s
 v_t = (v_j − v_i)·t − (R_i ω_i + R_j ω_j). It is the same in the two slots of a pair (t flips with n),
 so one scalar spring ξ per slot describes the pair:
 
-    "spring"  (Cundall–Strack): ξ ← ξ + v_t Δt;  f_t = k_t ξ capped at μ_c f_n (ξ = f_t/k_t on slip)
+    "spring"  (Cundall–Strack): ξ ← ξ + v_t Δt;  f_t = k_t ξ + γ_t v_t capped at μ_c f_n
+                                (on slip ξ shrinks to (f_t − γ_t v_t)/k_t)
     "viscous" (Luding):         f_t = γ_t v_t capped at μ_c f_n
+
+with γ_t = gamma_t_ratio · γ_n. The tangential dashpot of the spring law (MODEL.md: γ_t = 0) is
+on by default: without it a sticking contact rings undamped (a rolling sphere's ωR/v oscillates
+by ±2.4 %), see docs/model-notes.md.
 
 Force on i: −f_n n + f_t t; torque on i: R_i f_t (about +y). The bottom wall z = 0 is an immovable
 frictional plane with its own spring per particle.
@@ -69,12 +74,15 @@ def _pair_law(cp: ContactParams, dt, delta, delta_dot, v_t, xi, inv_mass_sum, to
         f_n = jnp.maximum(f_n, 0.0)
     f_n = jnp.where(touching, f_n, 0.0)
     cap = cp.mu_c * f_n
+    damping_t = cp.gamma_t_ratio * gamma * v_t
     if cp.tangential == "spring":
-        trial = cp.k_t * (xi + v_t * dt)
+        xi = xi + v_t * dt
+        trial = cp.k_t * xi + damping_t
         f_t = jnp.clip(trial, -cap, cap)
-        xi = jnp.where(touching, f_t / cp.k_t, 0.0)
+        # on slip the spring shrinks so that spring + dashpot equal the Coulomb force
+        xi = jnp.where(touching, jnp.where(trial == f_t, xi, (f_t - damping_t) / cp.k_t), 0.0)
     else:
-        f_t = jnp.clip(cp.gamma_t_ratio * gamma * v_t, -cap, cap)
+        f_t = jnp.clip(damping_t, -cap, cap)
     return f_n, f_t, xi
 
 

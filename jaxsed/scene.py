@@ -56,7 +56,7 @@ class Scene(eqx.Module):
     k_t_ratio: float = 2.0 / 7.0
     """Tangential over normal stiffness k_t/k_n of the Cundall–Strack spring (> 0)."""
     gamma_t_ratio: float = 1.0
-    """Viscous tangential damping over the pair's normal damping, γ_t/γ_n (viscous law only, > 0)."""
+    """Tangential damping over the pair's normal damping, γ_t/γ_n (≥ 0; both laws)."""
     length: float = eqx.field(static=True, default=1181.0)
     """Periodic domain length L_x in d (paper: 1181)."""
     bed_layers: float = eqx.field(static=True, default=12.7)
@@ -87,8 +87,8 @@ class Scene(eqx.Module):
         _check_range("e", self.e, 0.0, 1.0, True, False, "0 < e <= 1")
         _check_range("mu_c", self.mu_c, 0.0, math.inf, False, True, "mu_c >= 0")
         _check_range("k_t_ratio", self.k_t_ratio, 0.0, math.inf, True, True, "k_t_ratio > 0")
-        _check_range("gamma_t_ratio", self.gamma_t_ratio, 0.0, math.inf, True, True,
-                     "gamma_t_ratio > 0")
+        _check_range("gamma_t_ratio", self.gamma_t_ratio, 0.0, math.inf, False, True,
+                     "gamma_t_ratio >= 0")
         _check_range("polydispersity", self.polydispersity, 0.0, 0.5, False, True,
                      "0 <= polydispersity < 0.5")
         min_length = 3.0 * (1.0 + self.polydispersity) + 1.0

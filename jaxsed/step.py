@@ -1,7 +1,7 @@
 """One DEM step (velocity Verlet) and the jitted chunk loop that runs many of them.
 
-MODEL.md Sec. 6. Kick–drift–kick: v½ = v + a Δt/2; x ← x + v½ Δt; forces at (x, v½) — the
-velocity-dependent ones (dashpot, friction, and later drag) use the half-step velocity; v ← v½ + a Δt/2.
+MODEL.md Sec. 6. Kick–drift–kick: v½ = v + a Δt/2; x ← x + v½ Δt; forces at x and at the
+half-step-predicted velocity v½ + a Δt/2 (dashpot, friction, and later drag); v ← v½ + a_new Δt/2.
 
 The loop is two nested `while_loop`s: the inner one steps while the Verlet list is valid, the outer
 one rebuilds it. Leaving the inner loop for a rebuild is cheaper on CPU than a `cond` in every step
@@ -19,7 +19,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .contact_law import DURAN_DAMPING, MEAN_MASS, damping_ratio, undamped_contact_time
+from .contact_law import DURAN_DAMPING, MEAN_MASS, damping_ratio, force_duration
 from .contacts import ContactParams, contact_forces
 from .neighbors import needs_rebuild, rebuild
 from .scene import Numerics, Scene
@@ -50,21 +50,18 @@ def scene_arrays(scene: Scene, dtype) -> Scene:
 
 
 def time_step(scene: Scene, numerics: Numerics, min_diameter: float) -> float:
-    """Δt = t_c,min / dt_fraction (or Numerics.dt), t_c,min of the two smallest grains (MODEL.md 6).
-
-    The contact time is bounded by the undamped half period π sqrt(m_red/k_n), shortened by the
-    dashpot time m_red/γ_n when the clamped law is overdamped (e ≲ 0.135).
-    """
+    """Δt = t_c,min / dt_fraction (or Numerics.dt): t_c,min is the force-contact duration of the
+    two smallest grains (MODEL.md 6) — π sqrt(m_red/k_n) for e → 1, shorter for strongly damped
+    clamped contacts (0.30 of it at e = 0.01, where the dashpot sets the time scale)."""
     if numerics.dt is not None:
         return float(numerics.dt)
     k_n = numerics.stiffness * MEAN_MASS
-    m_red = 0.5 * math.pi / 6.0 * min_diameter**3
-    t_c = undamped_contact_time(k_n, m_red)
-    if not scene.duran_constant_damping:
-        zeta = float(damping_ratio(float(scene.e), scene.clamp_normal))
-        t_c = min(t_c, t_c / (2.0 * zeta) if zeta > 0 else t_c)
+    m_red = 0.5 * MEAN_MASS * min_diameter**3
+    if scene.duran_constant_damping:
+        zeta = DURAN_DAMPING / (2.0 * math.sqrt(k_n * m_red))
     else:
-        t_c = min(t_c, math.pi * m_red / DURAN_DAMPING)
+        zeta = float(damping_ratio(float(scene.e), scene.clamp_normal))
+    t_c = min(math.pi, float(force_duration(zeta, scene.clamp_normal))) * math.sqrt(m_red / k_n)
     return t_c / numerics.dt_fraction
 
 
@@ -130,10 +127,13 @@ def step(k: StepConstants, state: SimState) -> SimState:
     vz = p.vz + half * p.az
     omega = p.omega + half * p.alpha
     cell, x_local, z = _drift(p, dt, vx, vz)
+    # velocity-dependent forces see the velocity predicted at the new time, v½ + a_old Δt/2:
+    # second order in Δt (the half-step velocity alone biases e by O(Δt), 4 % at e = 0.3)
     moved = eqx.tree_at(lambda q: (q.cell, q.x_local, q.z, q.vx, q.vz, q.omega), p,
-                        (cell, x_local, z, vx, vz, omega))
+                        (cell, x_local, z, vx + half * p.ax, vz + half * p.az,
+                         omega + half * p.alpha))
     res = contact_forces(k.contact, moved, c, k.radius, k.inv_mass, dt)
-    bx, bz = body_forces(k, moved, vx, vz)
+    bx, bz = body_forces(k, moved, moved.vx, moved.vz)
     ax = (res.fx + bx) * k.inv_mass
     az = (res.fz + bz) * k.inv_mass
     alpha = res.torque * k.inv_inertia

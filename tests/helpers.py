@@ -1,0 +1,38 @@
+"""Shared helpers of the test suite: tiny scenes run with their trajectory recorded."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxsed as js
+from jaxsed.step import make_constants, run_steps, scene_arrays, time_step
+
+FIELDS = ("x", "z", "vx", "vz", "omega")
+
+
+@eqx.filter_jit
+def _record(scene, numerics, state, n_frames, every, dt):
+    k = make_constants(scene, numerics, state.particles, dt)
+
+    def frame(s, _):
+        s = run_steps(k, s, every)
+        return s, tuple(getattr(s.particles, f) for f in FIELDS)
+
+    return jax.lax.scan(frame, state, None, length=n_frames)
+
+
+def dt_of(scene, numerics, state):
+    return time_step(scene, numerics, float(jnp.min(state.particles.diameter)))
+
+
+def trajectory(scene, numerics, state, n_steps, every=1):
+    """Run `n_steps` steps; return (final state, {field: [frames, N]} every `every` steps, dt)."""
+    dt = dt_of(scene, numerics, state)
+    state, frames = _record(scene_arrays(scene, numerics.dtype), numerics, state,
+                            n_steps // every, jnp.asarray(every, jnp.int32),
+                            jnp.asarray(dt, numerics.dtype))
+    assert int(state.error) == 0, js.state.describe_error(int(state.error))
+    return state, {f: np.asarray(a) for f, a in zip(FIELDS, frames)}, dt

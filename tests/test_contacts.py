@@ -1,0 +1,159 @@
+"""Contact law against analytic results: restitution, contact time, Coulomb sliding, rolling,
+static friction (MODEL.md Sec. 3, 8.3 item 4)."""
+
+import math
+
+import numpy as np
+import pytest
+
+import jaxsed as js
+from jaxsed.contact_law import (MEAN_MASS, contact_time_unclamped, damping_ratio,
+                                overlap_duration, restitution)
+from helpers import dt_of, trajectory
+
+K_N = 5000.0 * MEAN_MASS
+PAIRS = {"equal": (1.0, False), "unequal": (0.8, False), "glued": (1.0, True)}
+
+
+def _collide(e, pair, dt_fraction, offset=0.0, clamp=True):
+    """Head-on collision, gravity off, of a d-sphere at +0.5 with a partner; returns
+    (measured e, overlap duration, reduced mass, Δt)."""
+    d2, glued = PAIRS[pair]
+    scene = js.Scene(fluid=False, gravity=False, length=50.0, e=e, mu_c=0.0, clamp_normal=clamp)
+    numerics = js.Numerics(dt_fraction=dt_fraction)
+    v2 = 0.0 if glued else -0.5
+    state = js.init_particles(scene, numerics, x=[10.0, 10.5 + 0.5 * d2 + 0.01 + offset],
+                              z=[10.0, 10.0], vx=[0.5, v2], diameter=[1.0, d2],
+                              fixed=[False, glued])
+    m1, m2 = MEAN_MASS, MEAN_MASS * d2**3
+    m_red = m1 if glued else m1 * m2 / (m1 + m2)
+    dt = dt_of(scene, numerics, state)
+    _, tr, dt = trajectory(scene, numerics, state, 60 * dt_fraction)  # ≥ 0.03 approach + 4 t_c
+    v_in = v2 - 0.5
+    v_out = tr["vx"][-1, 1] - tr["vx"][-1, 0]
+    sep = tr["x"][:, 1] - tr["x"][:, 0] - 0.5 * (1.0 + d2)
+    inside = np.nonzero(sep < 0)[0]
+    i0, i1 = inside[0], inside[-1]
+    assert i1 + 1 < len(sep), "collision not finished"
+    t_in = (i0 - 1 + sep[i0 - 1] / (sep[i0 - 1] - sep[i0])) * dt
+    t_out = (i1 + sep[i1] / (sep[i1] - sep[i1 + 1])) * dt
+    return -v_out / v_in, t_out - t_in, m_red, dt
+
+
+@pytest.mark.parametrize("pair", PAIRS)
+@pytest.mark.parametrize("e", [0.01, 0.3, 0.9])
+def test_restitution_of_binary_collision(e, pair):
+    """Measured e within 1 % of the target, averaged over the phase at which the contact starts
+    within a step (a single collision at Δt = t_c/100 deviates by up to ±3 % for e = 0.01)."""
+    dt = _collide(e, pair, 100)[3]
+    v_rel = 0.5 if PAIRS[pair][1] else 1.0
+    measured = [_collide(e, pair, 100, offset=v_rel * dt * k / 8)[0] for k in range(8)]
+    assert abs(np.mean(measured) / e - 1.0) < 0.01, measured
+    assert max(abs(m / e - 1.0) for m in measured) < 0.05, measured
+
+
+@pytest.mark.parametrize("pair", PAIRS)
+@pytest.mark.parametrize("e", [0.01, 0.3, 0.9])
+def test_contact_time(e, pair):
+    """Overlap duration within 0.5 % of the analytic one; within 2 % of MODEL.md 3.1's Luding
+    formula where that formula applies (unclamped law at any e; clamped law for e ≥ 0.3)."""
+    measured, duration, m_red, _ = _collide(e, pair, 100)
+    expected = float(overlap_duration(damping_ratio(e))) * math.sqrt(m_red / K_N)
+    assert abs(duration / expected - 1.0) < 0.005
+    gamma = 2.0 * math.sqrt(K_N * m_red) * abs(math.log(e)) / math.sqrt(math.pi**2
+                                                                          + math.log(e) ** 2)
+    luding = contact_time_unclamped(K_N, m_red, gamma)
+    if e >= 0.3:
+        assert abs(duration / luding - 1.0) < 0.02
+    e_unclamped, duration_unclamped, _, _ = _collide(e, pair, 100, clamp=False)
+    assert abs(duration_unclamped / luding - 1.0) < 0.02
+    assert abs(e_unclamped / e - 1.0) < 0.05
+
+
+def test_table_values_of_model_3_1():
+    """The γ_n and t_c of MODEL.md 3.1 (two d-spheres, e = 0.9, unclamped formula)."""
+    m_red = MEAN_MASS / 2
+    gamma = 2 * math.sqrt(K_N * m_red) * float(damping_ratio(0.9, clamped=False))
+    assert gamma / MEAN_MASS == pytest.approx(3.35, abs=0.01)
+    assert contact_time_unclamped(K_N, m_red, gamma) == pytest.approx(0.0314, abs=1e-4)
+
+
+@pytest.mark.parametrize("e", [0.01, 0.135, 0.3, 0.9, 0.999])
+def test_damping_ratio_inverts_restitution(e):
+    assert float(restitution(damping_ratio(e))) == pytest.approx(e, rel=1e-9)
+
+
+def _on_wall(vx, rotation, duration, mu_c=0.5):
+    scene = js.Scene(fluid=False, length=20.0, e=0.5, mu_c=mu_c, rotation=rotation)
+    numerics = js.Numerics()
+    z0 = 0.5 - MEAN_MASS / K_N  # static overlap under the buoyant weight
+    state = js.init_particles(scene, numerics, x=[5.0], z=[z0], vx=[vx])
+    dt = dt_of(scene, numerics, state)
+    return trajectory(scene, numerics, state, int(duration / dt), every=10)
+
+
+def test_coulomb_sliding_deceleration():
+    """Without rotation a sliding sphere decelerates at μ_c g̃ (within 2 %)."""
+    _, tr, dt = _on_wall(1.0, rotation=False, duration=2.5)
+    t = (np.arange(len(tr["vx"])) + 1) * 10 * dt
+    sliding = (tr["vx"][:, 0] > 0.2) & (t > 0.05)
+    slope = np.polyfit(t[sliding], tr["vx"][sliding, 0], 1)[0]
+    assert abs(-slope / 0.5 - 1.0) < 0.02
+    assert abs(tr["vx"][-1, 0]) < 1e-3  # then it stops (static friction)
+
+
+def test_sliding_sphere_ends_rolling_at_five_sevenths():
+    _, tr, _ = _on_wall(1.0, rotation=True, duration=1.0)
+    v, omega = tr["vx"][-1, 0], tr["omega"][-1, 0]
+    assert abs(v / (5.0 / 7.0) - 1.0) < 0.02
+    assert abs(omega * 0.5 / v - 1.0) < 0.02
+
+
+def _resting(positions, diameters, angle_tan=None, tangential="spring", rotation=True,
+             duration=20.0):
+    scene = js.Scene(fluid=False, length=30.0, e=0.5, tangential=tangential, rotation=rotation)
+    numerics = js.Numerics()
+    x, z = zip(*positions)
+    fixed = [True] * (len(x) - 1) + [False]
+    state = js.init_particles(scene, numerics, x=x, z=z, diameter=diameters, fixed=fixed)
+    dt = dt_of(scene, numerics, state)
+    return trajectory(scene, numerics, state, int(duration / dt), every=200)[1]
+
+
+def test_sphere_on_two_touching_glued_spheres_stays_put():
+    """Unequal touching glued spheres (1.2 d and 0.8 d) make an asymmetric seat; the sphere sinks
+    into it by its elastic overlap and then does not move."""
+    d1, d2, d3 = 1.2, 0.8, 1.0
+    p1 = np.array([10.0, 0.5 * d1])
+    p2 = p1 + [math.sqrt((0.5 * (d1 + d2)) ** 2 - (0.5 * (d1 - d2)) ** 2), 0.5 * (d2 - d1)]
+    # the seat: intersection of circles of radii (d1+d3)/2 and (d2+d3)/2 about the glued centres
+    a, b = 0.5 * (d1 + d3), 0.5 * (d2 + d3)
+    base = np.linalg.norm(p2 - p1)
+    along = (a * a - b * b + base * base) / (2 * base)
+    unit = (p2 - p1) / base
+    seat = p1 + along * unit + math.sqrt(a * a - along * along) * np.array([-unit[1], unit[0]])
+    tr = _resting([tuple(p1), tuple(p2), (seat[0], seat[1] + 1e-3)], [d1, d2, d3])
+    half = len(tr["x"]) // 2
+    drift = np.hypot(tr["x"][-1, 2] - tr["x"][half, 2], tr["z"][-1, 2] - tr["z"][half, 2])
+    assert drift < 1e-6
+    assert abs(tr["x"][-1, 2] - seat[0]) < 1e-2
+    assert abs(tr["vx"][-1, 2]) < 1e-6
+
+
+@pytest.mark.parametrize("tilt, holds", [(0.3, True), (0.7, False)])
+def test_static_friction_on_a_tilted_contact(tilt, holds):
+    """A non-rotating sphere on top of one glued sphere, its contact tilted by tan θ: the
+    Cundall–Strack spring holds it for tan θ < μ_c = 0.5 and lets it slide for tan θ > μ_c."""
+    theta = math.atan(tilt)
+    x3, z3 = 10.0 + math.sin(theta), 0.5 + math.cos(theta) - 1e-4
+    tr = _resting([(10.0, 0.5), (x3, z3)], [1.0, 1.0], rotation=False, duration=5.0)
+    moved = abs(tr["x"][-1, 1] - x3)
+    assert (moved < 1e-3) if holds else (moved > 0.2)
+
+
+def test_viscous_friction_creeps_where_the_spring_holds():
+    theta = math.atan(0.3)
+    x3, z3 = 10.0 + math.sin(theta), 0.5 + math.cos(theta) - 1e-4
+    tr = _resting([(10.0, 0.5), (x3, z3)], [1.0, 1.0], rotation=False, tangential="viscous",
+                  duration=5.0)
+    assert abs(tr["x"][-1, 1] - x3) > 1e-2

@@ -1,0 +1,156 @@
+"""Neighbour table against brute force; overflow detection, growth and exact re-run."""
+
+import numpy as np
+import pytest
+
+import jaxsed as js
+from jaxsed.neighbors import build_table, needs_rebuild, new_contacts
+from jaxsed.simulate import grow_capacity
+from jaxsed.state import ErrorCode
+
+
+def brute_force_pairs(x, z, diameter, fixed, length, skin):
+    """Ordered pairs (i, j) closer than R_i + R_j + skin, minimum image in x, no glued–glued."""
+    dx = x[None, :] - x[:, None]
+    dx -= length * np.round(dx / length)
+    dz = z[None, :] - z[:, None]
+    reach = 0.5 * (diameter[:, None] + diameter[None, :]) + skin
+    close = dx * dx + dz * dz < reach * reach
+    np.fill_diagonal(close, False)
+    close &= ~(fixed[:, None] & fixed[None, :])
+    return {(int(i), int(j)) for i, j in zip(*np.nonzero(close))}
+
+
+def table_pairs(state):
+    nbr = np.asarray(state.contacts.nbr)
+    n = nbr.shape[0]
+    return {(i, int(j)) for i in range(n) for j in nbr[i] if j < n}
+
+
+def random_configuration(rng, n, length, height, high=0):
+    """Polydisperse grains, dense near the bottom, some across the periodic edge, some very high."""
+    x = rng.uniform(0, length, n)
+    x[: n // 10] = rng.uniform(-0.6, 0.6, n // 10) % length  # straddle the periodic edge
+    z = rng.uniform(0.6, height, n)
+    if high:
+        z[-high:] = rng.uniform(480.0, 520.0, high)
+        x[-high:] = rng.uniform(0, 3.0, high)
+    d = rng.uniform(0.8, 1.2, n)
+    fixed = rng.uniform(size=n) < 0.1
+    return x, z, d, fixed
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("length, n, high", [(20.0, 200, 0), (7.0, 60, 0), (50.0, 400, 40)])
+def test_pair_set_equals_brute_force(seed, length, n, high):
+    rng = np.random.default_rng(seed)
+    x, z, d, fixed = random_configuration(rng, n, length, 12.0, high)
+    scene = js.Scene(fluid=False, length=length)
+    numerics = js.Numerics()
+    state = js.init_particles(scene, numerics, x=x, z=z, diameter=d, fixed=fixed)
+    expected = brute_force_pairs(x % length, z, d, fixed, length, numerics.skin)
+    assert table_pairs(state) == expected
+    assert len(expected) > n  # the test is not vacuous
+
+
+def test_overflow_bits_are_set_not_silent():
+    rng = np.random.default_rng(3)
+    x, z, d, fixed = random_configuration(rng, 300, 20.0, 10.0)
+    scene = js.Scene(fluid=False, length=20.0)
+    state = js.init_particles(scene, js.Numerics(), x=x, z=z, diameter=d, fixed=fixed)
+    c = state.contacts
+    _, window, count = build_table(state.particles, c.cell_height, c.skin, 2, 2)
+    assert int(window) > 2 and int(count) > 2
+
+
+def _bed(length=12.0, dtype="float64"):
+    scene = js.Scene(fluid=False, length=length, bed_layers=6.0)
+    numerics = js.Numerics(dtype=dtype)
+    return scene, numerics, js.init(scene, numerics, seed=1)
+
+
+def _kicked(scene, numerics, state, seed=0):
+    """The bed with random upward kicks so that contacts change and rebuilds happen."""
+    rng = np.random.default_rng(seed)
+    p = state.particles
+    vx = np.where(np.asarray(p.fixed), 0.0, rng.normal(0, 1.0, p.count))
+    vz = np.where(np.asarray(p.fixed), 0.0, rng.uniform(0, 2.0, p.count))
+    return js.init_particles(scene, numerics, x=np.asarray(p.x), z=np.asarray(p.z), vx=vx, vz=vz,
+                             diameter=np.asarray(p.diameter), fixed=np.asarray(p.fixed))
+
+
+def _shrunk(state, window, capacity):
+    """The same state with neighbour buffers too small for what is coming."""
+    import equinox as eqx
+
+    c = state.contacts
+    small = js.Contacts(nbr=c.nbr[:, :capacity], xi=c.xi[:, :capacity], xi_wall=c.xi_wall,
+                        ref_cell=c.ref_cell, ref_x_local=c.ref_x_local, ref_z=c.ref_z,
+                        n_rebuilds=c.n_rebuilds, window=window, cell_height=c.cell_height,
+                        skin=c.skin)
+    return eqx.tree_at(lambda s: s.contacts, state, small)
+
+
+def _raining(length=12.0):
+    """Grains released from a loose lattice onto a glued row: they pack, and neighbours grow."""
+    scene = js.Scene(fluid=False, length=length)
+    numerics = js.Numerics()
+    rng = np.random.default_rng(4)
+    xg = np.arange(0.5, length, 1.0)
+    xm, zm = np.meshgrid(np.arange(0.3, length, 1.5), np.arange(2.0, 12.0, 1.5))
+    x = np.concatenate([xg, xm.ravel() + rng.uniform(-0.05, 0.05, xm.size)])
+    z = np.concatenate([np.full(xg.size, 0.5), zm.ravel()])
+    fixed = np.arange(x.size) < xg.size
+    d = np.where(fixed, 1.0, rng.uniform(0.8, 1.2, x.size))
+    return scene, numerics, js.init_particles(scene, numerics, x=x, z=z, diameter=d, fixed=fixed)
+
+
+def test_overflow_is_grown_and_rerun_gives_the_never_overflowed_result(caplog):
+    import equinox as eqx
+
+    scene, numerics, state = _raining()
+    c = state.contacts
+    ample = eqx.tree_at(lambda s: s.contacts, state, new_contacts(
+        state.particles, c.cell_height, c.skin, 1.0, previous=c, at_least=(16, 12)))
+    reference = js.simulate(scene, ample, 3.0, numerics, save_every=0.5)
+    assert reference.state.contacts.capacity == 12  # ample from the start: never grown
+    packed = int(np.max(np.sum(np.asarray(reference.state.contacts.nbr) < state.particles.count,
+                               axis=1)))
+    loose = int(np.max(np.sum(np.asarray(state.contacts.nbr) < state.particles.count, axis=1)))
+    assert packed > loose
+    small = _shrunk(state, state.contacts.window, max(loose, 1))
+    with caplog.at_level("INFO", logger="jaxsed"):
+        grown = js.simulate(scene, small, 3.0, numerics, save_every=0.5)
+    assert "grown" in caplog.text
+    assert grown.state.contacts.capacity >= packed
+    for field in ("x", "z", "vx", "vz", "omega"):
+        np.testing.assert_allclose(getattr(grown.state.particles, field),
+                                   getattr(reference.state.particles, field), rtol=0, atol=1e-9)
+
+
+def test_window_overflow_is_grown():
+    scene, numerics, state = _raining()
+    sol = js.simulate(scene, _shrunk(state, 1, state.contacts.capacity), 3.0, numerics)
+    assert sol.status == 0 and sol.state.contacts.window > 1
+
+
+def test_grow_capacity_keeps_the_springs():
+    scene, numerics, bed = _bed()
+    grown = grow_capacity(bed, numerics, ErrorCode.NEIGHBOR_OVERFLOW)
+    before = {pair: xi for pair, xi in _springs(bed).items()}
+    after = _springs(grown)
+    assert before and all(after[pair] == xi for pair, xi in before.items())
+
+
+def _springs(state):
+    nbr, xi = np.asarray(state.contacts.nbr), np.asarray(state.contacts.xi)
+    n = nbr.shape[0]
+    return {(i, int(j)): float(xi[i, k]) for i in range(n) for k, j in enumerate(nbr[i])
+            if j < n and xi[i, k] != 0.0}
+
+
+def test_settled_bed_does_not_need_rebuilds():
+    scene, numerics, bed = _bed()
+    sol = js.simulate(scene, bed, 5.0, numerics)
+    assert not bool(needs_rebuild(sol.state.particles, sol.state.contacts))
+    assert int(sol.samples["n_rebuilds"][-1]) == int(bed.contacts.n_rebuilds)

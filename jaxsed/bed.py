@@ -28,6 +28,8 @@ log = logging.getLogger("jaxsed")
 
 SETTLED_KINETIC_ENERGY = 1e-6
 """Kinetic energy per mobile particle (units m̄ g̃ d) below which a bed counts as settled."""
+DENSE_KINETIC_ENERGY = 1e-3
+"""Kinetic energy per particle at which the frictionless deposition has packed the bed."""
 _MAX_GAP = 0.2
 
 
@@ -153,7 +155,8 @@ def init(scene: Scene, numerics: Numerics | None = None, seed: int = 0,
 
     The grains are deposited with contact friction `settle_friction` (default 0: a dense random
     packing, interior φ ≈ 0.575 like the quasistatic bed φ ≈ 0.58 of PD18-PRF; with μ_c = 0.5 it
-    is ≈ 0.555) and the scene's friction then holds the packing in place.
+    is ≈ 0.555) until the kinetic energy per particle falls below DENSE_KINETIC_ENERGY; then the
+    scene's friction stops the slow creep and the bed comes to rest.
     """
     numerics = Numerics() if numerics is None else numerics
     rng = np.random.default_rng(seed)
@@ -167,20 +170,24 @@ def init(scene: Scene, numerics: Numerics | None = None, seed: int = 0,
         scene, numerics, x=np.concatenate([xg, xm]), z=np.concatenate([0.5 * dg, zm]),
         diameter=np.concatenate([dg, dm]),
         fixed=np.concatenate([np.ones(xg.size, bool), np.zeros(n_mobile, bool)]), seed=seed)
-    return settle(scene, numerics, state, max_settle_time, friction=settle_friction)
+    # frictionless grains pack densely but then creep like a liquid; friction stops the creep
+    state = settle(scene, numerics, state, max_settle_time, friction=settle_friction,
+                   until=DENSE_KINETIC_ENERGY)
+    return settle(scene, numerics, state, max_settle_time)
 
 
 def settle(scene: Scene, numerics: Numerics, state: SimState, max_time: float = 400.0,
-           damping: float = 2.0, friction: float | None = None) -> SimState:
-    """Relax `state` under gravity with background damping until it is at rest; returns t = 0.
+           damping: float = 2.0, friction: float | None = None,
+           until: float = SETTLED_KINETIC_ENERGY) -> SimState:
+    """Relax `state` under gravity with background damping until the kinetic energy per mobile
+    particle is below `until` (m̄ g̃ d); returns the state at t = 0.
 
-    Raises RuntimeError if the kinetic energy per particle is still above SETTLED_KINETIC_ENERGY
-    after `max_time`. `friction` replaces the scene's μ_c while settling (None: keep it).
+    Raises RuntimeError if it is still above after `max_time`. `friction` replaces the scene's μ_c while settling (None: keep it).
     """
     from .simulate import SimulationError, run_checked
 
     dt = time_step(scene, numerics, float(jnp.min(state.particles.diameter)))
-    n = max(1, int(round(1.0 / dt)))
+    n = max(1, int(round(0.5 / dt)))
     settling = scene.replace(fluid=False) if friction is None else scene.replace(
         fluid=False, mu_c=friction)
     scene_arr = scene_arrays(settling, numerics.dtype)
@@ -193,11 +200,11 @@ def settle(scene: Scene, numerics: Numerics, state: SimState, max_time: float = 
             raise SimulationError(code, int(particle), float(when), " (while settling the bed)")
         elapsed += n * dt
         energy = float(sample["kinetic_energy"])
-        if energy < SETTLED_KINETIC_ENERGY:
+        if energy < until:
             break
         if elapsed > max_time:
             raise RuntimeError(f"bed not settled after t = {elapsed:.0f}: kinetic energy per "
-                               f"particle {energy:.3g} > {SETTLED_KINETIC_ENERGY:g} m̄ g̃ d")
+                               f"particle {energy:.3g} > {until:g} m̄ g̃ d")
     log.info("jaxsed: bed settled in t = %.1f (kinetic energy %.2g)", elapsed, energy)
     state = eqx.tree_at(lambda s: s.t, state, jnp.zeros_like(state.t))
     return with_accelerations(scene, numerics, state)

@@ -85,7 +85,7 @@ def build_table(p: Particles, cell_height: float, skin: float, window: int, capa
     keep = (cand < n) & (cand != jnp.arange(n)[:, None]) & (dx * dx + dz * dz < reach * reach)
     keep = keep & ~(p.fixed[:, None] & p.fixed[j])
     slot = jnp.cumsum(keep, axis=1) - 1
-    largest_count = jnp.max(slot[:, -1] + 1) if cand.shape[1] else jnp.zeros((), jnp.int32)
+    largest_count = jnp.max(slot[:, -1] + 1)
     slot = jnp.where(keep & (slot < capacity), slot, capacity)
     rows = jnp.broadcast_to(jnp.arange(n)[:, None], slot.shape)
     table = jnp.full((n, capacity + 1), n, jnp.int32).at[rows, slot].set(cand.astype(jnp.int32))
@@ -121,16 +121,13 @@ def needs_rebuild(p: Particles, c: Contacts):
 
 def required_capacity(p: Particles, cell_height: float, skin: float) -> tuple[int, int]:
     """(window, neighbours): the largest cell window and neighbour count of this configuration."""
-    n = p.count
     window = max(int(_largest_window(p, cell_height)), 1)
     _, _, count = jax.jit(build_table, static_argnums=(1, 2, 3, 4))(
         p, cell_height, skin, window, max(3 * window, 1))
-    return window, int(count) if n else 0
+    return window, int(count)
 
 
 def _largest_window(p: Particles, cell_height: float) -> int:
-    if p.count == 0:
-        return 0
     _, largest = jax.jit(_candidates, static_argnums=(1, 2))(p, cell_height, 1)
     return int(largest)
 
@@ -142,11 +139,14 @@ def new_contacts(p: Particles, cell_height: float, skin: float, safety: float,
     The springs of `previous` are carried over, so growing the buffers keeps the contact history.
     """
     n = p.count
-    window, count = required_capacity(p, cell_height, skin)
+    window, count = required_capacity(p, cell_height, skin) if n else (0, 0)
     window = max(int(math.ceil(window * safety)) + 1, at_least[0])
     capacity = max(int(math.ceil(count * safety)) + 1, at_least[1])
-    nbr, _, _ = jax.jit(build_table, static_argnums=(1, 2, 3, 4))(p, cell_height, skin, window,
-                                                                 capacity)
+    if n:
+        nbr, _, _ = jax.jit(build_table, static_argnums=(1, 2, 3, 4))(p, cell_height, skin,
+                                                                     window, capacity)
+    else:
+        nbr = jnp.zeros((0, capacity), jnp.int32)
     if previous is None:
         xi = jnp.zeros(nbr.shape, p.z.dtype)
         xi_wall = jnp.zeros((n,), p.z.dtype)

@@ -213,18 +213,34 @@ def settle(scene: Scene, numerics: Numerics, state: SimState, max_time: float = 
 def tile(scene: Scene, numerics: Numerics, state: SimState, copies: int) -> SimState:
     """`copies` periodic copies of `state` side by side: a bed of `copies` × its length.
 
-    A settled periodic bed tiles into a settled longer bed (every contact across a tile edge is the
-    one across the original periodic edge), so a 1181 d bed costs the settling of a 107 d one.
-    `scene.length` must equal `copies` × the state's length. Contact history restarts at zero.
+    A settled periodic bed tiles into a settled longer bed: every contact across a tile edge is
+    the one across the original periodic edge, and its tangential spring is carried over. So a
+    1181 d bed costs the settling of a 107 d one. `scene.length` must be `copies` × tile length.
     """
-    p = state.particles
+    p, c = state.particles, state.contacts
     tile_length = p.n_cells * p.cell_width
     if not math.isclose(scene.length, copies * tile_length, rel_tol=1e-9):
         raise ValueError(f"Scene.length = {scene.length!r} must equal copies × tile length = "
                          f"{copies} × {tile_length!r}")
+    n = p.count
     x = np.asarray(p.cell, np.float64) * p.cell_width + np.asarray(p.x_local, np.float64)
-    shifts = np.repeat(np.arange(copies) * tile_length, p.count)
+    shifts = np.repeat(np.arange(copies) * tile_length, n)
     rep = lambda a: np.tile(np.asarray(a, np.float64), copies)  # noqa: E731
-    return init_particles(scene, numerics, x=rep(x) + shifts, z=rep(p.z), vx=rep(p.vx),
-                          vz=rep(p.vz), omega=rep(p.omega), diameter=rep(p.diameter),
-                          fixed=np.tile(np.asarray(p.fixed), copies))
+    tiled = init_particles(scene, numerics, x=rep(x) + shifts, z=rep(p.z), vx=rep(p.vx),
+                           vz=rep(p.vz), omega=rep(p.omega), diameter=rep(p.diameter),
+                           fixed=np.tile(np.asarray(p.fixed), copies))
+    # the partner of slot (i, k) in copy m lies in copy m + (−1, 0 or +1 if the pair wraps)
+    nbr = np.asarray(c.nbr)
+    valid = nbr < n
+    j = np.where(valid, nbr, 0)
+    dx = x[j] - x[:, None]
+    wrap = np.round(dx / tile_length).astype(np.int64)  # −1, 0, +1
+    copy = np.arange(copies)[:, None, None]
+    partner = ((copy - wrap[None]) % copies) * n + j[None]
+    mapped = np.where(valid[None], partner, copies * n).reshape(copies * n, -1)
+    previous = eqx.tree_at(lambda q: (q.nbr, q.xi, q.xi_wall), tiled.contacts,
+                           (jnp.asarray(mapped, jnp.int32), jnp.tile(c.xi, (copies, 1)),
+                            jnp.tile(c.xi_wall, copies)))
+    contacts = new_contacts(tiled.particles, c.cell_height, c.skin, numerics.capacity_safety,
+                            previous=previous)
+    return with_accelerations(scene, numerics, eqx.tree_at(lambda s: s.contacts, tiled, contacts))

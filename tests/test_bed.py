@@ -50,6 +50,10 @@ def test_tiled_bed_is_the_periodic_continuation(bed):
     long_scene = scene.replace(length=3 * scene.length)
     long = tile(long_scene, numerics, state, 3)
     assert long.particles.count == 3 * state.particles.count
+    springs = np.sort(np.asarray(state.contacts.xi)[np.asarray(state.contacts.xi) != 0])
+    tiled = np.sort(np.asarray(long.contacts.xi)[np.asarray(long.contacts.xi) != 0])
+    assert springs.size > 100
+    np.testing.assert_array_equal(tiled, np.sort(np.tile(springs, 3)))  # history carried over
     sol = js.simulate(long_scene, long, 1.0, numerics)
     assert sol.samples["kinetic_energy"][-1] < SETTLED_KINETIC_ENERGY
 

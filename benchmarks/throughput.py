@@ -1,0 +1,127 @@
+"""Particle-steps per second of the dry DEM on a shaken bed (a benchmark, not a test).
+
+    python benchmarks/throughput.py                    # both sizes, float32 and float64
+    python benchmarks/throughput.py --sizes large --dtypes float32 --steps 4000
+
+The large bed is the paper's: L = 1181 d, 12.7 particles per unit length (≈ 15 000 particles),
+built by settling an 1181/11 d bed and tiling it 11 times (jaxsed.bed.tile). The small one has
+L = 100 d. Each bed is "shaken": every mobile grain gets a random kick (v_x ~ N(0, 0.5),
+v_z ~ U(0, 1)) so that contacts open and close and the neighbour table is rebuilt, then runs under
+gravity. Reported: compile time, particle-steps/s after warm-up (median of repeats), rebuilds, peak
+resident memory. Results go to benchmarks/results/throughput-<date>.json with machine and versions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import resource
+import statistics
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxsed as js
+from jaxsed.bed import tile
+from jaxsed.simulate import run_chunk
+from jaxsed.step import scene_arrays, time_step
+
+SIZES = {"small": (100.0, 1), "large": (1181.0, 11)}
+
+
+def settled_bed(length: float, copies: int, numerics: js.Numerics, seed: int = 0):
+    scene = js.Scene(fluid=False, length=length / copies)
+    state = js.init(scene, numerics, seed=seed)
+    if copies > 1:
+        scene = scene.replace(length=length)
+        state = tile(scene, numerics, state, copies)
+    return scene, state
+
+
+def shaken(scene, numerics, state, seed):
+    rng = np.random.default_rng(seed)
+    p = state.particles
+    mobile = ~np.asarray(p.fixed)
+    vx = np.where(mobile, rng.normal(0.0, 0.5, p.count), 0.0)
+    vz = np.where(mobile, rng.uniform(0.0, 1.0, p.count), 0.0)
+    return js.init_particles(scene, numerics, x=np.asarray(p.x), z=np.asarray(p.z), vx=vx, vz=vz,
+                             diameter=np.asarray(p.diameter), fixed=np.asarray(p.fixed))
+
+
+def measure(size: str, dtype: str, steps: int, repeats: int) -> dict:
+    length, copies = SIZES[size]
+    numerics = js.Numerics(dtype=dtype)
+    tic = time.perf_counter()
+    scene, bed = settled_bed(length, copies, numerics)
+    build = time.perf_counter() - tic
+    state = shaken(scene, numerics, bed, seed=1)
+    dt = jnp.asarray(time_step(scene, numerics, float(jnp.min(state.particles.diameter))), dtype)
+    arr = scene_arrays(scene, dtype)
+    n = jnp.asarray(steps, jnp.int32)
+
+    tic = time.perf_counter()
+    compiled = run_chunk.lower(arr, numerics, state, n, dt).compile() \
+        if hasattr(run_chunk, "lower") else None
+    compile_time = time.perf_counter() - tic
+    out, _ = run_chunk(arr, numerics, state, n, dt)  # warm-up (and compile if not lowered)
+    jax.block_until_ready(out)
+    rates, rebuilds = [], []
+    for r in range(repeats):
+        start = shaken(scene, numerics, bed, seed=2 + r)
+        before = int(start.contacts.n_rebuilds)
+        tic = time.perf_counter()
+        out, _ = run_chunk(arr, numerics, start, n, dt)
+        jax.block_until_ready(out)
+        elapsed = time.perf_counter() - tic
+        assert int(out.error) == 0, js.state.describe_error(int(out.error))
+        rates.append(state.particles.count * steps / elapsed)
+        rebuilds.append(int(out.contacts.n_rebuilds) - before)
+    del compiled
+    return dict(size=size, dtype=dtype, particles=state.particles.count, length=length,
+                steps=steps, dt=float(dt), particle_steps_per_second=statistics.median(rates),
+                all_rates=rates, rebuilds_per_run=rebuilds, compile_seconds=compile_time,
+                bed_build_seconds=build, neighbour_slots=state.contacts.capacity,
+                window=state.contacts.window,
+                peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+
+
+def machine() -> dict:
+    return dict(platform=platform.platform(), processor=platform.processor(),
+                cpus=os.cpu_count(), python=platform.python_version(), jax=jax.__version__,
+                jaxlib=jax.lib.__version__ if hasattr(jax, "lib") else None,
+                jaxsed=js.__version__, device=str(jax.devices()[0]),
+                xla_flags=os.environ.get("XLA_FLAGS", ""))
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", default="small,large")
+    parser.add_argument("--dtypes", default="float32,float64")
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results"))
+    args = parser.parse_args()
+    results = []
+    for size in args.sizes.split(","):
+        for dtype in args.dtypes.split(","):
+            r = measure(size, dtype, args.steps, args.repeats)
+            results.append(r)
+            print(f"{size:6s} {dtype:8s} N={r['particles']:6d}  "
+                  f"{r['particle_steps_per_second']:.3g} particle-steps/s  "
+                  f"compile {r['compile_seconds']:.1f} s  rebuilds/run {r['rebuilds_per_run']}  "
+                  f"slots {r['neighbour_slots']}  peak RSS {r['peak_rss_mib']:.0f} MiB", flush=True)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    path = Path(args.out) / f"throughput-{stamp}.json"
+    path.write_text(json.dumps(dict(machine=machine(), results=results), indent=2))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -230,16 +230,16 @@ def tile(scene: Scene, numerics: Numerics, state: SimState, copies: int) -> SimS
                            vz=rep(p.vz), omega=rep(p.omega), diameter=rep(p.diameter),
                            fixed=np.tile(np.asarray(p.fixed), copies))
     # the partner of slot (i, k) in copy m lies in copy m + (−1, 0 or +1 if the pair wraps)
-    nbr = np.asarray(c.nbr)
+    nbr = np.asarray(c.nbr).T  # [N, K]
     valid = nbr < n
     j = np.where(valid, nbr, 0)
     dx = x[j] - x[:, None]
     wrap = np.round(dx / tile_length).astype(np.int64)  # −1, 0, +1
     copy = np.arange(copies)[:, None, None]
     partner = ((copy - wrap[None]) % copies) * n + j[None]
-    mapped = np.where(valid[None], partner, copies * n).reshape(copies * n, -1)
+    mapped = np.where(valid[None], partner, copies * n).reshape(copies * n, -1).T
     previous = eqx.tree_at(lambda q: (q.nbr, q.xi, q.xi_wall), tiled.contacts,
-                           (jnp.asarray(mapped, jnp.int32), jnp.tile(c.xi, (copies, 1)),
+                           (jnp.asarray(mapped, jnp.int32), jnp.tile(c.xi, (1, copies)),
                             jnp.tile(c.xi_wall, copies)))
     contacts = new_contacts(tiled.particles, c.cell_height, c.skin, numerics.capacity_safety,
                             previous=previous)

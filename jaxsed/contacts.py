@@ -63,10 +63,10 @@ class ContactResult(eqx.Module):
     """Number of touching pairs (each counted once) plus wall contacts."""
 
 
-def _pair_law(cp: ContactParams, dt, delta, delta_dot, v_t, xi, inv_mass_sum, touching):
+def _pair_law(cp: ContactParams, dt, delta, delta_dot, v_t, xi, sqrt_k_m_red, touching):
     """Normal and tangential force magnitudes of the touching slots and the updated springs."""
     if cp.gamma_const is None:
-        gamma = 2.0 * cp.zeta * jnp.sqrt(cp.k_n / inv_mass_sum)
+        gamma = 2.0 * cp.zeta * sqrt_k_m_red
     else:
         gamma = cp.gamma_const
     f_n = cp.k_n * delta + gamma * delta_dot
@@ -87,43 +87,52 @@ def _pair_law(cp: ContactParams, dt, delta, delta_dot, v_t, xi, inv_mass_sum, to
 
 
 def contact_forces(cp: ContactParams, p: Particles, c: Contacts, radius, inv_mass, dt):
-    """Forces and torques of all contacts at the current positions and (half-step) velocities."""
-    n = p.count
-    nbr = c.nbr
-    valid = nbr < n
-    j = jnp.where(valid, nbr, 0)
-    dx, dz = branch(p.cell[:, None], p.x_local[:, None], p.z[:, None],
-                    p.cell[j], p.x_local[j], p.z[j], p.cell_width, p.n_cells)
-    dist = jnp.sqrt(dx * dx + dz * dz)
-    delta = radius[:, None] + radius[j] - dist
-    touching = valid & (delta > 0.0)
-    inv_dist = jnp.where(touching, 1.0 / jnp.where(touching, dist, 1.0), 0.0)
-    nx, nz = dx * inv_dist, dz * inv_dist
-    dvx = p.vx[j] - p.vx[:, None]
-    dvz = p.vz[j] - p.vz[:, None]
-    delta_dot = -(dvx * nx + dvz * nz)
-    v_t = dvx * nz - dvz * nx
-    if cp.rotation:
-        v_t = v_t - (radius[:, None] * p.omega[:, None] + radius[j] * p.omega[j])
-    inv_mass_sum = jnp.where(touching, inv_mass[:, None] + inv_mass[j], 1.0)
-    f_n, f_t, xi = _pair_law(cp, dt, delta, delta_dot, v_t, c.xi, inv_mass_sum, touching)
-    fx = jnp.sum(-f_n * nx + f_t * nz, axis=1)
-    fz = jnp.sum(-f_n * nz - f_t * nx, axis=1)
-    torque = radius * jnp.sum(f_t, axis=1)
-    overlap = jnp.max(jnp.where(touching, delta, 0.0), axis=1)
-    n_contacts = jnp.sum(touching) // 2
+    """Forces and torques of all contacts at the current positions and velocities.
+
+    The slot-major table is walked slot by slot: each slot's arithmetic runs on [N] vectors that
+    stay in cache — 1.6× faster on CPU than one pass over [N, K] arrays, whose intermediates XLA
+    writes to memory (benchmarks/RESULTS.md). R_i + R_j and the reduced mass of each slot were
+    stored at the last rebuild.
+    """
+    spin = radius * p.omega if cp.rotation else None
+    sqrt_k = jnp.sqrt(cp.k_n)
+    fx = fz = torque = overlap = jnp.zeros_like(p.z)
+    xi_slots = []
+    n_contacts = jnp.zeros((), jnp.int32)
+    for k in range(c.capacity):
+        j = c.nbr[k]  # an empty slot (index N) gathers a clamped neighbour but has reach 0
+        dx, dz = branch(p.cell, p.x_local, p.z, p.cell[j], p.x_local[j], p.z[j], p.cell_width,
+                        p.n_cells)
+        dist = jnp.sqrt(dx * dx + dz * dz)
+        delta = c.reach[k] - dist
+        touching = delta > 0.0
+        inv_dist = 1.0 / jnp.where(touching, dist, 1.0)
+        nx, nz = dx * inv_dist, dz * inv_dist
+        dvx = p.vx[j] - p.vx
+        dvz = p.vz[j] - p.vz
+        v_t = dvx * nz - dvz * nx
+        if cp.rotation:
+            v_t = v_t - (spin + spin[j])
+        f_n, f_t, xi = _pair_law(cp, dt, delta, -(dvx * nx + dvz * nz), v_t, c.xi[k],
+                                 sqrt_k * c.sqrt_m_red[k], touching)
+        fx = fx - f_n * nx + f_t * nz
+        fz = fz - f_n * nz - f_t * nx
+        torque = torque + f_t
+        overlap = jnp.maximum(overlap, jnp.where(touching, delta, 0.0))
+        n_contacts = n_contacts + jnp.sum(touching)
+        xi_slots.append(xi)
+    torque = radius * torque
+    n_contacts = n_contacts // 2
 
     # bottom wall: partner at rest below, n = (0, −1), t = (−1, 0)
     mobile = inv_mass > 0.0
     delta_w = radius - p.z
     touching_w = mobile & (delta_w > 0.0)
-    v_t_w = p.vx - radius * p.omega if cp.rotation else p.vx
-    f_n_w, f_t_w, xi_wall = _pair_law(cp, dt, delta_w, -p.vz, v_t_w, c.xi_wall,
-                                      jnp.where(mobile, inv_mass, 1.0), touching_w)
-    fx = fx - f_t_w
-    fz = fz + f_n_w
-    torque = torque + radius * f_t_w
-    overlap = jnp.maximum(overlap, jnp.where(touching_w, delta_w, 0.0))
-    n_contacts = n_contacts + jnp.sum(touching_w)
-    return ContactResult(fx=fx, fz=fz, torque=torque, xi=xi, xi_wall=xi_wall, overlap=overlap,
-                         n_contacts=n_contacts)
+    v_t_w = p.vx - spin if cp.rotation else p.vx
+    sqrt_km_w = sqrt_k * jnp.sqrt(1.0 / jnp.where(mobile, inv_mass, 1.0))
+    f_n_w, f_t_w, xi_wall = _pair_law(cp, dt, delta_w, -p.vz, v_t_w, c.xi_wall, sqrt_km_w,
+                                      touching_w)
+    return ContactResult(fx=fx - f_t_w, fz=fz + f_n_w, torque=torque + radius * f_t_w,
+                         xi=jnp.stack(xi_slots), xi_wall=xi_wall,
+                         overlap=jnp.maximum(overlap, jnp.where(touching_w, delta_w, 0.0)),
+                         n_contacts=n_contacts + jnp.sum(touching_w))

@@ -73,7 +73,7 @@ def _candidates(p: Particles, cell_height: float, window: int):
 
 
 def build_table(p: Particles, cell_height: float, skin: float, window: int, capacity: int):
-    """Neighbour table [N, capacity] of pairs closer than R_i + R_j + skin, and the largest window
+    """Neighbour table [capacity, N] of pairs closer than R_i + R_j + skin, and the largest window
     and neighbour count found (for overflow detection and sizing). Glued–glued pairs are left out:
     their forces act on nothing."""
     n = p.count
@@ -89,14 +89,33 @@ def build_table(p: Particles, cell_height: float, skin: float, window: int, capa
     slot = jnp.where(keep & (slot < capacity), slot, capacity)
     rows = jnp.broadcast_to(jnp.arange(n)[:, None], slot.shape)
     table = jnp.full((n, capacity + 1), n, jnp.int32).at[rows, slot].set(cand.astype(jnp.int32))
-    return table[:, :capacity], largest_window, largest_count
+    return table[:, :capacity].T, largest_window, largest_count
 
 
 def _remap_history(old_nbr, old_xi, new_nbr):
     """Carry each pair's tangential spring from its old slot to its new slot (0 for new pairs)."""
-    n = old_nbr.shape[0]
-    match = (new_nbr[:, :, None] == old_nbr[:, None, :]) & (new_nbr[:, :, None] < n)
-    return jnp.sum(jnp.where(match, old_xi[:, None, :], 0.0), axis=2)
+    n = old_nbr.shape[1]
+    match = (new_nbr[:, None, :] == old_nbr[None, :, :]) & (new_nbr[:, None, :] < n)
+    return jnp.sum(jnp.where(match, old_xi[None, :, :], 0.0), axis=1)
+
+
+def _slot_constants(p: Particles, nbr):
+    """(reach, sqrt_m_red) of every slot of `nbr`."""
+    n = p.count
+    valid = nbr < n
+    j = jnp.where(valid, nbr, 0)
+    radius = 0.5 * p.diameter
+    inv_mass = jnp.where(p.fixed, 0.0, 6.0 / (jnp.pi * p.diameter**3))
+    inv_sum = jnp.where(valid, inv_mass[None, :] + inv_mass[j], 1.0)
+    return (jnp.where(valid, radius[None, :] + radius[j], 0.0),
+            jnp.where(valid, jnp.sqrt(1.0 / inv_sum), 0.0))
+
+
+def _contacts(p: Particles, nbr, xi, xi_wall, n_rebuilds, window, cell_height, skin):
+    reach, sqrt_m_red = _slot_constants(p, nbr)
+    return Contacts(nbr=nbr, xi=xi, reach=reach, sqrt_m_red=sqrt_m_red, xi_wall=xi_wall,
+                    travel=jnp.zeros((), p.z.dtype), n_rebuilds=n_rebuilds,
+                    window=window, cell_height=cell_height, skin=skin)
 
 
 def rebuild(p: Particles, c: Contacts):
@@ -105,18 +124,14 @@ def rebuild(p: Particles, c: Contacts):
                                                      c.capacity)
     error = jnp.where(largest_window > c.window, ErrorCode.WINDOW_OVERFLOW, 0)
     error = error | jnp.where(largest_count > c.capacity, ErrorCode.NEIGHBOR_OVERFLOW, 0)
-    xi = _remap_history(c.nbr, c.xi, nbr)
-    new = Contacts(nbr=nbr, xi=xi, xi_wall=c.xi_wall, ref_cell=p.cell, ref_x_local=p.x_local,
-                   ref_z=p.z, n_rebuilds=c.n_rebuilds + 1, window=c.window,
-                   cell_height=c.cell_height, skin=c.skin)
+    new = _contacts(p, nbr, _remap_history(c.nbr, c.xi, nbr), c.xi_wall, c.n_rebuilds + 1,
+                    c.window, c.cell_height, c.skin)
     return new, error.astype(jnp.int32)
 
 
-def needs_rebuild(p: Particles, c: Contacts):
-    """True once any particle moved more than skin/2 since the last rebuild."""
-    dx, dz = branch(c.ref_cell, c.ref_x_local, c.ref_z, p.cell, p.x_local, p.z,
-                    p.cell_width, p.n_cells)
-    return jnp.max(dx * dx + dz * dz) > (0.5 * c.skin) ** 2
+def needs_rebuild(c: Contacts):
+    """True once a particle may have moved more than skin/2 since the last rebuild."""
+    return c.travel > 0.5 * c.skin
 
 
 def required_capacity(p: Particles, cell_height: float, skin: float) -> tuple[int, int]:
@@ -146,7 +161,7 @@ def new_contacts(p: Particles, cell_height: float, skin: float, safety: float,
         nbr, _, _ = jax.jit(build_table, static_argnums=(1, 2, 3, 4))(p, cell_height, skin,
                                                                      window, capacity)
     else:
-        nbr = jnp.zeros((0, capacity), jnp.int32)
+        nbr = jnp.zeros((capacity, 0), jnp.int32)
     if previous is None:
         xi = jnp.zeros(nbr.shape, p.z.dtype)
         xi_wall = jnp.zeros((n,), p.z.dtype)
@@ -154,6 +169,5 @@ def new_contacts(p: Particles, cell_height: float, skin: float, safety: float,
     else:
         xi = _remap_history(previous.nbr, previous.xi, nbr)
         xi_wall, n_rebuilds = previous.xi_wall, previous.n_rebuilds
-    return Contacts(nbr=nbr, xi=xi, xi_wall=xi_wall, ref_cell=p.cell, ref_x_local=p.x_local,
-                    ref_z=p.z, n_rebuilds=n_rebuilds, window=window, cell_height=cell_height,
-                    skin=skin)
+    return jax.jit(_contacts, static_argnums=(5, 6, 7))(p, nbr, xi, xi_wall, n_rebuilds, window,
+                                                        cell_height, skin)

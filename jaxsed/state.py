@@ -89,20 +89,24 @@ class Particles(eqx.Module):
 class Contacts(eqx.Module):
     """Verlet neighbour table with the tangential spring history of each slot.
 
-    The table is full (each pair stored in both rows); `nbr == N` marks an empty slot. The scalar
-    spring ξ of a pair is the same in both of its slots (the tangent flips with the normal).
+    The table is full (each pair stored for both partners); `nbr == N` marks an empty slot. The
+    scalar spring ξ of a pair is the same in both of its slots (the tangent flips with the normal).
     """
 
     nbr: jax.Array
-    """int32 [N, K] partner indices, N for empty."""
+    """int32 [K, N] partner of slot k of particle i, N for empty (slot-major: the force loop
+    reads one contiguous row per slot)."""
     xi: jax.Array
-    """[N, K] tangential spring elongation of each slot."""
+    """[K, N] tangential spring elongation of each slot."""
+    reach: jax.Array
+    """[K, N] R_i + R_j of each slot; 0 for empty slots, which therefore never touch."""
+    sqrt_m_red: jax.Array
+    """[K, N] sqrt of the pair's dry reduced mass (m_i against a glued partner), for γ_n."""
     xi_wall: jax.Array
     """[N] tangential spring of the contact with the bottom wall."""
-    ref_cell: jax.Array
-    """Positions at the last rebuild (the list is valid while no one moved more than skin/2)."""
-    ref_x_local: jax.Array
-    ref_z: jax.Array
+    travel: jax.Array
+    """Upper bound of any particle's displacement since the last rebuild, Σ_steps Δt·max|v|: the
+    table is valid while it is below skin/2 (one reduction per step, no position bookkeeping)."""
     n_rebuilds: jax.Array
     """int32 number of rebuilds so far (reported, never used for control)."""
     window: int = eqx.field(static=True)
@@ -112,7 +116,7 @@ class Contacts(eqx.Module):
 
     @property
     def capacity(self) -> int:
-        return self.nbr.shape[1]
+        return self.nbr.shape[0]
 
 
 class SimState(eqx.Module):

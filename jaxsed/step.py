@@ -123,8 +123,8 @@ def step(k: StepConstants, state: SimState) -> SimState:
     """Advance one velocity-Verlet step."""
     p, c, dt = state.particles, state.contacts, k.dt
     half = 0.5 * dt
-    vx = p.vx + half * p.ax
-    vz = p.vz + half * p.az
+    vx = vx_half = p.vx + half * p.ax
+    vz = vz_half = p.vz + half * p.az
     omega = p.omega + half * p.alpha
     cell, x_local, z = _drift(p, dt, vx, vz)
     # velocity-dependent forces see the velocity predicted at the new time, v½ + a_old Δt/2:
@@ -145,7 +145,8 @@ def step(k: StepConstants, state: SimState) -> SimState:
     particles = eqx.tree_at(lambda q: (q.vx, q.vz, q.omega, q.ax, q.az, q.alpha), moved,
                             (vx, vz, omega, ax, az, alpha))
     error, culprit, when = _check(state, k, particles, res.overlap, t)
-    contacts = eqx.tree_at(lambda q: (q.xi, q.xi_wall), c, (res.xi, res.xi_wall))
+    travel = c.travel + dt * jnp.sqrt(jnp.max(vx_half * vx_half + vz_half * vz_half))
+    contacts = eqx.tree_at(lambda q: (q.xi, q.xi_wall, q.travel), c, (res.xi, res.xi_wall, travel))
     return eqx.tree_at(
         lambda s: (s.particles, s.contacts, s.t, s.error, s.error_particle, s.error_time,
                    s.max_overlap),
@@ -175,9 +176,9 @@ def run_steps(k: StepConstants, state: SimState, n_steps) -> SimState:
 
     def outer(carry):
         s, i = carry
-        s = jax.lax.cond(needs_rebuild(s.particles, s.contacts), _rebuild, lambda q: q, s)
+        s = jax.lax.cond(needs_rebuild(s.contacts), _rebuild, lambda q: q, s)
         return jax.lax.while_loop(
-            lambda cr: healthy(*cr) & ~needs_rebuild(cr[0].particles, cr[0].contacts),
+            lambda cr: healthy(*cr) & ~needs_rebuild(cr[0].contacts),
             inner, (s, i))
 
     state, _ = jax.lax.while_loop(lambda cr: healthy(*cr), outer, (state, jnp.zeros((), jnp.int32)))

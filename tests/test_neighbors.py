@@ -22,7 +22,7 @@ def brute_force_pairs(x, z, diameter, fixed, length, skin):
 
 
 def table_pairs(state):
-    nbr = np.asarray(state.contacts.nbr)
+    nbr = np.asarray(state.contacts.nbr).T
     n = nbr.shape[0]
     return {(i, int(j)) for i in range(n) for j in nbr[i] if j < n}
 
@@ -84,8 +84,9 @@ def _shrunk(state, window, capacity):
     import equinox as eqx
 
     c = state.contacts
-    small = js.Contacts(nbr=c.nbr[:, :capacity], xi=c.xi[:, :capacity], xi_wall=c.xi_wall,
-                        ref_cell=c.ref_cell, ref_x_local=c.ref_x_local, ref_z=c.ref_z,
+    small = js.Contacts(nbr=c.nbr[:capacity], xi=c.xi[:capacity], reach=c.reach[:capacity],
+                        sqrt_m_red=c.sqrt_m_red[:capacity], xi_wall=c.xi_wall,
+                        travel=c.travel,
                         n_rebuilds=c.n_rebuilds, window=window, cell_height=c.cell_height,
                         skin=c.skin)
     return eqx.tree_at(lambda s: s.contacts, state, small)
@@ -115,8 +116,8 @@ def test_overflow_is_grown_and_rerun_gives_the_never_overflowed_result(caplog):
     reference = js.simulate(scene, ample, 3.0, numerics, save_every=0.5)
     assert reference.state.contacts.capacity == 12  # ample from the start: never grown
     packed = int(np.max(np.sum(np.asarray(reference.state.contacts.nbr) < state.particles.count,
-                               axis=1)))
-    loose = int(np.max(np.sum(np.asarray(state.contacts.nbr) < state.particles.count, axis=1)))
+                               axis=0)))
+    loose = int(np.max(np.sum(np.asarray(state.contacts.nbr) < state.particles.count, axis=0)))
     assert packed > loose
     small = _shrunk(state, state.contacts.window, max(loose, 1))
     with caplog.at_level("INFO", logger="jaxsed"):
@@ -143,7 +144,7 @@ def test_grow_capacity_keeps_the_springs():
 
 
 def _springs(state):
-    nbr, xi = np.asarray(state.contacts.nbr), np.asarray(state.contacts.xi)
+    nbr, xi = np.asarray(state.contacts.nbr).T, np.asarray(state.contacts.xi).T
     n = nbr.shape[0]
     return {(i, int(j)): float(xi[i, k]) for i in range(n) for k, j in enumerate(nbr[i])
             if j < n and xi[i, k] != 0.0}
@@ -152,5 +153,5 @@ def _springs(state):
 def test_settled_bed_does_not_need_rebuilds():
     scene, numerics, bed = _bed()
     sol = js.simulate(scene, bed, 5.0, numerics)
-    assert not bool(needs_rebuild(sol.state.particles, sol.state.contacts))
+    assert not bool(needs_rebuild(sol.state.contacts))
     assert int(sol.samples["n_rebuilds"][-1]) == int(bed.contacts.n_rebuilds)

@@ -1,0 +1,142 @@
+"""The `jaxsed` command line (API.md Sec. 6).
+
+    jaxsed presets
+    jaxsed run [--preset NAME] [--s S --Ga GA --theta TH --e E --length L] [--duration T]
+               [--dtype float32|float64] [--out DIR]
+
+Until the fluid coupling lands (issue 3) `run` integrates the dry DEM: it builds and settles the
+bed of the scene, kicks every mobile grain (--kick, in sqrt(g̃ d)) and follows it back to rest,
+writing DIR/summary.json, DIR/samples.npz and DIR/bed.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main"]
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="jaxsed", description="DEM + RANS sediment transport")
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("presets", help="list the named regimes")
+    run = sub.add_parser("run", help="run a scene and write summary, samples and a plot")
+    run.add_argument("--preset", default="turbulent-bedload", help="base scene (jaxsed presets)")
+    for name, kind, text in (("s", float, "density ratio"), ("Ga", float, "Galileo number"),
+                             ("theta", float, "Shields number"), ("e", float, "restitution"),
+                             ("mu-c", float, "contact friction"),
+                             ("length", float, "periodic length in d (default 100)"),
+                             ("bed-layers", float, "particles per unit length")):
+        run.add_argument(f"--{name}", type=kind, default=None, help=text)
+    run.add_argument("--duration", type=float, default=20.0, help="simulated time (sqrt(d/g̃))")
+    run.add_argument("--save-every", type=float, default=0.5, help="sampling interval")
+    run.add_argument("--kick", type=float, default=1.0, help="rms kick speed of the dry demo")
+    run.add_argument("--dtype", default="float64", help="float32 or float64")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--out", default=None, help="output folder (default runs/<time stamp>)")
+    run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return parser
+
+
+def _scene(args):
+    import jaxsed as js
+
+    overrides = {"s": args.s, "Ga": args.Ga, "theta": args.theta, "e": args.e,
+                 "mu_c": args.mu_c, "length": 100.0 if args.length is None else args.length,
+                 "bed_layers": args.bed_layers}
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    return js.presets.get(args.preset, fluid=False, **overrides)
+
+
+def _versions() -> dict:
+    import equinox
+    import jax
+
+    import jaxsed
+
+    return dict(jaxsed=jaxsed.__version__, jax=jax.__version__, equinox=equinox.__version__,
+                numpy=np.__version__, python=platform.python_version(),
+                device=str(jax.devices()[0]), machine=platform.platform())
+
+
+def _run(args) -> int:
+    import jax.numpy as jnp
+
+    import jaxsed as js
+    from jaxsed.fields import volume_fraction
+    from jaxsed.plot import bed as plot_bed
+
+    scene = _scene(args)
+    numerics = js.Numerics(dtype=args.dtype)
+    out = Path(args.out or Path("runs") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"jaxsed run: dry DEM (the fluid coupling is issue 3), preset {args.preset}: "
+          f"s={scene.s:g} Ga={scene.Ga:g} theta={scene.theta:g} e={scene.e:g} "
+          f"L={scene.length:g} d, {numerics.dtype}")
+    tic = time.perf_counter()
+    state = js.init(scene, numerics, seed=args.seed)
+    build = time.perf_counter() - tic
+    p = state.particles
+    print(f"bed: {p.count} grains ({int(jnp.sum(p.fixed))} glued) settled in {build:.1f} s")
+    rng = np.random.default_rng(args.seed + 1)
+    mobile = ~np.asarray(p.fixed)
+    kick = args.kick * rng.normal(0.0, 1.0, (2, p.count)) * mobile
+    kicked = js.init_particles(scene, numerics, x=np.asarray(p.x), z=np.asarray(p.z),
+                               vx=kick[0], vz=np.abs(kick[1]), diameter=np.asarray(p.diameter),
+                               fixed=np.asarray(p.fixed))
+    sol = js.simulate(scene, kicked, args.duration, numerics, save_every=args.save_every,
+                      progress=False if args.no_progress else None)
+    z, phi = (np.asarray(a) for a in volume_fraction(sol.state, scene.length))
+    surface = float(np.max(np.asarray(sol.state.particles.z)))
+    interior = (z > 2.0) & (z < surface - 2.0)
+    summary = dict(
+        scene={k: getattr(scene, k) for k in scene.__dataclass_fields__},
+        numerics={k: getattr(numerics, k) for k in numerics.__dataclass_fields__},
+        versions=_versions(), particles=p.count, steps=sol.n_steps, dt=sol.dt,
+        wall_time_s=sol.wall_time, bed_build_s=build,
+        particle_steps_per_second=sol.particle_steps_per_second,
+        final_kinetic_energy_per_grain=float(sol.samples["kinetic_energy"][-1]),
+        max_overlap=float(np.max(sol.samples["max_overlap"])),
+        neighbour_rebuilds=int(sol.samples["n_rebuilds"][-1]),
+        bed_interior_phi=float(phi[interior].mean()) if interior.any() else None,
+        bed_surface_z=surface, status=sol.status)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    np.savez(out / "samples.npz", **sol.samples, z=z, phi=phi)
+    plot_bed(sol.state, scene.length, sol.samples).savefig(out / "bed.png", dpi=120)
+    print(f"{sol.n_steps} steps in {sol.wall_time:.1f} s: "
+          f"{sol.particle_steps_per_second:.3g} particle-steps/s; max overlap "
+          f"{summary['max_overlap']:.4f} d; kinetic energy per grain "
+          f"{summary['final_kinetic_energy_per_grain']:.2e}; bed interior phi "
+          f"{summary['bed_interior_phi'] or float('nan'):.3f}")
+    print(f"wrote {out / 'summary.json'}, {out / 'samples.npz'}, {out / 'bed.png'}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.command == "presets":
+        import jaxsed as js
+
+        for name in js.presets.names():
+            print(js.presets.describe(name))
+        return 0
+    if args.dtype not in ("float32", "float64"):
+        print(f"jaxsed: error: --dtype {args.dtype!r}: choose float32 or float64", file=sys.stderr)
+        return 2
+    try:
+        return _run(args)
+    except ValueError as error:
+        print(f"jaxsed: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

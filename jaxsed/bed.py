@@ -30,6 +30,9 @@ SETTLED_KINETIC_ENERGY = 1e-6
 """Kinetic energy per mobile particle (units m̄ g̃ d) below which a bed counts as settled."""
 DENSE_KINETIC_ENERGY = 1e-3
 """Kinetic energy per particle at which the frictionless deposition has packed the bed."""
+DENSE_CAPACITY = (12, 8)
+"""(cell window, neighbour slots) given to a bed while it packs (a polydisperse 2-D packing
+has ≤ 7 neighbours within the skin and ≤ 11 grains in a 3-cell column window)."""
 _MAX_GAP = 0.2
 
 
@@ -170,6 +173,12 @@ def init(scene: Scene, numerics: Numerics | None = None, seed: int = 0,
         scene, numerics, x=np.concatenate([xg, xm]), z=np.concatenate([0.5 * dg, zm]),
         diameter=np.concatenate([dg, dm]),
         fixed=np.concatenate([np.ones(xg.size, bool), np.zeros(n_mobile, bool)]), seed=seed)
+    # the loose lattice has few neighbours: size the table for the packing it becomes instead of
+    # growing it (and recompiling) on the way
+    c = state.contacts
+    state = eqx.tree_at(lambda s: s.contacts, state, new_contacts(
+        state.particles, c.cell_height, c.skin, numerics.capacity_safety, previous=c,
+        at_least=DENSE_CAPACITY))
     # frictionless grains pack densely but then creep like a liquid; friction stops the creep
     state = settle(scene, numerics, state, max_settle_time, friction=settle_friction,
                    until=DENSE_KINETIC_ENERGY)

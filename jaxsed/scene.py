@@ -148,8 +148,10 @@ class Numerics(eqx.Module):
     smaller Δt (Δt ∝ k_n^(-1/2))."""
     skin: float = eqx.field(static=True, default=0.15)
     """Verlet skin in d: larger = fewer neighbour rebuilds but more candidate pairs per step."""
-    capacity_safety: float = eqx.field(static=True, default=1.25)
-    """Neighbour slots and cell windows are sized as the current maximum times this factor."""
+    capacity_safety: float = eqx.field(static=True, default=1.0)
+    """Neighbour slots and cell windows are sized as the current maximum times this factor,
+    plus one. Every slot costs ≈ 10 % of a step, and an overflow only costs the re-run of one
+    chunk (the driver grows the buffers by itself), so the default headroom is small."""
     max_overlap: float = eqx.field(static=True, default=0.35)
     """Overlap (in d) beyond which the run stops with a SimulationError."""
 

@@ -22,7 +22,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .contacts import contact_forces
-from .neighbors import new_contacts
+from .neighbors import new_contacts, required_capacity
 from .scene import Numerics, Scene
 from .state import ErrorCode, SimState, describe_error
 from .step import kinetic_energy, make_constants, run_steps, scene_arrays, time_step
@@ -97,11 +97,18 @@ def _check_state(state: SimState, numerics: Numerics):
                          f"{dtype}; build the state with the same Numerics")
 
 
-def grow_capacity(state: SimState, numerics: Numerics, code: int) -> SimState:
-    """The same state with larger neighbour buffers (history kept) after an overflow `code`."""
+def grow_capacity(state: SimState, numerics: Numerics, code: int,
+                  failed: SimState | None = None) -> SimState:
+    """`state` with neighbour buffers large enough for the configuration `failed` where the
+    overflow `code` was raised (history kept), with one slot and 50 % window to spare."""
     c = state.contacts
-    at_least = (math.ceil(c.window * 1.5) if code & ErrorCode.WINDOW_OVERFLOW else c.window,
-                math.ceil(c.capacity * 1.5) if code & ErrorCode.NEIGHBOR_OVERFLOW else c.capacity)
+    window, count = c.window, c.capacity
+    if failed is not None:
+        window, count = required_capacity(failed.particles, c.cell_height, c.skin)
+    at_least = (max(math.ceil(window * 1.5), c.window + 1) if code & ErrorCode.WINDOW_OVERFLOW
+                else c.window,
+                max(count + 2, c.capacity + 1) if code & ErrorCode.NEIGHBOR_OVERFLOW
+                else c.capacity)
     contacts = new_contacts(state.particles, c.cell_height, c.skin, numerics.capacity_safety,
                             previous=c, at_least=at_least)
     log.info("jaxsed: neighbour buffers grown from (window %d, slots %d) to (%d, %d); chunk re-run",
@@ -117,7 +124,7 @@ def run_checked(scene_arr: Scene, numerics: Numerics, state: SimState, n: int, d
                                       jnp.asarray(dt, numerics.dtype), damping)
         code = int(jax.device_get(new_state.error))
         if code & ErrorCode.CAPACITY and not code & ~ErrorCode.CAPACITY:
-            state = grow_capacity(state, numerics, code)
+            state = grow_capacity(state, numerics, code, failed=new_state)
             continue
         return new_state, sample, code
 

@@ -157,3 +157,20 @@ def test_viscous_friction_creeps_where_the_spring_holds():
     tr = _resting([(10.0, 0.5), (x3, z3)], [1.0, 1.0], rotation=False, tangential="viscous",
                   duration=5.0)
     assert abs(tr["x"][-1, 1] - x3) > 1e-2
+
+
+def test_static_friction_survives_neighbour_rebuilds():
+    """The tilted contact of the previous test keeps holding while a fast grain far above forces
+    a rebuild every few steps: the spring is carried across every rebuild (a reset would let the
+    grain slip a little at each one)."""
+    theta = math.atan(0.45)
+    x3, z3 = 10.0 + math.sin(theta), 0.5 + math.cos(theta) - 1e-4
+    scene = js.Scene(fluid=False, length=30.0, e=0.5, rotation=False)
+    numerics = js.Numerics()
+    state = js.init_particles(scene, numerics, x=[10.0, x3, 20.0], z=[0.5, z3, 400.0],
+                              vx=[0.0, 0.0, 20.0], vz=[0.0, 0.0, 5.0], diameter=[1.0, 1.0, 1.0],
+                              fixed=[True, False, False])
+    before = int(state.contacts.n_rebuilds)
+    end, tr, _ = trajectory(scene, numerics, state, 4000, every=100)
+    assert int(end.contacts.n_rebuilds) - before > 200
+    assert abs(tr["x"][-1, 1] - x3) < 1e-3

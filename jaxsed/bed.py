@@ -81,7 +81,8 @@ def init_particles(scene: Scene, numerics: Numerics | None = None, x=None, z=Non
     cell = np.minimum(np.floor(x / grid.cell_width).astype(np.int32), grid.n_cells - 1)
     dtype = jnp.dtype(numerics.dtype)
     arr = lambda a: jnp.asarray(a, dtype)  # noqa: E731
-    particles = Particles(cell=jnp.asarray(cell, jnp.int32), x_local=arr(x - cell * grid.cell_width),
+    particles = Particles(cell=jnp.asarray(cell, jnp.int32),
+                          x_local=arr(x - cell * grid.cell_width),
                           z=arr(z), vx=arr(vx), vz=arr(vz), omega=arr(omega), ax=arr(np.zeros(n)),
                           az=arr(np.zeros(n)), alpha=arr(np.zeros(n)), diameter=arr(diameter),
                           fixed=jnp.asarray(fixed), cell_width=grid.cell_width,
@@ -191,7 +192,8 @@ def settle(scene: Scene, numerics: Numerics, state: SimState, max_time: float = 
     """Relax `state` under gravity with background damping until the kinetic energy per mobile
     particle is below `until` (m̄ g̃ d); returns the state at t = 0.
 
-    Raises RuntimeError if it is still above after `max_time`. `friction` replaces the scene's μ_c while settling (None: keep it).
+    Raises RuntimeError if it is still above after `max_time`. `friction` replaces the scene's
+    μ_c while settling (None: keep it).
     """
     from .simulate import SimulationError, run_checked
 
@@ -204,9 +206,7 @@ def settle(scene: Scene, numerics: Numerics, state: SimState, max_time: float = 
     while True:
         state, sample, code = run_checked(scene_arr, numerics, state, n, dt, damping)
         if code:
-            _, particle, when = jax.device_get((state.error, state.error_particle,
-                                                state.error_time))
-            raise SimulationError(code, int(particle), float(when), " (while settling the bed)")
+            raise SimulationError.from_state(state, " (while settling the bed)")
         elapsed += n * dt
         energy = float(sample["kinetic_energy"])
         if energy < until:

@@ -82,7 +82,7 @@ def overlap_duration(zeta, clamped: bool = True):
 
 
 def damping_ratio(e, clamped: bool = True):
-    """Damping ratio ζ whose binary collision has restitution `e` (0 < e ≤ 1); differentiable in e."""
+    """Damping ratio ζ whose binary collision has restitution `e` (0 < e ≤ 1); differentiable."""
     e = jnp.asarray(e)
     log_e = jnp.log(e)
     if not clamped:

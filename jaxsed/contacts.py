@@ -7,8 +7,8 @@ and approach rate δ̇ = −(v_j − v_i)·n:
     γ_n = 2 ζ(e) sqrt(k_n m_red),   m_red = m_i m_j/(m_i + m_j)   (m_red = m_i against a glued body)
 
 In the plane the tangent is t = ŷ × n = (n_z, −n_x), and the contact-point slip rate is the scalar
-v_t = (v_j − v_i)·t − (R_i ω_i + R_j ω_j). It is the same in the two slots of a pair (t flips with n),
-so one scalar spring ξ per slot describes the pair:
+v_t = (v_j − v_i)·t − (R_i ω_i + R_j ω_j). It is the same in the two slots of a pair (t flips
+with n), so one scalar spring ξ per slot describes the pair:
 
     "spring"  (Cundall–Strack): ξ ← ξ + v_t Δt;  f_t = k_t ξ + γ_t v_t capped at μ_c f_n
                                 (on slip ξ shrinks to (f_t − γ_t v_t)/k_t)

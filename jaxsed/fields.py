@@ -1,6 +1,6 @@
 """Particle → height-bin fields by exact sphere–slab overlap volume (MODEL.md Sec. 5.1).
 
-    V_n,k = π [ R² (b − a) − (b³ − a³)/3 ],   a = clip(z_k⁻ − z_n, −R, R),  b = clip(z_k⁺ − z_n, −R, R)
+    V_n,k = π [R² (b − a) − (b³ − a³)/3],  a = clip(z_k⁻ − z_n, −R, R),  b = clip(z_k⁺ − z_n, −R, R)
 
 is the volume of sphere n inside the slab [z_k⁻, z_k⁺]; φ_k = Σ_n V_n,k / (L_x d Δz_k) with the
 nominal slab depth d (MODEL.md 2.1). The fluid coupling weights drag densities the same way.

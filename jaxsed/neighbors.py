@@ -52,7 +52,7 @@ def _z_cell(z, cell_height, nz):
 
 
 def _candidates(p: Particles, cell_height: float, window: int):
-    """Indices [N, 3·window] of the particles in the 3×3 cells around each particle, and overflow."""
+    """Indices [N, 3·window] of the grains in the 3×3 cells around each grain, largest window."""
     n = p.count
     nz = _KEY_SPACE // p.n_cells
     cz = _z_cell(p.z, cell_height, nz)

@@ -13,14 +13,14 @@ from typing import Any
 import equinox as eqx
 import jax
 
-__all__ = ["Scene", "Numerics", "presets"]
+__all__ = ["Scene", "Numerics"]
 
 TANGENTIAL_LAWS = ("spring", "viscous")
 DTYPES = ("float32", "float64")
 
 
 def _concrete(value: Any) -> bool:
-    """True when `value` is a plain number we can check on the host (not a tracer inside jit/vmap)."""
+    """True when `value` is a plain number we can check on the host (not a tracer in jit/vmap)."""
     return not isinstance(value, jax.core.Tracer) and getattr(value, "ndim", 0) == 0
 
 
@@ -60,7 +60,7 @@ class Scene(eqx.Module):
     length: float = eqx.field(static=True, default=1181.0)
     """Periodic domain length L_x in d (paper: 1181)."""
     bed_layers: float = eqx.field(static=True, default=12.7)
-    """Particles per unit length N/L_x, glued row included (≈ number of bed layers; paper ≈ 12.7)."""
+    """Particles per unit length N/L_x, glued row included (≈ bed layers; paper ≈ 12.7)."""
     polydispersity: float = eqx.field(static=True, default=0.2)
     """Half-width of the uniform diameter distribution: 0.2 ⇒ d_n ∈ [0.8, 1.2] d."""
     fluid: bool = eqx.field(static=True, default=True)
@@ -102,7 +102,8 @@ class Scene(eqx.Module):
         for name in ("fluid", "turbulence", "added_mass", "gravity", "rotation", "clamp_normal",
                      "duran_constant_damping"):
             if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"Scene.{name} = {getattr(self, name)!r} is invalid: must be a bool")
+                raise ValueError(f"Scene.{name} = {getattr(self, name)!r} is invalid: "
+                                 "must be a bool")
 
     def replace(self, **changes) -> "Scene":
         """A copy with the given fields changed (validated like the constructor)."""
@@ -140,7 +141,7 @@ class Numerics(eqx.Module):
     always accumulated in float64. Positions are stored as (cell index, local offset), so float32
     keeps 1e-7 d resolution anywhere along the 1181 d domain."""
     dt: float | None = eqx.field(static=True, default=None)
-    """Time step in sqrt(d/g̃); None = t_c,min / dt_fraction from the smallest pair's contact time."""
+    """Time step in sqrt(d/g̃); None = t_c,min / dt_fraction (smallest pair's contact time)."""
     dt_fraction: float = eqx.field(static=True, default=50.0)
     """Steps per contact time of the smallest pair when dt is None (20 = fast, 50 = default)."""
     stiffness: float = eqx.field(static=True, default=5000.0)
@@ -157,7 +158,8 @@ class Numerics(eqx.Module):
 
     def __check_init__(self):
         if self.dtype not in DTYPES:
-            raise ValueError(f"Numerics.dtype = {self.dtype!r} is invalid: allowed values are {DTYPES}")
+            raise ValueError(f"Numerics.dtype = {self.dtype!r} is invalid: allowed values are "
+                             f"{DTYPES}")
         if self.dt is not None and not (math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"Numerics.dt = {self.dt!r} is invalid: allowed is None or dt > 0")
         checks = (("dt_fraction", self.dt_fraction, 5.0, "dt_fraction >= 5"),

@@ -42,6 +42,12 @@ class SimulationError(RuntimeError):
         super().__init__(f"simulation stopped at t = {time:.6g} (particle {particle}): "
                          f"{describe_error(code)}{detail}")
 
+    @classmethod
+    def from_state(cls, state: SimState, detail: str = "") -> "SimulationError":
+        code, particle, when = jax.device_get((state.error, state.error_particle,
+                                               state.error_time))
+        return cls(int(code), int(particle), float(when), detail)
+
 
 @dataclasses.dataclass
 class Solution:
@@ -85,7 +91,7 @@ def _sample(k, scene: Scene, state: SimState) -> dict:
     else:
         n_contacts = jnp.zeros((), jnp.int32)
     return dict(t=state.t, Q=jnp.sum(jnp.where(mobile, mass * p.vx, 0.0)) / scene.length,
-                kinetic_energy=kinetic_energy(k, p) / (n_mobile * jnp.pi / 6.0),
+                kinetic_energy=kinetic_energy(p) / (n_mobile * jnp.pi / 6.0),
                 max_overlap=state.max_overlap, n_contacts=n_contacts,
                 n_rebuilds=state.contacts.n_rebuilds)
 
@@ -172,7 +178,6 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
     wall = time.perf_counter() - start
     stacked = {name: np.asarray([s[name] for s in samples]) for name in SAMPLE_FIELDS}
     if code and throw:
-        _, particle, when = jax.device_get((state.error, state.error_particle, state.error_time))
-        raise SimulationError(code, int(particle), float(when))
+        raise SimulationError.from_state(state)
     return Solution(state=state, samples=stacked, status=code, n_steps=done, dt=dt,
                     wall_time=wall, particle_steps_per_second=p.count * done / max(wall, 1e-12))

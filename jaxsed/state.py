@@ -12,7 +12,6 @@ from typing import Any
 
 import equinox as eqx
 import jax
-import numpy as np
 
 __all__ = ["Particles", "Contacts", "SimState", "ErrorCode", "describe_error"]
 
@@ -138,11 +137,3 @@ class SimState(eqx.Module):
     """float64 time of the first error (NaN if none)."""
     max_overlap: jax.Array
     """Largest overlap seen since the last sample (in d)."""
-
-
-def host_error(state: SimState) -> tuple[int, int, float]:
-    """The error code, particle and time of `state` as Python numbers (one device sync)."""
-    code, particle, time = jax.device_get((state.error, state.error_particle, state.error_time))
-    return int(np.max(code)), int(np.max(particle)), float(np.nanmax(np.atleast_1d(time))) \
-        if np.any(np.isfinite(time)) else float("nan")
-

@@ -8,7 +8,7 @@ one rebuilds it. Leaving the inner loop for a rebuild is cheaper on CPU than a `
 (../shared/PERF.md), and the loop stops at the first error so the state shows where it went wrong.
 
 Forces that are not contacts come from `body_forces` (gravity and buoyancy now; the fluid coupling
-adds drag and the ∂τ_f/∂z force there) and the effective mass from `particle_constants`.
+adds drag and the ∂τ_f/∂z force there) and the effective mass from `make_constants`.
 """
 
 from __future__ import annotations
@@ -185,7 +185,7 @@ def run_steps(k: StepConstants, state: SimState, n_steps) -> SimState:
     return state
 
 
-def kinetic_energy(k: StepConstants, p: Particles):
+def kinetic_energy(p: Particles):
     """Translational + rotational kinetic energy of the mobile particles (dry masses)."""
     mass = jnp.pi / 6.0 * p.diameter**3
     rot = 0.1 * mass * p.diameter**2 * p.omega**2

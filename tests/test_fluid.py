@@ -1,0 +1,49 @@
+"""The particle-free fluid column against the law of the wall (MODEL.md 5.6a)."""
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from jaxsed.fluid import implicit_step, particle_free_profile, stretched_faces
+
+# MODEL.md 5.6(a): u⁺(z⁺) of (5.2) + (5.4) with κ = 0.4, R_c = 7
+TABLE = {1: 1.000, 2: 2.000, 5: 4.950, 10: 8.564, 20: 11.577, 30: 12.982, 50: 14.546,
+         100: 16.478, 300: 19.350, 1000: 22.402, 10_000: 28.175}
+
+
+def wall_units_faces():
+    return stretched_faces(0.01, 2.0, 2.0e4, stretch=1.02)
+
+
+def test_particle_free_profile_reproduces_the_law_of_the_wall():
+    faces = wall_units_faces()
+    u = np.asarray(particle_free_profile(jnp.asarray(faces), 1.0, 1.0, 1.0))
+    for z_plus, u_plus in TABLE.items():
+        assert np.interp(z_plus, faces, u) == pytest.approx(u_plus, rel=0.01), z_plus
+    # log law with B = 5.15 far from the wall
+    assert np.interp(1e4, faces, u) - np.log(1e4) / 0.4 == pytest.approx(5.15, abs=0.05)
+
+
+def test_laminar_column_is_linear():
+    """No turbulence: the implicit step reaches u = τ z/(ρ_f ν) (viscous limit)."""
+    faces = jnp.asarray(stretched_faces(0.05, 5.0, 60.0))
+    centres = 0.5 * (faces[1:] + faces[:-1])
+    tau, nu, rho_f = 0.1, 16.3, 1 / 2.65
+    u = jnp.zeros_like(centres)
+    for _ in range(3):
+        u = implicit_step(faces, u, 1e6, tau, nu, rho_f, turbulence=False)
+    np.testing.assert_allclose(u, tau * centres / (rho_f * nu), rtol=1e-8)
+
+
+def test_implicit_relaxation_converges_to_the_particle_free_profile():
+    faces = jnp.asarray(wall_units_faces())
+    centres = 0.5 * (faces[1:] + faces[:-1])
+    step = jax.jit(lambda u: implicit_step(faces, u, 1e5, 1.0, 1.0, 1.0))
+    u = jnp.asarray(np.interp(centres, faces, particle_free_profile(faces, 1.0, 1.0, 1.0))) * 0.8
+    for _ in range(300):
+        u = step(u)
+    expected = np.interp(centres, faces, particle_free_profile(faces, 1.0, 1.0, 1.0))
+    near = (centres > 1.0) & (centres < 1e4)
+    np.testing.assert_allclose(np.asarray(u)[near], expected[near], rtol=0.01)

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["stretched_faces", "mixing_length", "particle_free_profile", "implicit_step",
+           "drag_factor", "C_INF", "R_D",
            "KAPPA", "R_C", "L_SEED"]
 
 KAPPA = 0.4
@@ -126,3 +127,19 @@ def implicit_step(faces, u, dt, tau, nu, rho_f, phi=None, beta=None, beta_v=None
     dl = jnp.concatenate([jnp.zeros((1,), u.dtype), -lower[1:]])
     du = jnp.concatenate([-upper[:-1], jnp.zeros((1,), u.dtype)])
     return jax.lax.linalg.tridiagonal_solve(dl, diag, du, rhs[:, None])[:, 0]
+
+
+C_INF = 0.5
+"""Drag coefficient at large particle Reynolds number (MODEL.md 4.3)."""
+R_D = 24.0
+"""Stokes constant of the drag law, C_d → R_d / Re (MODEL.md 4.3)."""
+
+
+def drag_factor(speed, diameter, nu, rho_f):
+    """c_n ≥ 0 of the drag F_d = c_n u_r (MODEL.md 4.3), regular at u_r = 0:
+
+        c_n = (π/8) ρ_f d_n² ( sqrt(C_∞ |u_r|) + sqrt(R_d ν / d_n) )²
+
+    `speed` is |u_r|; pass sqrt(|u_r|² + ε²) for finite gradients at u_r = 0."""
+    return (jnp.pi / 8.0) * rho_f * diameter**2 * (jnp.sqrt(C_INF * speed)
+                                                   + jnp.sqrt(R_D * nu / diameter)) ** 2

@@ -47,3 +47,34 @@ def test_implicit_relaxation_converges_to_the_particle_free_profile():
     expected = np.interp(centres, faces, particle_free_profile(faces, 1.0, 1.0, 1.0))
     near = (centres > 1.0) & (centres < 1e4)
     np.testing.assert_allclose(np.asarray(u)[near], expected[near], rtol=0.01)
+
+
+# MODEL.md 4.3: terminal settling speed W = w_s / sqrt((s − 1) g d)
+SETTLING = {0.1: 0.00552, 0.5: 0.02687, 1: 0.05207, 2: 0.09816, 5: 0.2107, 10: 0.3454,
+            20: 0.5180, 50: 0.7721, 100: 0.9557}
+
+
+@pytest.mark.parametrize("Ga, W", SETTLING.items())
+@pytest.mark.parametrize("s", [1.1, 2.65, 2000.0])
+def test_drag_law_gives_the_terminal_settling_speed(s, Ga, W):
+    """Buoyant weight (π/6) d³ g̃ = c_n(w) w at w = W sqrt(s) (simulation units), any s."""
+    from scipy.optimize import brentq
+
+    from jaxsed.fluid import drag_factor
+
+    nu, rho_f = np.sqrt(s) / Ga, 1.0 / s
+    balance = lambda w: float(drag_factor(w, 1.0, nu, rho_f)) * w - np.pi / 6  # noqa: E731
+    w = brentq(balance, 1e-9, 1e3, xtol=1e-14)
+    assert w / np.sqrt(s) == pytest.approx(W, rel=2e-3)
+
+
+def test_drag_limits():
+    """Stokes 3π ρ_f ν d u at small speed; C_d → 0.5 at large Reynolds number."""
+    from jaxsed.fluid import drag_factor
+
+    nu, rho_f = 0.5, 0.3
+    assert float(drag_factor(1e-12, 1.0, nu, rho_f)) == pytest.approx(3 * np.pi * rho_f * nu,
+                                                                       rel=1e-5)
+    speed = 1e8
+    c_d = float(drag_factor(speed, 1.0, nu, rho_f)) * speed / (np.pi / 8 * rho_f * speed**2)
+    assert c_d == pytest.approx(0.5, rel=1e-3)

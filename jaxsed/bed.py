@@ -109,7 +109,7 @@ def _with_accelerations(scene: Scene, numerics: Numerics, state: SimState) -> Si
     p = state.particles
     k = make_constants(scene, numerics, p, 0.0)
     res = contact_forces(k.contact, p, state.contacts, k.radius, k.inv_mass, k.dt)
-    bx, bz = body_forces(k, p, p.vx, p.vz)
+    bx, bz = body_forces(k, p.vx, p.vz)
     accel = ((res.fx + bx) * k.inv_mass, (res.fz + bz) * k.inv_mass, res.torque * k.inv_inertia)
     return eqx.tree_at(lambda s: (s.particles.ax, s.particles.az, s.particles.alpha), state, accel)
 

@@ -33,6 +33,8 @@ class StepConstants(eqx.Module):
 
     dt: jax.Array
     radius: jax.Array
+    mass: jax.Array
+    """Dry mass π d³/6 (the buoyant weight in units ρ_p g̃ d³)."""
     inv_mass: jax.Array
     """1/m_eff for mobile particles (added mass included when switched on), 0 for glued ones."""
     inv_inertia: jax.Array
@@ -80,20 +82,19 @@ def make_constants(scene: Scene, numerics: Numerics, p: Particles, dt,
         gamma_const=jnp.asarray(DURAN_DAMPING, dtype) if scene.duran_constant_damping else None,
         k_t=scene.k_t_ratio * k_n, mu_c=scene.mu_c, gamma_t_ratio=scene.gamma_t_ratio,
         tangential=scene.tangential, clamp_normal=scene.clamp_normal, rotation=scene.rotation)
-    return StepConstants(dt=jnp.asarray(dt, dtype), radius=radius, inv_mass=inv_mass,
+    return StepConstants(dt=jnp.asarray(dt, dtype), radius=radius, mass=mass, inv_mass=inv_mass,
                          inv_inertia=inv_inertia, contact=contact,
                          max_overlap=numerics.max_overlap, gravity=scene.gravity,
                          damping=damping)
 
 
-def body_forces(k: StepConstants, p: Particles, vx, vz):
+def body_forces(k: StepConstants, vx, vz):
     """Non-contact forces: buoyant weight −m g̃ ẑ (MODEL.md 4.1), and settling damping if on."""
-    mass = jnp.pi / 6.0 * p.diameter**3
     fx = jnp.zeros_like(vx)
-    fz = -mass if k.gravity else jnp.zeros_like(vz)
+    fz = -k.mass if k.gravity else jnp.zeros_like(vz)
     if k.damping is not None:
-        fx = fx - k.damping * mass * vx
-        fz = fz - k.damping * mass * vz
+        fx = fx - k.damping * k.mass * vx
+        fz = fz - k.damping * k.mass * vz
     return fx, fz
 
 
@@ -133,7 +134,7 @@ def step(k: StepConstants, state: SimState) -> SimState:
                         (cell, x_local, z, vx + half * p.ax, vz + half * p.az,
                          omega + half * p.alpha))
     res = contact_forces(k.contact, moved, c, k.radius, k.inv_mass, dt)
-    bx, bz = body_forces(k, moved, moved.vx, moved.vz)
+    bx, bz = body_forces(k, moved.vx, moved.vz)
     ax = (res.fx + bx) * k.inv_mass
     az = (res.fz + bz) * k.inv_mass
     alpha = res.torque * k.inv_inertia

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["slab_overlap", "volume_fraction"]
+__all__ = ["slab_overlap", "volume_fraction", "grid_fields", "cell_window"]
 
 
 def slab_overlap(z, radius, edges):
@@ -35,3 +36,33 @@ def volume_fraction(state, length: float, dz: float = 0.05, top: float | None = 
     edges = jnp.arange(0.0, top + dz, dz, dtype=p.z.dtype)
     phi = _volume_fraction(p.z, p.diameter, edges, length)
     return 0.5 * (edges[1:] + edges[:-1]), phi
+
+
+def cell_window(faces, max_diameter: float) -> int:
+    """Cells a sphere of `max_diameter` can touch on `faces` (static window of `grid_fields`)."""
+    return int(np.ceil(max_diameter / float(np.min(np.diff(np.asarray(faces)))))) + 2
+
+
+def grid_fields(faces, z, radius, weights, length: float, window: int):
+    """Σ_n w_n V_n,k / V_n / (L Δz_k) on the cells between `faces` for each row of `weights`.
+
+    `weights` [F, N]: per-particle quantities distributed by volume fraction (a row of V_n gives φ;
+    the drag factors c_n and c_n v_n give β and βV, MODEL.md 5.1). Each sphere only touches the
+    `window` cells from the one holding its bottom (`cell_window`), so the cost is O(N · window),
+    not O(N · cells); the sums are a scatter-add. Spheres must lie inside [faces[0], faces[-1]]
+    (the fluid grid reaches above the highest grain, MODEL.md 5.4); volume outside is dropped.
+    """
+    first = jnp.clip(jnp.searchsorted(faces, z - radius, side="right") - 1, 0,
+                     faces.shape[0] - 2)
+    cells = first[:, None] + jnp.arange(window)[None, :]  # [N, window]
+    inside = cells < faces.shape[0] - 1
+    cells = jnp.minimum(cells, faces.shape[0] - 2)
+    lower, upper = faces[cells], faces[cells + 1]
+    a = jnp.clip(lower - z[:, None], -radius[:, None], radius[:, None])
+    b = jnp.clip(upper - z[:, None], -radius[:, None], radius[:, None])
+    fraction = (radius[:, None] ** 2 * (b - a) - (b**3 - a**3) / 3.0) / (4.0 / 3.0
+                                                                        * radius[:, None] ** 3)
+    fraction = jnp.where(inside, fraction, 0.0)
+    sums = jax.vmap(lambda w: jnp.zeros(faces.shape[0] - 1, z.dtype).at[cells].add(
+        w[:, None] * fraction))(weights)
+    return sums / (length * jnp.diff(faces))

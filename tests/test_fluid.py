@@ -78,3 +78,25 @@ def test_drag_limits():
     speed = 1e8
     c_d = float(drag_factor(speed, 1.0, nu, rho_f)) * speed / (np.pi / 8 * rho_f * speed**2)
     assert c_d == pytest.approx(0.5, rel=1e-3)
+
+
+@pytest.mark.parametrize("exponent, expected", [(1.0, 0.42 / np.sqrt(18 * 0.58)),
+                                                (0.0, np.sqrt(0.42 / (18 * 0.58)))])
+def test_viscous_penetration_into_a_static_bed(exponent, expected):
+    """MODEL.md 5.6(c): under Stokes drag a static bed of φ_b = 0.58 lets the flow in over
+    λ_b = (1 − φ_b)/sqrt(18 φ_b) ≈ 0.13 d for a = 1, sqrt((1 − φ_b)/(18 φ_b)) ≈ 0.20 d for a = 0.
+    Checks the porous terms of the implicit step: drag β u/(1 − φ) and the (1 − φ)^a stress."""
+    faces = jnp.asarray(stretched_faces(0.01, 12.0, 40.0))
+    centres = 0.5 * (faces[1:] + faces[:-1])
+    s, Ga = 2.65, 0.5
+    nu, rho_f = np.sqrt(s) / Ga, 1.0 / s
+    bed = centres < 10.0
+    phi = jnp.where(bed, 0.58, 0.0)
+    beta = jnp.where(bed, 18.0 * 0.58 * rho_f * nu, 0.0)  # Stokes drag per unit volume, d = 1
+    u = jnp.zeros_like(centres)
+    for _ in range(4):
+        u = implicit_step(faces, u, 1e8, 0.1, nu, rho_f, phi=phi, beta=beta, exponent=exponent,
+                          turbulence=False)
+    window = (centres > 8.5) & (centres < 9.7)
+    slope = np.polyfit(np.asarray(centres)[window], np.log(np.asarray(u)[window]), 1)[0]
+    assert 1.0 / slope == pytest.approx(expected, rel=0.02)

@@ -16,11 +16,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .contacts import contact_forces
 from .neighbors import Grid, new_contacts
 from .scene import Numerics, Scene
 from .state import Particles, SimState
-from .step import body_forces, make_constants, scene_arrays, time_step
+from .step import accelerations, make_constants, scene_arrays, time_step
 
 __all__ = ["init_particles", "init", "settle", "tile", "glued_row", "SETTLED_KINETIC_ENERGY"]
 
@@ -106,12 +105,10 @@ def with_accelerations(scene: Scene, numerics: Numerics, state: SimState) -> Sim
 
 @eqx.filter_jit
 def _with_accelerations(scene: Scene, numerics: Numerics, state: SimState) -> SimState:
-    p = state.particles
-    k = make_constants(scene, numerics, p, 0.0)
-    res = contact_forces(k.contact, p, state.contacts, k.radius, k.inv_mass, k.dt)
-    bx, bz = body_forces(k, p.vx, p.vz)
-    accel = ((res.fx + bx) * k.inv_mass, (res.fz + bz) * k.inv_mass, res.torque * k.inv_inertia)
-    return eqx.tree_at(lambda s: (s.particles.ax, s.particles.az, s.particles.alpha), state, accel)
+    ax, az, alpha, _ = accelerations(make_constants(scene, numerics, state.particles, 0.0),
+                                     state.particles, state.contacts)
+    return eqx.tree_at(lambda s: (s.particles.ax, s.particles.az, s.particles.alpha), state,
+                       (ax, az, alpha))
 
 
 def glued_row(length: float, polydispersity: float, rng: np.random.Generator):

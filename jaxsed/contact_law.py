@@ -19,8 +19,8 @@ import math
 import jax
 import jax.numpy as jnp
 
-__all__ = ["restitution", "damping_ratio", "force_duration", "overlap_duration",
-           "contact_time_unclamped", "MEAN_MASS", "DURAN_DAMPING"]
+__all__ = ["restitution", "damping_ratio", "force_duration", "overlap_duration", "MEAN_MASS",
+           "DURAN_DAMPING"]
 
 MEAN_MASS = math.pi / 6.0
 """m̄, mass of a sphere of the mean diameter d in units ρ_p d³."""
@@ -106,8 +106,3 @@ def damping_ratio(e, clamped: bool = True):
     residual, slope = jax.jvp(log_restitution, (u,), (jnp.ones_like(u),))
     u = u - (residual - log_e) / slope
     return jnp.where(e >= 1.0, 0.0, jnp.exp(u))
-
-
-def contact_time_unclamped(k, m_red, gamma):
-    """Luding's contact time π / sqrt(k/m − (γ/2m)²) of the unclamped law (MODEL.md 3.1)."""
-    return math.pi / math.sqrt(k / m_red - (gamma / (2.0 * m_red)) ** 2)

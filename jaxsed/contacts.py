@@ -46,6 +46,8 @@ class ContactParams(eqx.Module):
     k_t: jax.Array
     mu_c: jax.Array
     gamma_t_ratio: jax.Array
+    sqrt_k_m_wall: jax.Array
+    """[N] sqrt(k_n m_i) of each grain against the wall (for γ_n), 0 for glued grains."""
     tangential: str = eqx.field(static=True)
     clamp_normal: bool = eqx.field(static=True)
     rotation: bool = eqx.field(static=True)
@@ -86,7 +88,7 @@ def _pair_law(cp: ContactParams, dt, delta, delta_dot, v_t, xi, sqrt_k_m_red, to
     return f_n, f_t, xi
 
 
-def contact_forces(cp: ContactParams, p: Particles, c: Contacts, radius, inv_mass, dt):
+def contact_forces(cp: ContactParams, p: Particles, c: Contacts, radius, dt):
     """Forces and torques of all contacts at the current positions and velocities.
 
     The slot-major table is walked slot by slot: each slot's arithmetic runs on [N] vectors that
@@ -125,13 +127,11 @@ def contact_forces(cp: ContactParams, p: Particles, c: Contacts, radius, inv_mas
     n_contacts = n_contacts // 2
 
     # bottom wall: partner at rest below, n = (0, −1), t = (−1, 0)
-    mobile = inv_mass > 0.0
     delta_w = radius - p.z
-    touching_w = mobile & (delta_w > 0.0)
+    touching_w = ~p.fixed & (delta_w > 0.0)
     v_t_w = p.vx - spin if cp.rotation else p.vx
-    sqrt_km_w = sqrt_k * jnp.sqrt(1.0 / jnp.where(mobile, inv_mass, 1.0))
-    f_n_w, f_t_w, xi_wall = _pair_law(cp, dt, delta_w, -p.vz, v_t_w, c.xi_wall, sqrt_km_w,
-                                      touching_w)
+    f_n_w, f_t_w, xi_wall = _pair_law(cp, dt, delta_w, -p.vz, v_t_w, c.xi_wall,
+                                      cp.sqrt_k_m_wall, touching_w)
     return ContactResult(fx=fx - f_t_w, fz=fz + f_n_w, torque=torque + radius * f_t_w,
                          xi=jnp.stack(xi_slots), xi_wall=xi_wall,
                          overlap=jnp.maximum(overlap, jnp.where(touching_w, delta_w, 0.0)),

@@ -12,30 +12,25 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["slab_overlap", "volume_fraction", "grid_fields", "cell_window"]
+__all__ = ["volume_fraction", "grid_fields", "cell_window"]
 
 
-def slab_overlap(z, radius, edges):
-    """[N, K] volume of each sphere (centre z, radius) inside each slab between `edges` [K+1]."""
-    a = jnp.clip(edges[None, :-1] - z[:, None], -radius[:, None], radius[:, None])
-    b = jnp.clip(edges[None, 1:] - z[:, None], -radius[:, None], radius[:, None])
-    r2 = radius[:, None] ** 2
-    return jnp.pi * (r2 * (b - a) - (b**3 - a**3) / 3.0)
-
-
-@jax.jit
-def _volume_fraction(z, diameter, edges, length):
-    volume = jnp.sum(slab_overlap(z, 0.5 * diameter, edges), axis=0)
-    return volume / (length * jnp.diff(edges))
+def _slab_volume(z, radius, lower, upper):
+    """Volume of spheres (centre z, radius) inside slabs [lower, upper] (broadcasting)."""
+    a = jnp.clip(lower - z, -radius, radius)
+    b = jnp.clip(upper - z, -radius, radius)
+    return jnp.pi * (radius**2 * (b - a) - (b**3 - a**3) / 3.0)
 
 
 def volume_fraction(state, length: float, dz: float = 0.05, top: float | None = None):
     """(z centres, φ) of the state's particles (glued included) on bins of height `dz`."""
     p = state.particles
     top = float(jnp.max(p.z + 0.5 * p.diameter)) + dz if top is None else top
-    edges = jnp.arange(0.0, top + dz, dz, dtype=p.z.dtype)
-    phi = _volume_fraction(p.z, p.diameter, edges, length)
-    return 0.5 * (edges[1:] + edges[:-1]), phi
+    faces = jnp.arange(0.0, top + dz, dz, dtype=p.z.dtype)
+    window = cell_window(faces, float(jnp.max(p.diameter)))
+    phi = jax.jit(grid_fields, static_argnums=(4, 5))(faces, p.z, 0.5 * p.diameter,
+                                                      p.mass[None], length, window)[0]
+    return 0.5 * (faces[1:] + faces[:-1]), phi
 
 
 def cell_window(faces, max_diameter: float) -> int:
@@ -57,11 +52,8 @@ def grid_fields(faces, z, radius, weights, length: float, window: int):
     cells = first[:, None] + jnp.arange(window)[None, :]  # [N, window]
     inside = cells < faces.shape[0] - 1
     cells = jnp.minimum(cells, faces.shape[0] - 2)
-    lower, upper = faces[cells], faces[cells + 1]
-    a = jnp.clip(lower - z[:, None], -radius[:, None], radius[:, None])
-    b = jnp.clip(upper - z[:, None], -radius[:, None], radius[:, None])
-    fraction = (radius[:, None] ** 2 * (b - a) - (b**3 - a**3) / 3.0) / (4.0 / 3.0
-                                                                        * radius[:, None] ** 3)
+    fraction = _slab_volume(z[:, None], radius[:, None], faces[cells], faces[cells + 1]) / (
+        4.0 / 3.0 * jnp.pi * radius[:, None] ** 3)
     fraction = jnp.where(inside, fraction, 0.0)
     sums = jax.vmap(lambda w: jnp.zeros(faces.shape[0] - 1, z.dtype).at[cells].add(
         w[:, None] * fraction))(weights)

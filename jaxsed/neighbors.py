@@ -36,8 +36,6 @@ class Grid:
                              f"length >= 3 × (largest diameter + skin) = {3 * cutoff:g} d")
         self.cell_width = length / self.n_cells
         self.cell_height = cutoff
-        self.nz = _KEY_SPACE // self.n_cells
-        """z-cells per column in the sort key; grains above nz × cell_height share the top cell."""
 
 
 def branch(cell_i, xl_i, z_i, cell_j, xl_j, z_j, cell_width, n_cells):
@@ -54,7 +52,7 @@ def _z_cell(z, cell_height, nz):
 def _candidates(p: Particles, cell_height: float, window: int):
     """Indices [N, 3·window] of the grains in the 3×3 cells around each grain, largest window."""
     n = p.count
-    nz = _KEY_SPACE // p.n_cells
+    nz = _KEY_SPACE // p.n_cells  # z-cells per column in the key; higher grains share the top one
     cz = _z_cell(p.z, cell_height, nz)
     keys = p.cell * nz + cz
     order = jnp.argsort(keys)
@@ -92,6 +90,11 @@ def build_table(p: Particles, cell_height: float, skin: float, window: int, capa
     return table[:, :capacity].T, largest_window, largest_count
 
 
+_build_table = jax.jit(build_table, static_argnums=(1, 2, 3, 4))
+_largest_window = jax.jit(lambda p, cell_height: _candidates(p, cell_height, 1)[1],
+                          static_argnums=1)
+
+
 def _remap_history(old_nbr, old_xi, new_nbr):
     """Carry each pair's tangential spring from its old slot to its new slot (0 for new pairs)."""
     n = old_nbr.shape[1]
@@ -105,7 +108,7 @@ def _slot_constants(p: Particles, nbr):
     valid = nbr < n
     j = jnp.where(valid, nbr, 0)
     radius = 0.5 * p.diameter
-    inv_mass = jnp.where(p.fixed, 0.0, 6.0 / (jnp.pi * p.diameter**3))
+    inv_mass = jnp.where(p.fixed, 0.0, 1.0 / p.mass)
     inv_sum = jnp.where(valid, inv_mass[None, :] + inv_mass[j], 1.0)
     return (jnp.where(valid, radius[None, :] + radius[j], 0.0),
             jnp.where(valid, jnp.sqrt(1.0 / inv_sum), 0.0))
@@ -137,14 +140,8 @@ def needs_rebuild(c: Contacts):
 def required_capacity(p: Particles, cell_height: float, skin: float) -> tuple[int, int]:
     """(window, neighbours): the largest cell window and neighbour count of this configuration."""
     window = max(int(_largest_window(p, cell_height)), 1)
-    _, _, count = jax.jit(build_table, static_argnums=(1, 2, 3, 4))(
-        p, cell_height, skin, window, max(3 * window, 1))
+    _, _, count = _build_table(p, cell_height, skin, window, 3 * window)
     return window, int(count)
-
-
-def _largest_window(p: Particles, cell_height: float) -> int:
-    _, largest = jax.jit(_candidates, static_argnums=(1, 2))(p, cell_height, 1)
-    return int(largest)
 
 
 def new_contacts(p: Particles, cell_height: float, skin: float, safety: float,
@@ -158,8 +155,7 @@ def new_contacts(p: Particles, cell_height: float, skin: float, safety: float,
     window = max(int(math.ceil(window * safety)) + 1, at_least[0])
     capacity = max(int(math.ceil(count * safety)) + 1, at_least[1])
     if n:
-        nbr, _, _ = jax.jit(build_table, static_argnums=(1, 2, 3, 4))(p, cell_height, skin,
-                                                                     window, capacity)
+        nbr, _, _ = _build_table(p, cell_height, skin, window, capacity)
     else:
         nbr = jnp.zeros((capacity, 0), jnp.int32)
     if previous is None:

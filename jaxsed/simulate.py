@@ -82,15 +82,13 @@ def run_chunk(scene: Scene, numerics: Numerics, state: SimState, n_steps, dt,
 
 def _sample(k, scene: Scene, state: SimState) -> dict:
     p = state.particles
-    mass = jnp.pi / 6.0 * p.diameter**3
     mobile = ~p.fixed
     n_mobile = jnp.maximum(jnp.sum(mobile), 1)
     if p.count:
-        n_contacts = contact_forces(k.contact, p, state.contacts, k.radius, k.inv_mass,
-                                    k.dt).n_contacts
+        n_contacts = contact_forces(k.contact, p, state.contacts, k.radius, k.dt).n_contacts
     else:
         n_contacts = jnp.zeros((), jnp.int32)
-    return dict(t=state.t, Q=jnp.sum(jnp.where(mobile, mass * p.vx, 0.0)) / scene.length,
+    return dict(t=state.t, Q=jnp.sum(jnp.where(mobile, p.mass * p.vx, 0.0)) / scene.length,
                 kinetic_energy=kinetic_energy(p) / (n_mobile * jnp.pi / 6.0),
                 max_overlap=state.max_overlap, n_contacts=n_contacts,
                 n_rebuilds=state.contacts.n_rebuilds)

@@ -12,6 +12,7 @@ from typing import Any
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 
 __all__ = ["Particles", "Contacts", "SimState", "ErrorCode", "describe_error"]
 
@@ -79,6 +80,11 @@ class Particles(eqx.Module):
     def x(self) -> jax.Array:
         """Absolute position along the periodic direction, in [0, length)."""
         return self.cell * self.cell_width + self.x_local
+
+    @property
+    def mass(self) -> jax.Array:
+        """Dry mass π d³/6 in ρ_p d³ (also the buoyant weight in ρ_p g̃ d³)."""
+        return jnp.pi / 6.0 * self.diameter**3
 
     @property
     def count(self) -> int:

@@ -25,7 +25,8 @@ from .neighbors import needs_rebuild, rebuild
 from .scene import Numerics, Scene
 from .state import ErrorCode, Particles, SimState
 
-__all__ = ["StepConstants", "make_constants", "time_step", "run_steps", "kinetic_energy"]
+__all__ = ["StepConstants", "make_constants", "time_step", "accelerations", "run_steps",
+           "kinetic_energy"]
 
 
 class StepConstants(eqx.Module):
@@ -72,7 +73,7 @@ def make_constants(scene: Scene, numerics: Numerics, p: Particles, dt,
     """Resolve masses, inertias and contact parameters for one chunk (inside jit)."""
     dtype = p.z.dtype
     radius = 0.5 * p.diameter
-    mass = jnp.pi / 6.0 * p.diameter**3
+    mass = p.mass
     inv_mass = jnp.where(p.fixed, 0.0, 1.0 / mass)
     inv_inertia = jnp.where(p.fixed | (not scene.rotation), 0.0, 10.0 / (mass * p.diameter**2))
     k_n = jnp.asarray(numerics.stiffness * MEAN_MASS, dtype)
@@ -81,6 +82,7 @@ def make_constants(scene: Scene, numerics: Numerics, p: Particles, dt,
         zeta=damping_ratio(scene.e, scene.clamp_normal).astype(dtype),
         gamma_const=jnp.asarray(DURAN_DAMPING, dtype) if scene.duran_constant_damping else None,
         k_t=scene.k_t_ratio * k_n, mu_c=scene.mu_c, gamma_t_ratio=scene.gamma_t_ratio,
+        sqrt_k_m_wall=jnp.where(p.fixed, 0.0, jnp.sqrt(k_n * mass)),
         tangential=scene.tangential, clamp_normal=scene.clamp_normal, rotation=scene.rotation)
     return StepConstants(dt=jnp.asarray(dt, dtype), radius=radius, mass=mass, inv_mass=inv_mass,
                          inv_inertia=inv_inertia, contact=contact,
@@ -96,6 +98,13 @@ def body_forces(k: StepConstants, vx, vz):
         fx = fx - k.damping * k.mass * vx
         fz = fz - k.damping * k.mass * vz
     return fx, fz
+
+
+def accelerations(k: StepConstants, p: Particles, c):
+    """(a_x, a_z, α, contact result) of all forces at p's positions and velocities."""
+    res = contact_forces(k.contact, p, c, k.radius, k.dt)
+    bx, bz = body_forces(k, p.vx, p.vz)
+    return (res.fx + bx) * k.inv_mass, (res.fz + bz) * k.inv_mass, res.torque * k.inv_inertia, res
 
 
 def _drift(p: Particles, dt, vx, vz):
@@ -133,11 +142,7 @@ def step(k: StepConstants, state: SimState) -> SimState:
     moved = eqx.tree_at(lambda q: (q.cell, q.x_local, q.z, q.vx, q.vz, q.omega), p,
                         (cell, x_local, z, vx + half * p.ax, vz + half * p.az,
                          omega + half * p.alpha))
-    res = contact_forces(k.contact, moved, c, k.radius, k.inv_mass, dt)
-    bx, bz = body_forces(k, moved.vx, moved.vz)
-    ax = (res.fx + bx) * k.inv_mass
-    az = (res.fz + bz) * k.inv_mass
-    alpha = res.torque * k.inv_inertia
+    ax, az, alpha, res = accelerations(k, moved, c)
     vx = vx + half * ax
     vz = vz + half * az
     omega = omega + half * alpha
@@ -188,6 +193,5 @@ def run_steps(k: StepConstants, state: SimState, n_steps) -> SimState:
 
 def kinetic_energy(p: Particles):
     """Translational + rotational kinetic energy of the mobile particles (dry masses)."""
-    mass = jnp.pi / 6.0 * p.diameter**3
-    rot = 0.1 * mass * p.diameter**2 * p.omega**2
-    return 0.5 * jnp.sum(jnp.where(p.fixed, 0.0, mass * (p.vx**2 + p.vz**2) + rot))
+    rot = 0.1 * p.diameter**2 * p.omega**2
+    return 0.5 * jnp.sum(jnp.where(p.fixed, 0.0, p.mass * (p.vx**2 + p.vz**2 + rot)))

@@ -7,11 +7,15 @@ import numpy as np
 import pytest
 
 import jaxsed as js
-from jaxsed.contact_law import (MEAN_MASS, contact_time_unclamped, damping_ratio,
-                                overlap_duration, restitution)
+from jaxsed.contact_law import MEAN_MASS, damping_ratio, overlap_duration, restitution
 from helpers import dt_of, trajectory
 
 K_N = 5000.0 * MEAN_MASS
+
+
+def contact_time_unclamped(k, m_red, gamma):
+    """Luding's contact time π / sqrt(k/m − (γ/2m)²) of MODEL.md 3.1, written out independently."""
+    return math.pi / math.sqrt(k / m_red - (gamma / (2.0 * m_red)) ** 2)
 PAIRS = {"equal": (1.0, False), "unequal": (0.8, False), "glued": (1.0, True)}
 
 
@@ -78,9 +82,10 @@ def test_table_values_of_model_3_1():
     assert contact_time_unclamped(K_N, m_red, gamma) == pytest.approx(0.0314, abs=1e-4)
 
 
+@pytest.mark.parametrize("clamped", [True, False])
 @pytest.mark.parametrize("e", [0.01, 0.135, 0.3, 0.9, 0.999])
-def test_damping_ratio_inverts_restitution(e):
-    assert float(restitution(damping_ratio(e))) == pytest.approx(e, rel=1e-9)
+def test_damping_ratio_inverts_restitution(e, clamped):
+    assert float(restitution(damping_ratio(e, clamped), clamped)) == pytest.approx(e, rel=1e-9)
 
 
 def _on_wall(vx, rotation, duration, mu_c=0.5):

@@ -4,8 +4,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsed.fields import cell_window, grid_fields, slab_overlap
+from jaxsed.fields import cell_window, grid_fields
 from jaxsed.fluid import stretched_faces
+
+
+def slab_overlap(z, radius, faces):
+    """Dense [N, cells] sphere–slab volumes, MODEL.md 5.1 written out independently."""
+    a = np.clip(np.asarray(faces)[None, :-1] - np.asarray(z)[:, None], -radius[:, None],
+                radius[:, None])
+    b = np.clip(np.asarray(faces)[None, 1:] - np.asarray(z)[:, None], -radius[:, None],
+                radius[:, None])
+    return np.pi * (radius[:, None] ** 2 * (b - a) - (b**3 - a**3) / 3.0)
 
 
 @pytest.fixture
@@ -24,8 +33,8 @@ def test_windowed_fields_equal_the_dense_overlap(grains):
     volume = 4.0 / 3.0 * np.pi * radius**3
     weights = jnp.stack([volume, 2.0 * jnp.ones_like(z), z])
     fields = grid_fields(faces, z, radius, weights, length, cell_window(faces, 1.2))
-    dense = slab_overlap(z, radius, faces) / volume[:, None]  # [N, cells] volume fractions
-    expected = (weights @ dense) / (length * jnp.diff(faces))
+    dense = slab_overlap(z, np.asarray(radius), faces) / np.asarray(volume)[:, None]
+    expected = (np.asarray(weights) @ dense) / (length * np.diff(np.asarray(faces)))
     np.testing.assert_allclose(fields, expected, rtol=1e-10, atol=1e-13)
 
 

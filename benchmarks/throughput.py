@@ -7,8 +7,9 @@ The large bed is the paper's: L = 1181 d, 12.7 particles per unit length (≈ 15
 built by settling an 1181/11 d bed and tiling it 11 times (jaxsed.bed.tile). The small one has
 L = 100 d. Each bed is "shaken": every mobile grain gets a random kick (v_x ~ N(0, 0.5),
 v_z ~ U(0, 1)) so that contacts open and close and the neighbour table is rebuilt, then runs under
-gravity. Reported: compile time, particle-steps/s after warm-up (median of repeats), rebuilds, peak
-resident memory. Results go to benchmarks/results/throughput-<date>.json with machine and versions.
+gravity. Reported: compile time (first call minus a timed chunk), particle-steps/s after warm-up
+(median of repeats), rebuilds, peak resident memory. Results go to
+benchmarks/results/throughput-<date>.json with machine and versions.
 """
 
 from __future__ import annotations
@@ -66,11 +67,9 @@ def measure(size: str, dtype: str, steps: int, repeats: int) -> dict:
     n = jnp.asarray(steps, jnp.int32)
 
     tic = time.perf_counter()
-    compiled = run_chunk.lower(arr, numerics, state, n, dt).compile() \
-        if hasattr(run_chunk, "lower") else None
-    compile_time = time.perf_counter() - tic
-    out, _ = run_chunk(arr, numerics, state, n, dt)  # warm-up (and compile if not lowered)
+    out, _ = run_chunk(arr, numerics, state, n, dt)  # compiles, then runs the chunk once
     jax.block_until_ready(out)
+    first_call = time.perf_counter() - tic
     rates, rebuilds = [], []
     for r in range(repeats):
         start = shaken(scene, numerics, bed, seed=2 + r)
@@ -82,7 +81,7 @@ def measure(size: str, dtype: str, steps: int, repeats: int) -> dict:
         assert int(out.error) == 0, js.state.describe_error(int(out.error))
         rates.append(state.particles.count * steps / elapsed)
         rebuilds.append(int(out.contacts.n_rebuilds) - before)
-    del compiled
+    compile_time = first_call - state.particles.count * steps / statistics.median(rates)
     return dict(size=size, dtype=dtype, particles=state.particles.count, length=length,
                 steps=steps, dt=float(dt), particle_steps_per_second=statistics.median(rates),
                 all_rates=rates, rebuilds_per_run=rebuilds, compile_seconds=compile_time,

@@ -16,10 +16,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .coupling import new_column
+from .fields import bed_surface
+from .fluid import FluidGrid
 from .neighbors import Grid, new_contacts
 from .scene import Numerics, Scene
 from .state import Particles, SimState
-from .step import accelerations, make_constants, scene_arrays, time_step
+from .step import _update_fluid, accelerations, make_constants, scene_arrays, time_step
 
 __all__ = ["init_particles", "init", "settle", "tile", "glued_row", "SETTLED_KINETIC_ENERGY"]
 
@@ -50,11 +53,14 @@ def _as_1d(name: str, value, n: int | None, default: float | None = None) -> np.
 
 
 def init_particles(scene: Scene, numerics: Numerics | None = None, x=None, z=None, vx=None,
-                   vz=None, omega=None, diameter=None, fixed=None, seed: int = 0) -> SimState:
+                   vz=None, omega=None, diameter=None, fixed=None, seed: int = 0,
+                   fluid_surface: float | None = None) -> SimState:
     """A `SimState` from explicit particles (any count, zero included; no bed is built).
 
     Arrays are 1-D of equal length (in d, sqrt(g̃ d), sqrt(g̃/d)); velocities and ω default to 0,
     diameters to 1, `fixed` (glued) to False. x is wrapped into [0, length).
+    With `scene.fluid` the column starts at rest, or, given `fluid_surface`, with u = 0 below it
+    and the particle-free profile of τ = Θ over a smooth wall at that height above it.
     """
     numerics = Numerics() if numerics is None else numerics
     x = _as_1d("x", [] if x is None else x, None)
@@ -92,21 +98,70 @@ def init_particles(scene: Scene, numerics: Numerics | None = None, x=None, z=Non
                      t=jnp.zeros((), jnp.float64), key=jax.random.key(seed),
                      error=jnp.zeros((), jnp.int32), error_particle=jnp.full((), -1, jnp.int32),
                      error_time=jnp.full((), jnp.nan, jnp.float64),
-                     max_overlap=jnp.zeros((), dtype))
+                     max_overlap=jnp.zeros((), dtype), bottom_impulse=jnp.zeros((), jnp.float64))
+    if scene.fluid:
+        return with_fluid(scene, numerics, state, fluid_surface)
     return with_accelerations(scene, numerics, state)
+
+
+def with_fluid(scene: Scene, numerics: Numerics, state: SimState, surface: float | None,
+               relax: bool = False) -> SimState:
+    """`state` with a new fluid column (MODEL.md 2.2, 5.4): uniform cells of Numerics.fluid_dz up
+    to `fluid_uniform` above `surface` (or above the highest grain), stretched up to
+    `fluid_height` above the highest grain; u = 0 below `surface` and the particle-free profile
+    above it (at rest if `surface` is None). One fluid update makes τ_f consistent at once; with
+    `relax`, RELAX_UPDATES implicit steps of Δt_f = RELAX_DT bring the fluid to its steady state
+    over the frozen grains first."""
+    p = state.particles
+    top = float(jnp.max(p.z + 0.5 * p.diameter)) if p.count else 0.0
+    base = top if surface is None else surface
+    grid = FluidGrid.covering(numerics.fluid_dz, base + numerics.fluid_uniform,
+                              max(top, base) + numerics.fluid_height, numerics.fluid_stretch)
+    max_d = float(jnp.max(p.diameter)) if p.count else 1.0
+    column = new_column(grid, jnp.dtype(numerics.dtype), max_d, scene.theta, scene.nu,
+                        scene.rho_f, surface, scene.turbulence)
+    state = eqx.tree_at(lambda s: s.fluid, state, column, is_leaf=lambda x: x is None)
+    scene_arr = scene_arrays(scene, numerics.dtype)
+    if relax:
+        state = _fluid_updates(scene_arr, numerics, state,
+                               jnp.asarray(RELAX_DT / numerics.fluid_every, numerics.dtype),
+                               RELAX_UPDATES)
+    dt = time_step(scene, numerics, float(jnp.min(p.diameter)) if p.count else 1.0)
+    state = _fluid_updates(scene_arr, numerics, state, jnp.asarray(dt, numerics.dtype), 1)
+    return with_accelerations(scene, numerics, state)
+
+
+RELAX_DT = 1e3
+"""Δt_f of the fluid relaxation over a frozen bed (implicit, so any step is stable: each update
+is then one Picard sweep of the steady problem)."""
+RELAX_UPDATES = 300
+"""Fluid updates of the relaxation (the slowest mode decays by ≈ 3 % per update: 300 leave ≈ 1e-5)."""
+
+
+@eqx.filter_jit
+def _fluid_updates(scene: Scene, numerics: Numerics, state: SimState, dt, n: int) -> SimState:
+    """`n` fluid updates over the frozen grains with the run's Δt_f = fluid_every · `dt`."""
+    k = make_constants(scene, numerics, state.particles, dt)
+    impulse = state.bottom_impulse
+    state = jax.lax.fori_loop(0, n, lambda _, s: _update_fluid(k, s), state)
+    # nothing is transmitted before t = 0, and the adjustment is not a fluid acceleration
+    return eqx.tree_at(lambda s: (s.bottom_impulse, s.fluid.du_dt), state,
+                       (impulse, jnp.zeros_like(state.fluid.du_dt)))
 
 
 def with_accelerations(scene: Scene, numerics: Numerics, state: SimState) -> SimState:
     """Set the accelerations that velocity Verlet carries from the current positions/velocities."""
     if state.particles.count == 0:
         return state
+    if state.fluid is None:
+        scene = scene.replace(fluid=False)
     return _with_accelerations(scene_arrays(scene, numerics.dtype), numerics, state)
 
 
 @eqx.filter_jit
 def _with_accelerations(scene: Scene, numerics: Numerics, state: SimState) -> SimState:
-    ax, az, alpha, _ = accelerations(make_constants(scene, numerics, state.particles, 0.0),
-                                     state.particles, state.contacts)
+    ax, az, alpha, *_ = accelerations(make_constants(scene, numerics, state.particles, 0.0),
+                                      state.particles, state.contacts, state.fluid)
     return eqx.tree_at(lambda s: (s.particles.ax, s.particles.az, s.particles.alpha), state,
                        (ax, az, alpha))
 
@@ -151,8 +206,13 @@ def _lattice(length: float, count: int, polydispersity: float, z_start: float,
 
 
 def init(scene: Scene, numerics: Numerics | None = None, seed: int = 0,
-         max_settle_time: float = 400.0, settle_friction: float = 0.0) -> SimState:
+         max_settle_time: float = 400.0, settle_friction: float = 0.0,
+         relax_fluid: bool = True) -> SimState:
     """A settled bed for `scene`: glued row + N = bed_layers × length grains at rest, t = 0.
+
+    With a fluid (MODEL.md 2.2): u = 0 below the bed surface (`fields.bed_surface`), the
+    particle-free profile of τ = Θ above it, then (`relax_fluid`) the fluid relaxed to its steady
+    state over the still-frozen bed, so that the run starts from Θ switched on over a static bed.
 
     The grains are deposited with contact friction `settle_friction` (default 0: a dense random
     packing, interior φ ≈ 0.575 like the quasistatic bed φ ≈ 0.58 of PD18-PRF; with μ_c = 0.5 it
@@ -168,7 +228,8 @@ def init(scene: Scene, numerics: Numerics | None = None, seed: int = 0,
     xm, zm = _lattice(scene.length, n_mobile, scene.polydispersity,
                       1.5 * (1.0 + scene.polydispersity) + 0.05, rng)
     state = init_particles(
-        scene, numerics, x=np.concatenate([xg, xm]), z=np.concatenate([0.5 * dg, zm]),
+        scene.replace(fluid=False), numerics, x=np.concatenate([xg, xm]),
+        z=np.concatenate([0.5 * dg, zm]),
         diameter=np.concatenate([dg, dm]),
         fixed=np.concatenate([np.ones(xg.size, bool), np.zeros(n_mobile, bool)]), seed=seed)
     # the loose lattice has few neighbours: size the table for the packing it becomes instead of
@@ -180,7 +241,11 @@ def init(scene: Scene, numerics: Numerics | None = None, seed: int = 0,
     # frictionless grains pack densely but then creep like a liquid; friction stops the creep
     state = settle(scene, numerics, state, max_settle_time, friction=settle_friction,
                    until=DENSE_KINETIC_ENERGY)
-    return settle(scene, numerics, state, max_settle_time)
+    state = settle(scene, numerics, state, max_settle_time)
+    if scene.fluid:
+        state = with_fluid(scene, numerics, state, bed_surface(state, scene.length),
+                           relax=relax_fluid)
+    return state
 
 
 def settle(scene: Scene, numerics: Numerics, state: SimState, max_time: float = 400.0,
@@ -232,7 +297,7 @@ def tile(scene: Scene, numerics: Numerics, state: SimState, copies: int) -> SimS
     x = np.asarray(p.cell, np.float64) * p.cell_width + np.asarray(p.x_local, np.float64)
     shifts = np.repeat(np.arange(copies) * tile_length, n)
     rep = lambda a: np.tile(np.asarray(a, np.float64), copies)  # noqa: E731
-    tiled = init_particles(scene, numerics, x=rep(x) + shifts, z=rep(p.z), vx=rep(p.vx),
+    tiled = init_particles(scene.replace(fluid=False), numerics, x=rep(x) + shifts, z=rep(p.z), vx=rep(p.vx),
                            vz=rep(p.vz), omega=rep(p.omega), diameter=rep(p.diameter),
                            fixed=np.tile(np.asarray(p.fixed), copies))
     # the partner of slot (i, k) in copy m lies in copy m + (−1, 0 or +1 if the pair wraps)
@@ -249,4 +314,7 @@ def tile(scene: Scene, numerics: Numerics, state: SimState, copies: int) -> SimS
                             jnp.tile(c.xi_wall, copies)))
     contacts = new_contacts(tiled.particles, c.cell_height, c.skin, numerics.capacity_safety,
                             previous=previous)
-    return with_accelerations(scene, numerics, eqx.tree_at(lambda s: s.contacts, tiled, contacts))
+    # the column is per unit bed area: the tiled bed has the same one
+    tiled = eqx.tree_at(lambda s: (s.contacts, s.fluid), tiled, (contacts, state.fluid),
+                        is_leaf=lambda x: x is None)
+    return with_accelerations(scene, numerics, tiled)

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["volume_fraction", "grid_fields", "cell_window"]
+__all__ = ["volume_fraction", "grid_fields", "cell_window", "bed_surface"]
 
 
 def _slab_volume(z, radius, lower, upper):
@@ -58,3 +58,16 @@ def grid_fields(faces, z, radius, weights, length: float, window: int):
     sums = jax.vmap(lambda w: jnp.zeros(faces.shape[0] - 1, z.dtype).at[cells].add(
         w[:, None] * fraction))(weights)
     return sums / (length * jnp.diff(faces))
+
+
+def bed_surface(state, length: float, dz: float = 0.05) -> float:
+    """Height of the bed surface: the highest bin where φ ≥ φ_b/2, with φ_b the median volume
+    fraction of the bed's interior (bins 1.5 d above the wall to 60 % of the packing height).
+    The fluid starts from the particle-free profile above it (MODEL.md 2.2)."""
+    z, phi = (np.asarray(a) for a in volume_fraction(state, length, dz))
+    packed = z[phi > 0.1]
+    if packed.size == 0:
+        return 0.0
+    interior = (z > 1.5) & (z < 0.6 * packed.max())
+    phi_b = float(np.median(phi[interior])) if interior.any() else float(phi.max())
+    return float(z[phi >= 0.5 * phi_b].max() + 0.5 * dz)

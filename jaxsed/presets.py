@@ -6,9 +6,11 @@ where transport is sustained. They are starting points, not measured thresholds.
 
 from __future__ import annotations
 
+import math
+
 from .scene import Scene
 
-__all__ = ["names", "get", "describe"]
+__all__ = ["names", "get", "describe", "rough_threshold"]
 
 _PRESETS: dict[str, tuple[dict, str]] = {
     "viscous-bedload": (
@@ -51,3 +53,19 @@ def _lookup(name: str):
     if name not in _PRESETS:
         raise ValueError(f"unknown preset {name!r}: choose one of {names()}")
     return _PRESETS[name]
+
+
+def rough_threshold(s: float, Ga: float) -> float:
+    """A rough cessation threshold Θ_t(s, Ga) for choosing transport stages — not a measurement.
+
+    MODEL.md 8.4 (classical values, [L]): viscous (Ga ≤ 1) Θ_t ≈ 0.12 (the drag on a surface grain
+    in a viscous shear flow scales with Θ alone, whatever s); turbulent bedload (s ≲ 10, Ga ≥ 20)
+    ≈ 0.03; aeolian saltation (s ≳ 100, Ga ≥ 20) ≈ 0.006. Interpolated in log Ga between 1 and 20
+    and in log s between 10 and 100.
+    """
+    if not (s > 1 and Ga > 0):
+        raise ValueError(f"rough_threshold: need s > 1 and Ga > 0, got s={s!r}, Ga={Ga!r}")
+    frac_s = min(max(math.log(s / 10.0) / math.log(10.0), 0.0), 1.0)
+    turbulent = math.exp((1 - frac_s) * math.log(0.03) + frac_s * math.log(0.006))
+    frac_ga = min(max(math.log(Ga) / math.log(20.0), 0.0), 1.0)
+    return math.exp((1 - frac_ga) * math.log(0.12) + frac_ga * math.log(turbulent))

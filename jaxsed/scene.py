@@ -75,6 +75,9 @@ class Scene(eqx.Module):
     """Rotational degree of freedom ω about y (False: ω ≡ 0, no torques computed)."""
     tangential: str = eqx.field(static=True, default="spring")
     """Tangential contact law: "spring" (Cundall–Strack, static friction) or "viscous" (Luding)."""
+    fluid_stress_exponent: float = eqx.field(static=True, default=1.0)
+    """a of the (1 − φ)^a factor of the fluid stress τ_f (MODEL.md 5.2): 1 = the corrected model
+    of PD18-PRF (default), 0 = D12 as re-implemented."""
     clamp_normal: bool = eqx.field(static=True, default=True)
     """Clamp the normal force at zero (no adhesion); γ_n is then chosen for the clamped law."""
     duran_constant_damping: bool = eqx.field(static=True, default=False)
@@ -96,6 +99,8 @@ class Scene(eqx.Module):
                      f"length >= {min_length:g} d (three neighbour cells of the largest pair)")
         _check_range("bed_layers", self.bed_layers, 1.0, 1000.0, False, False,
                      "1 <= bed_layers <= 1000")
+        _check_range("fluid_stress_exponent", self.fluid_stress_exponent, 0.0, 1.0, False, False,
+                     "0 <= fluid_stress_exponent <= 1")
         if self.tangential not in TANGENTIAL_LAWS:
             raise ValueError(f"Scene.tangential = {self.tangential!r} is invalid: allowed values "
                              f"are {TANGENTIAL_LAWS}")
@@ -155,6 +160,17 @@ class Numerics(eqx.Module):
     chunk (the driver grows the buffers by itself), so the default headroom is small."""
     max_overlap: float = eqx.field(static=True, default=0.35)
     """Overlap (in d) beyond which the run stops with a SimulationError."""
+    fluid_every: int = eqx.field(static=True, default=10)
+    """DEM steps per implicit fluid update (MODEL.md 5.5; 1 = most faithful, 10 = default)."""
+    fluid_dz: float = eqx.field(static=True, default=0.05)
+    """Fluid cell height in d from the wall to `fluid_uniform` above the bed surface."""
+    fluid_uniform: float = eqx.field(static=True, default=3.0)
+    """Height above the bed surface (d) up to which the fluid grid is uniform."""
+    fluid_stretch: float = eqx.field(static=True, default=1.05)
+    """Growth factor of each fluid cell over the one below, above the uniform part (≤ 1.2)."""
+    fluid_height: float = eqx.field(static=True, default=500.0)
+    """Height of the fluid grid's top above the highest grain (d, ≥ 10). Cells are logarithmic
+    up there (≈ 50 more per decade), and when a grain reaches the top the grid grows by itself."""
 
     def __check_init__(self):
         if self.dtype not in DTYPES:
@@ -166,9 +182,18 @@ class Numerics(eqx.Module):
                   ("stiffness", self.stiffness, 1e-300, "stiffness > 0"),
                   ("skin", self.skin, 0.01, "skin >= 0.01"),
                   ("capacity_safety", self.capacity_safety, 1.0, "capacity_safety >= 1"),
-                  ("max_overlap", self.max_overlap, 1e-6, "0 < max_overlap < 1"))
+                  ("max_overlap", self.max_overlap, 1e-6, "0 < max_overlap < 1"),
+                  ("fluid_every", self.fluid_every, 1, "fluid_every >= 1 (an integer)"),
+                  ("fluid_dz", self.fluid_dz, 1e-4, "0.0001 <= fluid_dz <= 0.5"),
+                  ("fluid_uniform", self.fluid_uniform, 0.0, "fluid_uniform >= 0"),
+                  ("fluid_stretch", self.fluid_stretch, 1.0, "1 <= fluid_stretch <= 1.2"),
+                  ("fluid_height", self.fluid_height, 10.0, "fluid_height >= 10"))
         for name, value, lo, allowed in checks:
-            if not (math.isfinite(value) and value >= lo) or (name == "max_overlap" and value >= 1):
+            too_high = ((name == "max_overlap" and value >= 1)
+                        or (name == "fluid_dz" and value > 0.5)
+                        or (name == "fluid_stretch" and value > 1.2)
+                        or (name == "fluid_every" and value != int(value)))
+            if not (math.isfinite(value) and value >= lo) or too_high:
                 raise ValueError(f"Numerics.{name} = {value!r} is invalid: allowed is {allowed}")
 
     def replace(self, **changes) -> "Numerics":

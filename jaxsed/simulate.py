@@ -22,6 +22,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .contacts import contact_forces
+from .coupling import extend_column
 from .neighbors import new_contacts, required_capacity
 from .scene import Numerics, Scene
 from .state import ErrorCode, SimState, describe_error
@@ -31,7 +32,8 @@ __all__ = ["simulate", "Solution", "SimulationError", "run_chunk"]
 
 log = logging.getLogger("jaxsed")
 
-SAMPLE_FIELDS = ("t", "Q", "kinetic_energy", "max_overlap", "n_contacts", "n_rebuilds")
+SAMPLE_FIELDS = ("t", "Q", "kinetic_energy", "max_overlap", "n_contacts", "n_rebuilds",
+                 "bottom_impulse")
 
 
 class SimulationError(RuntimeError):
@@ -57,7 +59,9 @@ class Solution:
     """Final state (continue from it)."""
     samples: dict[str, np.ndarray]
     """Time series, one entry per save: t, Q (ρ_p d sqrt(g̃ d)), kinetic_energy (per mobile particle,
-    in m̄ g̃ d), max_overlap (largest since the previous sample, in d), n_contacts, n_rebuilds."""
+    in m̄ g̃ d), max_overlap (largest since the previous sample, in d), n_contacts, n_rebuilds,
+    bottom_impulse (SimState.bottom_impulse) and bottom_stress (its rate per bed length over the
+    interval since the previous sample, in ρ_p g̃ d: Θ in a steady state)."""
     status: int
     """ErrorCode bits of the final state; 0 = completed."""
     n_steps: int
@@ -91,7 +95,7 @@ def _sample(k, scene: Scene, state: SimState) -> dict:
     return dict(t=state.t, Q=jnp.sum(jnp.where(mobile, p.mass * p.vx, 0.0)) / scene.length,
                 kinetic_energy=kinetic_energy(p) / (n_mobile * jnp.pi / 6.0),
                 max_overlap=state.max_overlap, n_contacts=n_contacts,
-                n_rebuilds=state.contacts.n_rebuilds)
+                n_rebuilds=state.contacts.n_rebuilds, bottom_impulse=state.bottom_impulse)
 
 
 def _check_state(state: SimState, numerics: Numerics):
@@ -99,6 +103,17 @@ def _check_state(state: SimState, numerics: Numerics):
     if dtype != jnp.dtype(numerics.dtype):
         raise ValueError(f"Numerics.dtype = {numerics.dtype!r} does not match the state's dtype "
                          f"{dtype}; build the state with the same Numerics")
+
+
+def grow_fluid(scene: Scene, state: SimState, numerics: Numerics, failed: SimState) -> SimState:
+    """`state` with a fluid grid reaching `fluid_height` above the highest grain of `failed`
+    (where FLUID_TOP was raised); the old cells are kept as they are."""
+    p = failed.particles
+    top = float(jnp.max(p.z + 0.5 * p.diameter)) + numerics.fluid_height
+    column = extend_column(state.fluid, top, scene.theta, scene.nu, scene.rho_f, scene.turbulence)
+    log.info("jaxsed: fluid grid grown from top %.4g (%d cells) to %.4g (%d cells); chunk re-run",
+             state.fluid.grid.top, state.fluid.grid.n_cells, column.grid.top, column.grid.n_cells)
+    return eqx.tree_at(lambda s: s.fluid, state, column)
 
 
 def grow_capacity(state: SimState, numerics: Numerics, code: int,
@@ -128,7 +143,10 @@ def run_checked(scene_arr: Scene, numerics: Numerics, state: SimState, n: int, d
                                       jnp.asarray(dt, numerics.dtype), damping)
         code = int(jax.device_get(new_state.error))
         if code & ErrorCode.CAPACITY and not code & ~ErrorCode.CAPACITY:
-            state = grow_capacity(state, numerics, code, failed=new_state)
+            if code & ErrorCode.FLUID_TOP:
+                state = grow_fluid(scene_arr, state, numerics, new_state)
+            if code & (ErrorCode.NEIGHBOR_OVERFLOW | ErrorCode.WINDOW_OVERFLOW):
+                state = grow_capacity(state, numerics, code, failed=new_state)
             continue
         return new_state, sample, code
 
@@ -147,9 +165,9 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
         raise ValueError(f"duration = {duration!r} is invalid: allowed is duration >= 0")
     if save_every is not None and not (math.isfinite(save_every) and save_every > 0):
         raise ValueError(f"save_every = {save_every!r} is invalid: allowed is save_every > 0")
-    if scene.fluid and state.particles.count and state.fluid is None:
-        raise NotImplementedError(
-            "the fluid coupling is not implemented yet (issue 3): use Scene(fluid=False)")
+    if scene.fluid and state.fluid is None:
+        raise ValueError("Scene.fluid = True but the state has no fluid column: build the state "
+                         "with js.init / js.init_particles from a scene with fluid=True")
     p = state.particles
     dt = time_step(scene, numerics, float(jnp.min(p.diameter)) if p.count else 1.0)
     n_total = int(round(duration / dt))
@@ -161,6 +179,7 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
     bar = tqdm(total=n_total * dt, unit="t", disable=not show, desc="jaxsed",
                bar_format="{l_bar}{bar}| t={n:.1f}/{total:.1f} [{elapsed}<{remaining}{postfix}]")
     samples, code, done = [], 0, 0
+    t0, impulse0 = jax.device_get((state.t, state.bottom_impulse))
     start = time.perf_counter()
     with bar:
         while done < n_total:
@@ -175,6 +194,10 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
             bar.set_postfix_str(f"{p.count * n / (time.perf_counter() - tic):.3g} particle-steps/s")
     wall = time.perf_counter() - start
     stacked = {name: np.asarray([s[name] for s in samples]) for name in SAMPLE_FIELDS}
+    previous = np.concatenate([[float(impulse0)], stacked["bottom_impulse"][:-1]])
+    elapsed = np.diff(np.concatenate([[float(t0)], stacked["t"]]))
+    stacked["bottom_stress"] = (stacked["bottom_impulse"] - previous) / np.where(
+        elapsed > 0, elapsed, np.nan) / scene.length
     if code and throw:
         raise SimulationError.from_state(state)
     return Solution(state=state, samples=stacked, status=code, n_steps=done, dt=dt,

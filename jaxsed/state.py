@@ -8,13 +8,13 @@ spacing of 1.2e-4 d, ≈ 10 % of a typical overlap — ../shared/PERF.md).
 
 from __future__ import annotations
 
-from typing import Any
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Particles", "Contacts", "SimState", "ErrorCode", "describe_error"]
+from .fluid import FluidGrid
+
+__all__ = ["Particles", "Contacts", "FluidColumn", "SimState", "ErrorCode", "describe_error"]
 
 
 class ErrorCode:
@@ -30,9 +30,11 @@ class ErrorCode:
     """An overlap exceeded Numerics.max_overlap."""
     BELOW_WALL = 16
     """A mobile particle's centre went below the bottom wall z = 0."""
+    FLUID_TOP = 32
+    """A particle reached the top of the fluid grid."""
 
-    CAPACITY = NEIGHBOR_OVERFLOW | WINDOW_OVERFLOW
-    """Bits the driver repairs by itself: grow the buffers and re-run the chunk."""
+    CAPACITY = NEIGHBOR_OVERFLOW | WINDOW_OVERFLOW | FLUID_TOP
+    """Bits the driver repairs by itself: grow the buffers / the fluid grid, re-run the chunk."""
 
 
 _ERROR_TEXT = {
@@ -44,6 +46,8 @@ _ERROR_TEXT = {
                         "speeds; raise Numerics.stiffness (and the step shrinks with it)"),
     ErrorCode.BELOW_WALL: ("a particle passed through the bottom wall: impacts too violent for "
                            "the stiffness or the step; raise Numerics.stiffness or dt_fraction"),
+    ErrorCode.FLUID_TOP: "a particle reached the top of the fluid grid (grown and retried "
+                         "automatically)",
 }
 
 
@@ -124,13 +128,29 @@ class Contacts(eqx.Module):
         return self.nbr.shape[0]
 
 
+class FluidColumn(eqx.Module):
+    """The horizontally averaged fluid (MODEL.md 5): cell-centred u_x on a static `FluidGrid`."""
+
+    u: jax.Array
+    """[M] fluid velocity u_x at the cell centres."""
+    tau: jax.Array
+    """[M+1] fluid shear stress τ_f at the faces from the last update (wall face first)."""
+    du_dt: jax.Array
+    """[M] ∂u_x/∂t over the last update (drives the added-mass force, MODEL.md 4.4)."""
+    since_update: jax.Array
+    """int32 DEM steps since the last fluid update (the update is due at Numerics.fluid_every)."""
+    grid: FluidGrid = eqx.field(static=True)
+    window: int = eqx.field(static=True)
+    """Cells the largest sphere can overlap (static window of `fields.grid_fields`)."""
+
+
 class SimState(eqx.Module):
     """Everything needed to continue a run exactly."""
 
     particles: Particles
     contacts: Contacts
-    fluid: Any
-    """Fluid column state (None for a dry scene)."""
+    fluid: FluidColumn | None
+    """Fluid column (None for a dry scene)."""
     t: jax.Array
     """float64 simulated time in sqrt(d/g̃)."""
     key: jax.Array
@@ -143,3 +163,7 @@ class SimState(eqx.Module):
     """float64 time of the first error (NaN if none)."""
     max_overlap: jax.Array
     """Largest overlap seen since the last sample (in d)."""
+    bottom_impulse: jax.Array
+    """float64 ∫ F_bottom dt since t = 0: time integral of the horizontal force (ρ_p g̃ d³) that
+    the mobile grains and the fluid exert on the glued grains and the wall. Its rate is the stress
+    the bed passes to the bottom (τ·L in a steady state): a momentum-balance readout."""

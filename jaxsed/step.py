@@ -7,8 +7,9 @@ The loop is two nested `while_loop`s: the inner one steps while the Verlet list 
 one rebuilds it. Leaving the inner loop for a rebuild is cheaper on CPU than a `cond` in every step
 (../shared/PERF.md), and the loop stops at the first error so the state shows where it went wrong.
 
-Forces that are not contacts come from `body_forces` (gravity and buoyancy now; the fluid coupling
-adds drag and the ∂τ_f/∂z force there) and the effective mass from `make_constants`.
+Forces that are not contacts come from `body_forces` (buoyant weight; drag, ∂τ_f/∂z and added
+mass from `coupling.fluid_forces`) and the effective mass from `make_constants`. With a fluid, the
+inner loop also stops every `Numerics.fluid_every` steps for one implicit fluid update.
 """
 
 from __future__ import annotations
@@ -21,9 +22,10 @@ import jax.numpy as jnp
 
 from .contact_law import DURAN_DAMPING, MEAN_MASS, damping_ratio, force_duration
 from .contacts import ContactParams, contact_forces
+from .coupling import FluidForcing, fluid_forces, update_fluid
 from .neighbors import needs_rebuild, rebuild
 from .scene import Numerics, Scene
-from .state import ErrorCode, Particles, SimState
+from .state import ErrorCode, FluidColumn, Particles, SimState
 
 __all__ = ["StepConstants", "make_constants", "time_step", "accelerations", "run_steps",
            "kinetic_energy"]
@@ -40,6 +42,8 @@ class StepConstants(eqx.Module):
     """1/m_eff for mobile particles (added mass included when switched on), 0 for glued ones."""
     inv_inertia: jax.Array
     contact: ContactParams
+    fluid: FluidForcing | None
+    """Fluid constants, None for a dry scene (no fluid term is traced)."""
     max_overlap: float = eqx.field(static=True)
     gravity: bool = eqx.field(static=True)
     damping: float | None = eqx.field(static=True)
@@ -65,7 +69,17 @@ def time_step(scene: Scene, numerics: Numerics, min_diameter: float) -> float:
     else:
         zeta = float(damping_ratio(float(scene.e), scene.clamp_normal))
     t_c = min(math.pi, float(force_duration(zeta, scene.clamp_normal))) * math.sqrt(m_red / k_n)
-    return t_c / numerics.dt_fraction
+    dt = t_c / numerics.dt_fraction
+    if scene.fluid:
+        dt = min(dt, 0.1 * drag_time(scene, min_diameter))
+    return dt
+
+
+def drag_time(scene: Scene, diameter: float) -> float:
+    """Viscous drag response time of a grain, effective mass included (MODEL.md 6):
+    τ_p = (1 + C_m/s) sqrt(s) Ga (d_n/d)² / 18."""
+    s, ga = float(scene.s), float(scene.Ga)
+    return (1.0 + (0.5 / s if scene.added_mass else 0.0)) * math.sqrt(s) * ga * diameter**2 / 18.0
 
 
 def make_constants(scene: Scene, numerics: Numerics, p: Particles, dt,
@@ -74,7 +88,17 @@ def make_constants(scene: Scene, numerics: Numerics, p: Particles, dt,
     dtype = p.z.dtype
     radius = 0.5 * p.diameter
     mass = p.mass
-    inv_mass = jnp.where(p.fixed, 0.0, 1.0 / mass)
+    fluid = None
+    if scene.fluid:
+        fluid = FluidForcing(
+            nu=scene.nu, rho_f=scene.rho_f, theta=scene.theta,
+            added_mass=0.5 * scene.rho_f if scene.added_mass else None,
+            dt_fluid=jnp.asarray(dt, dtype) * numerics.fluid_every, every=numerics.fluid_every,
+            length=scene.length, exponent=scene.fluid_stress_exponent,
+            turbulence=scene.turbulence)
+    effective = mass if fluid is None or fluid.added_mass is None else mass * (
+        1.0 + fluid.added_mass)
+    inv_mass = jnp.where(p.fixed, 0.0, 1.0 / effective)
     inv_inertia = jnp.where(p.fixed | (not scene.rotation), 0.0, 10.0 / (mass * p.diameter**2))
     k_n = jnp.asarray(numerics.stiffness * MEAN_MASS, dtype)
     contact = ContactParams(
@@ -85,26 +109,35 @@ def make_constants(scene: Scene, numerics: Numerics, p: Particles, dt,
         sqrt_k_m_wall=jnp.where(p.fixed, 0.0, jnp.sqrt(k_n * mass)),
         tangential=scene.tangential, clamp_normal=scene.clamp_normal, rotation=scene.rotation)
     return StepConstants(dt=jnp.asarray(dt, dtype), radius=radius, mass=mass, inv_mass=inv_mass,
-                         inv_inertia=inv_inertia, contact=contact,
+                         inv_inertia=inv_inertia, contact=contact, fluid=fluid,
                          max_overlap=numerics.max_overlap, gravity=scene.gravity,
                          damping=damping)
 
 
-def body_forces(k: StepConstants, vx, vz):
-    """Non-contact forces: buoyant weight −m g̃ ẑ (MODEL.md 4.1), and settling damping if on."""
-    fx = jnp.zeros_like(vx)
-    fz = -k.mass if k.gravity else jnp.zeros_like(vz)
+def body_forces(k: StepConstants, p: Particles, fluid: FluidColumn | None):
+    """Non-contact forces: buoyant weight −m g̃ ẑ (MODEL.md 4.1), the fluid's forces (drag, F_A,
+    added mass; `coupling.fluid_forces`) and the settling damping if on."""
+    fx = jnp.zeros_like(p.vx)
+    fz = -k.mass if k.gravity else jnp.zeros_like(p.vz)
+    if k.fluid is not None:
+        gx, gz, _ = fluid_forces(k.fluid, fluid, p.z, p.vx, p.vz, p.diameter, k.mass)
+        fx, fz = fx + gx, fz + gz
     if k.damping is not None:
-        fx = fx - k.damping * k.mass * vx
-        fz = fz - k.damping * k.mass * vz
+        fx = fx - k.damping * k.mass * p.vx
+        fz = fz - k.damping * k.mass * p.vz
     return fx, fz
 
 
-def accelerations(k: StepConstants, p: Particles, c):
-    """(a_x, a_z, α, contact result) of all forces at p's positions and velocities."""
+def accelerations(k: StepConstants, p: Particles, c, fluid: FluidColumn | None = None):
+    """(a_x, a_z, α, contact result, F_bottom) of all forces at p's positions and velocities.
+
+    F_bottom is the horizontal force on the immovable bodies: minus the contact force on the mobile
+    grains (their mutual contacts cancel), plus the non-contact force on the glued grains."""
     res = contact_forces(k.contact, p, c, k.radius, k.dt)
-    bx, bz = body_forces(k, p.vx, p.vz)
-    return (res.fx + bx) * k.inv_mass, (res.fz + bz) * k.inv_mass, res.torque * k.inv_inertia, res
+    bx, bz = body_forces(k, p, fluid)
+    bottom = jnp.sum(jnp.where(p.fixed, bx, -res.fx))
+    return ((res.fx + bx) * k.inv_mass, (res.fz + bz) * k.inv_mass, res.torque * k.inv_inertia,
+            res, bottom)
 
 
 def _drift(p: Particles, dt, vx, vz):
@@ -121,7 +154,10 @@ def _check(state: SimState, k: StepConstants, p: Particles, overlap, t):
     codes = (jnp.where(~(jnp.isfinite(p.z) & jnp.isfinite(p.x_local) & jnp.isfinite(p.vx)
                          & jnp.isfinite(p.vz)), ErrorCode.NON_FINITE, 0)
              | jnp.where(overlap > k.max_overlap, ErrorCode.OVERLAP, 0)
-             | jnp.where((p.z < 0.0) & ~p.fixed, ErrorCode.BELOW_WALL, 0)).astype(jnp.int32)
+             | jnp.where((p.z < 0.0) & ~p.fixed, ErrorCode.BELOW_WALL, 0))
+    if k.fluid is not None:
+        codes = codes | jnp.where(p.z + k.radius > state.fluid.grid.top, ErrorCode.FLUID_TOP, 0)
+    codes = codes.astype(jnp.int32)
     raised = jax.lax.reduce(codes, jnp.int32(0), jax.lax.bitwise_or, (0,))
     first = (state.error == 0) & (raised != 0)
     return (state.error | raised,
@@ -142,7 +178,7 @@ def step(k: StepConstants, state: SimState) -> SimState:
     moved = eqx.tree_at(lambda q: (q.cell, q.x_local, q.z, q.vx, q.vz, q.omega), p,
                         (cell, x_local, z, vx + half * p.ax, vz + half * p.az,
                          omega + half * p.alpha))
-    ax, az, alpha, res = accelerations(k, moved, c)
+    ax, az, alpha, res, bottom = accelerations(k, moved, c, state.fluid)
     vx = vx + half * ax
     vz = vz + half * az
     omega = omega + half * alpha
@@ -153,11 +189,28 @@ def step(k: StepConstants, state: SimState) -> SimState:
     error, culprit, when = _check(state, k, particles, res.overlap, t)
     travel = c.travel + dt * jnp.sqrt(jnp.max(vx_half * vx_half + vz_half * vz_half))
     contacts = eqx.tree_at(lambda q: (q.xi, q.xi_wall, q.travel), c, (res.xi, res.xi_wall, travel))
-    return eqx.tree_at(
+    state = eqx.tree_at(
         lambda s: (s.particles, s.contacts, s.t, s.error, s.error_particle, s.error_time,
-                   s.max_overlap),
+                   s.max_overlap, s.bottom_impulse),
         state, (particles, contacts, t, error, culprit, when,
-                jnp.maximum(state.max_overlap, jnp.max(res.overlap, initial=0.0))))
+                jnp.maximum(state.max_overlap, jnp.max(res.overlap, initial=0.0)),
+                state.bottom_impulse + dt.astype(jnp.float64) * bottom))
+    if k.fluid is not None:
+        state = eqx.tree_at(lambda s: s.fluid.since_update, state, state.fluid.since_update + 1)
+    return state
+
+
+def _update_fluid(k: StepConstants, state: SimState) -> SimState:
+    """One implicit fluid step; the fluid's wall stress joins the bottom impulse for Δt_f."""
+    p = state.particles if state.particles.count else None
+    column, wall_stress = update_fluid(k.fluid, state.fluid, p, k.mass)
+    impulse = (k.fluid.dt_fluid * wall_stress * k.fluid.length).astype(jnp.float64)
+    return eqx.tree_at(lambda s: (s.fluid, s.bottom_impulse), state,
+                       (column, state.bottom_impulse + impulse))
+
+
+def _fluid_due(k: StepConstants, state: SimState):
+    return state.fluid.since_update >= k.fluid.every
 
 
 def _rebuild(state: SimState) -> SimState:
@@ -171,7 +224,8 @@ def run_steps(k: StepConstants, state: SimState, n_steps) -> SimState:
     Stops early at the first error; `state.t` then tells how far it got.
     """
     if state.particles.count == 0:
-        return eqx.tree_at(lambda s: s.t, state, state.t + n_steps * k.dt.astype(state.t.dtype))
+        return _fluid_only(k, state, n_steps)
+    fluid = k.fluid is not None
 
     def healthy(s, i):
         return (i < n_steps) & (s.error == 0)
@@ -180,15 +234,36 @@ def run_steps(k: StepConstants, state: SimState, n_steps) -> SimState:
         s, i = carry
         return step(k, s), i + 1
 
+    def stepping(carry):
+        s = carry[0]
+        go = healthy(*carry) & ~needs_rebuild(s.contacts)
+        return go & ~_fluid_due(k, s) if fluid else go
+
     def outer(carry):
         s, i = carry
         s = jax.lax.cond(needs_rebuild(s.contacts), _rebuild, lambda q: q, s)
-        return jax.lax.while_loop(
-            lambda cr: healthy(*cr) & ~needs_rebuild(cr[0].contacts),
-            inner, (s, i))
+        if fluid:
+            s = jax.lax.cond(_fluid_due(k, s), lambda q: _update_fluid(k, q), lambda q: q, s)
+        return jax.lax.while_loop(stepping, inner, (s, i))
 
     state, _ = jax.lax.while_loop(lambda cr: healthy(*cr), outer, (state, jnp.zeros((), jnp.int32)))
     return state
+
+
+def _fluid_only(k: StepConstants, state: SimState, n_steps) -> SimState:
+    """A column without grains: the fluid updates that fall due in `n_steps` steps, in the order
+    the stepping loop would do them (an update before any step at which since_update ≥ every)."""
+    t = state.t + n_steps * k.dt.astype(state.t.dtype)
+    state = eqx.tree_at(lambda s: s.t, state, t)
+    if k.fluid is None:
+        return state
+    every, since = k.fluid.every, state.fluid.since_update
+    first = jnp.maximum(every - since, 0)  # index of the step preceded by the first update
+    count = jnp.where(first < n_steps, 1 + (n_steps - 1 - first) // every, 0)
+    state = jax.lax.fori_loop(0, count, lambda _, s: _update_fluid(k, s), state)
+    last = first + every * (count - 1)
+    since = jnp.where(count > 0, n_steps - last, since + n_steps)
+    return eqx.tree_at(lambda s: s.fluid.since_update, state, since.astype(jnp.int32))
 
 
 def kinetic_energy(p: Particles):

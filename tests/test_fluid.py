@@ -33,14 +33,15 @@ def test_laminar_column_is_linear():
     tau, nu, rho_f = 0.1, 16.3, 1 / 2.65
     u = jnp.zeros_like(centres)
     for _ in range(3):
-        u = implicit_step(faces, u, 1e6, tau, nu, rho_f, turbulence=False)
+        u, stress = implicit_step(faces, u, 1e6, tau, nu, rho_f, turbulence=False)
     np.testing.assert_allclose(u, tau * centres / (rho_f * nu), rtol=1e-8)
+    np.testing.assert_allclose(stress, tau, rtol=1e-8)  # steady: τ_f = τ at every face
 
 
 def test_implicit_relaxation_converges_to_the_particle_free_profile():
     faces = jnp.asarray(wall_units_faces())
     centres = 0.5 * (faces[1:] + faces[:-1])
-    step = jax.jit(lambda u: implicit_step(faces, u, 1e5, 1.0, 1.0, 1.0))
+    step = jax.jit(lambda u: implicit_step(faces, u, 1e5, 1.0, 1.0, 1.0)[0])
     u = jnp.asarray(np.interp(centres, faces, particle_free_profile(faces, 1.0, 1.0, 1.0))) * 0.8
     for _ in range(300):
         u = step(u)
@@ -95,8 +96,8 @@ def test_viscous_penetration_into_a_static_bed(exponent, expected):
     beta = jnp.where(bed, 18.0 * 0.58 * rho_f * nu, 0.0)  # Stokes drag per unit volume, d = 1
     u = jnp.zeros_like(centres)
     for _ in range(4):
-        u = implicit_step(faces, u, 1e8, 0.1, nu, rho_f, phi=phi, beta=beta, exponent=exponent,
-                          turbulence=False)
+        u, _ = implicit_step(faces, u, 1e8, 0.1, nu, rho_f, phi=phi, beta=beta, exponent=exponent,
+                             turbulence=False)
     window = (centres > 8.5) & (centres < 9.7)
     slope = np.polyfit(np.asarray(centres)[window], np.log(np.asarray(u)[window]), 1)[0]
     assert 1.0 / slope == pytest.approx(expected, rel=0.02)

@@ -106,7 +106,7 @@ def test_wrong_inputs_to_simulate():
         js.simulate(scene, state, -1.0, numerics)
     with pytest.raises(ValueError, match="dtype"):
         js.simulate(scene, state, 1.0, js.Numerics(dtype="float32"))
-    with pytest.raises(NotImplementedError, match="fluid"):
+    with pytest.raises(ValueError, match="no fluid column"):
         js.simulate(scene.replace(fluid=True), state, 1.0, numerics)
 
 

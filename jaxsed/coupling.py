@@ -1,0 +1,168 @@
+"""Two-way coupling of the grains and the fluid column (MODEL.md Sec. 4 and 5.1, 5.5).
+
+Grains feel, at their centre height z_n, the frozen fluid of the last update:
+
+    drag      F_d = c_n u_r,  u_r = u_x(z_n) x̂ − v_n,  c_n = (π/8) ρ_f d_n² (sqrt(C_∞|u_r|) + sqrt(R_d ν/d_n))²
+    F_A       = V_n ∂τ_f/∂z (z_n) x̂                                       (4.2)
+    added mass: (m_n + C_m ρ_f V_n) dv/dt = … + C_m ρ_f V_n ∂u_x/∂t (z_n) x̂   (4.4; the mass is in
+              StepConstants.inv_mass)
+
+with u_x linearly interpolated between the wall (u = 0), the cell centres and the top face, and
+∂τ_f/∂z constant in each cell. Every `Numerics.fluid_every` steps the fluid is advanced by one
+implicit step (5.5) of Δt_f = fluid_every · Δt with the drag densities β = Σ c_n V_nk/V_n / (AΔz)
+and βV = Σ c_n v_x,n V_nk/V_n / (AΔz) of the grains at that instant (glued grains included).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .fields import cell_window, grid_fields
+from .fluid import (KAPPA, FluidGrid, drag_factor, implicit_step, mixing_length,
+                    particle_free_profile, velocity_gradient)
+from .state import FluidColumn, Particles
+
+__all__ = ["FluidForcing", "fluid_forces", "update_fluid", "new_column", "extend_column",
+           "fluid_at", "fluid_profile"]
+
+EPS_SPEED = 1e-12
+"""ε of |u_r| = sqrt(u_r² + ε²): keeps the gradient of the drag finite at u_r = 0 (MODEL.md 4.3)."""
+
+
+class FluidForcing(eqx.Module):
+    """Fluid constants of one chunk (resolved from the Scene inside jit)."""
+
+    nu: jax.Array
+    """Kinematic viscosity ν = sqrt(s)/Ga."""
+    rho_f: jax.Array
+    """Fluid density 1/s."""
+    theta: jax.Array
+    """Imposed shear stress τ = Θ at the top of the column."""
+    added_mass: jax.Array | None
+    """C_m ρ_f = 1/(2s) (added mass per unit grain volume), None when switched off."""
+    dt_fluid: jax.Array
+    """Δt_f = fluid_every · Δt."""
+    every: int = eqx.field(static=True)
+    length: float = eqx.field(static=True)
+    exponent: float = eqx.field(static=True)
+    """a of the (1 − φ)^a factor of the fluid stress (5.2)."""
+    turbulence: bool = eqx.field(static=True)
+
+
+def _node_heights(grid: FluidGrid) -> np.ndarray:
+    """Heights [M+2] of the interpolation nodes: the wall, the cell centres, the top face."""
+    return np.concatenate([[0.0], grid.centres, [grid.top]])
+
+
+def _node_values(grid: FluidGrid, values):
+    """Values at the nodes: 0 at the wall (no slip), the cell values, linear extrapolation to
+    the top face."""
+    centres = grid.centres
+    slope = (values[-1] - values[-2]) / (centres[-1] - centres[-2])
+    top = values[-1] + slope * (grid.top - centres[-1])
+    return jnp.concatenate([jnp.zeros((1,), values.dtype), values, top[None]])
+
+
+def _segments(grid: FluidGrid, z):
+    """(cell, lower node, weight) of heights z for linear interpolation between the nodes."""
+    cell = grid.cell_of(z)
+    lower = cell + (z >= jnp.asarray(grid.centres, z.dtype)[cell]).astype(jnp.int32)
+    heights = jnp.asarray(_node_heights(grid), z.dtype)
+    h0 = heights[lower]
+    return cell, lower, (z - h0) / (heights[lower + 1] - h0)
+
+
+def _interpolate(grid: FluidGrid, values, lower, weight):
+    nodes = _node_values(grid, values)
+    return nodes[lower] + weight * (nodes[lower + 1] - nodes[lower])
+
+
+def fluid_at(column: FluidColumn, z):
+    """u_x of `column` interpolated at heights z (wall → 0, above the top → extrapolated)."""
+    _, lower, weight = _segments(column.grid, z)
+    return _interpolate(column.grid, column.u, lower, weight)
+
+
+def fluid_forces(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter, volume):
+    """(F_x, F_z, c_n) of the fluid on each grain at height z moving at (vx, vz): drag, F_A and
+    the fluid-acceleration part of the added-mass force."""
+    grid = column.grid
+    cell, lower, weight = _segments(grid, z)
+    u = _interpolate(grid, column.u, lower, weight)
+    urx = u - vx
+    speed = jnp.sqrt(urx * urx + vz * vz + EPS_SPEED**2)
+    c = drag_factor(speed, diameter, ff.nu, ff.rho_f)
+    dtau_dz = jnp.diff(column.tau) / jnp.asarray(np.diff(grid.faces), z.dtype)
+    fx = c * urx + volume * dtau_dz[cell]
+    if ff.added_mass is not None:
+        fx = fx + ff.added_mass * volume * _interpolate(grid, column.du_dt, lower, weight)
+    return fx, -c * vz, c
+
+
+def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, volume):
+    """One implicit fluid step (MODEL.md 5.5) with the grains' drag densities; returns the new
+    column and the fluid's shear stress on the wall τ_f(0)."""
+    grid = column.grid
+    faces = jnp.asarray(grid.faces, column.u.dtype)
+    phi = beta = beta_v = None
+    if p is not None and p.count:
+        _, _, c = fluid_forces(ff, column, p.z, p.vx, p.vz, p.diameter, volume)
+        phi, beta, beta_v = grid_fields(faces, p.z, 0.5 * p.diameter,
+                                        jnp.stack([volume, c, c * p.vx]), ff.length,
+                                        column.window)
+    u, tau = implicit_step(faces, column.u, ff.dt_fluid, ff.theta, ff.nu, ff.rho_f, phi, beta,
+                           beta_v, ff.exponent, ff.turbulence)
+    du_dt = (u - column.u) / ff.dt_fluid
+    column = eqx.tree_at(lambda f: (f.u, f.tau, f.du_dt, f.since_update), column,
+                         (u, tau, du_dt, jnp.zeros_like(column.since_update)))
+    return column, tau[0]
+
+
+def new_column(grid: FluidGrid, dtype, max_diameter: float, theta, nu, rho_f,
+               surface: float | None, turbulence: bool) -> FluidColumn:
+    """A fluid column on `grid`: at rest (`surface` None), or u = 0 below `surface` and the
+    particle-free steady profile of τ = Θ over a smooth wall at `surface` above it (MODEL.md 2.2).
+    τ_f is left at 0: update the column once before stepping (`bed.with_fluid` does)."""
+    centres = grid.centres
+    u = np.zeros_like(centres)
+    if surface is not None and float(theta) > 0:
+        above = np.concatenate([[0.0], centres[centres > surface] - surface])
+        profile = np.asarray(particle_free_profile(jnp.asarray(above), float(theta), float(nu),
+                                                   float(rho_f), turbulence))
+        u[centres > surface] = profile[1:]
+    m = grid.n_cells
+    return FluidColumn(u=jnp.asarray(u, dtype), tau=jnp.zeros(m + 1, dtype),
+                       du_dt=jnp.zeros(m, dtype), since_update=jnp.zeros((), jnp.int32),
+                       grid=grid, window=cell_window(grid.faces, max_diameter))
+
+
+def extend_column(column: FluidColumn, top: float, theta, nu, rho_f,
+                  turbulence: bool) -> FluidColumn:
+    """The column on a taller grid (more stretched cells, the old cells unchanged). The new cells
+    continue the profile above the old top as a constant-stress layer (τ_f = Θ, no grains):
+    du/dz from (5.2) with ℓ growing at κ from its value at the old top."""
+    grid = column.grid.reaching(top)
+    old, new = column.grid.centres, grid.centres[column.grid.n_cells:]
+    u_old = np.asarray(column.u, np.float64)
+    faces = column.grid.faces
+    u_faces = np.concatenate([[0.0], 0.5 * (u_old[1:] + u_old[:-1]), [u_old[-1]]])
+    ell_top = float(mixing_length(jnp.asarray(faces), jnp.asarray(u_faces), float(nu))[-1])
+    z = np.concatenate([old[-1:], new])
+    ell = ell_top + KAPPA * (z - faces[-1]) if turbulence else 0.0 * z
+    grad = np.asarray(velocity_gradient(float(theta), jnp.asarray(ell), float(nu), float(rho_f)))
+    u_new = u_old[-1] + np.cumsum(0.5 * (grad[1:] + grad[:-1]) * np.diff(z))
+    dtype = column.u.dtype
+    return FluidColumn(u=jnp.asarray(np.concatenate([u_old, u_new]), dtype),
+                       tau=jnp.concatenate([column.tau, jnp.full(new.size, theta, dtype)]),
+                       du_dt=jnp.concatenate([column.du_dt, jnp.zeros(new.size, dtype)]),
+                       since_update=column.since_update, grid=grid, window=column.window)
+
+
+def fluid_profile(state):
+    """(z, u_x) of the state's fluid column at the cell centres (numpy arrays)."""
+    if state.fluid is None:
+        raise ValueError("the state has no fluid column (Scene.fluid = False)")
+    return state.fluid.grid.centres, np.asarray(state.fluid.u)

@@ -1,7 +1,7 @@
-"""Particle-steps per second of the dry DEM on a shaken bed (a benchmark, not a test).
+"""Particle-steps per second of the dry DEM and of the fluid-coupled bed (a benchmark, not a test).
 
-    python benchmarks/throughput.py                    # both sizes, float32 and float64
-    python benchmarks/throughput.py --sizes large --dtypes float32 --steps 4000
+    python benchmarks/throughput.py                    # both sizes, float32 and float64, dry + coupled
+    python benchmarks/throughput.py --sizes large --dtypes float32 --cases coupled --steps 4000
 
 The large bed is the paper's: L = 1181 d, 12.7 particles per unit length (≈ 15 000 particles),
 built by settling an 1181/11 d bed and tiling it 11 times (jaxsed.bed.tile). The small one has
@@ -10,6 +10,11 @@ v_z ~ U(0, 1)) so that contacts open and close and the neighbour table is rebuil
 gravity. Reported: compile time (first call minus a timed chunk), particle-steps/s after warm-up
 (median of repeats), rebuilds, peak resident memory. Results go to
 benchmarks/results/throughput-<date>.json with machine and versions.
+
+The coupled case (issue 3) is turbulent bedload, s = 2.65, Ga = 20, Θ = 0.1, on the same beds with
+the fluid relaxed over them and 2 time units of spin-up, fluid updated every 10 steps. The fluid
+update's share of the step time is measured by running the same chunk with the update switched
+off (fluid_every larger than the chunk: the grains still feel the frozen fluid every step).
 """
 
 from __future__ import annotations
@@ -24,12 +29,14 @@ import statistics
 import time
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import jaxsed as js
-from jaxsed.bed import tile
+from jaxsed.bed import tile, with_fluid
+from jaxsed.fields import bed_surface
 from jaxsed.simulate import run_chunk
 from jaxsed.step import scene_arrays, time_step
 
@@ -90,6 +97,54 @@ def measure(size: str, dtype: str, steps: int, repeats: int) -> dict:
                 peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 
 
+def _timed(arr, numerics, state, n, dt, repeats):
+    """(median particle-steps/s, first-call seconds, rebuilds per run) of chunks from `state`."""
+    tic = time.perf_counter()
+    out, _ = run_chunk(arr, numerics, state, n, dt)
+    jax.block_until_ready(out)
+    first_call = time.perf_counter() - tic
+    rates = []
+    for _ in range(repeats):
+        tic = time.perf_counter()
+        out, _ = run_chunk(arr, numerics, state, n, dt)
+        jax.block_until_ready(out)
+        rates.append(state.particles.count * int(n) / (time.perf_counter() - tic))
+        assert int(out.error) == 0, js.state.describe_error(int(out.error))
+    rebuilds = int(out.contacts.n_rebuilds) - int(state.contacts.n_rebuilds)
+    return statistics.median(rates), first_call, rebuilds
+
+
+def measure_coupled(size: str, dtype: str, steps: int, repeats: int) -> dict:
+    length, copies = SIZES[size]
+    numerics = js.Numerics(dtype=dtype, fluid_every=10)
+    tic = time.perf_counter()
+    dry_scene, bed = settled_bed(length, copies, numerics)
+    scene = js.presets.get("turbulent-bedload", theta=0.1, length=length)
+    state = with_fluid(scene, numerics, bed, bed_surface(bed, length), relax=True)
+    state = js.simulate(scene, state, 2.0, numerics, progress=False).state
+    build = time.perf_counter() - tic
+    dt = jnp.asarray(time_step(scene, numerics, float(jnp.min(state.particles.diameter))), dtype)
+    n = jnp.asarray(steps, jnp.int32)
+    rate, first_call, rebuilds = _timed(scene_arrays(scene, dtype), numerics, state, n, dt,
+                                        repeats)
+    frozen = numerics.replace(fluid_every=steps + 1)
+    rate_frozen, _, _ = _timed(scene_arrays(scene, dtype), frozen, state, n, dt, repeats)
+    rate_dry, _, _ = _timed(scene_arrays(dry_scene.replace(length=length), dtype), numerics,
+                            eqx.tree_at(lambda s: s.fluid, state, None), n, dt, repeats)
+    step, step_frozen, step_dry = 1 / rate, 1 / rate_frozen, 1 / rate_dry
+    return dict(size=size, dtype=dtype, case="coupled", particles=state.particles.count,
+                length=length, steps=steps, dt=float(dt), fluid_every=10,
+                fluid_cells=state.fluid.grid.n_cells, particle_steps_per_second=rate,
+                frozen_fluid_particle_steps_per_second=rate_frozen,
+                dry_particle_steps_per_second=rate_dry,
+                fluid_update_share=(step - step_frozen) / step,
+                fluid_forces_share=(step_frozen - step_dry) / step,
+                rebuilds_per_run=[rebuilds], compile_seconds=first_call - steps / rate,
+                bed_build_seconds=build, neighbour_slots=state.contacts.capacity,
+                window=state.contacts.window,
+                peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+
+
 def machine() -> dict:
     return dict(platform=platform.platform(), processor=platform.processor(),
                 cpus=os.cpu_count(), python=platform.python_version(), jax=jax.__version__,
@@ -102,19 +157,27 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="small,large")
     parser.add_argument("--dtypes", default="float32,float64")
+    parser.add_argument("--cases", default="dry,coupled")
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", default=str(Path(__file__).parent / "results"))
     args = parser.parse_args()
     results = []
-    for size in args.sizes.split(","):
-        for dtype in args.dtypes.split(","):
-            r = measure(size, dtype, args.steps, args.repeats)
-            results.append(r)
-            print(f"{size:6s} {dtype:8s} N={r['particles']:6d}  "
-                  f"{r['particle_steps_per_second']:.3g} particle-steps/s  "
-                  f"compile {r['compile_seconds']:.1f} s  rebuilds/run {r['rebuilds_per_run']}  "
-                  f"slots {r['neighbour_slots']}  peak RSS {r['peak_rss_mib']:.0f} MiB", flush=True)
+    for case in args.cases.split(","):
+        for size in args.sizes.split(","):
+            for dtype in args.dtypes.split(","):
+                run = measure if case == "dry" else measure_coupled
+                r = run(size, dtype, args.steps, args.repeats)
+                r.setdefault("case", case)
+                results.append(r)
+                extra = (f"  fluid update {100 * r['fluid_update_share']:.1f} %, fluid forces "
+                         f"{100 * r['fluid_forces_share']:.1f} % of the step"
+                         if case == "coupled" else "")
+                print(f"{case:7s} {size:6s} {dtype:8s} N={r['particles']:6d}  "
+                      f"{r['particle_steps_per_second']:.3g} particle-steps/s  "
+                      f"compile {r['compile_seconds']:.1f} s  rebuilds/run "
+                      f"{r['rebuilds_per_run']}  slots {r['neighbour_slots']}  peak RSS "
+                      f"{r['peak_rss_mib']:.0f} MiB{extra}", flush=True)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     path = Path(args.out) / f"throughput-{stamp}.json"

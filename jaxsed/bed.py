@@ -24,7 +24,8 @@ from .scene import Numerics, Scene
 from .state import Particles, SimState
 from .step import _update_fluid, accelerations, make_constants, scene_arrays, time_step
 
-__all__ = ["init_particles", "init", "settle", "tile", "glued_row", "SETTLED_KINETIC_ENERGY"]
+__all__ = ["init_particles", "init", "settle", "tile", "glued_row", "with_fluid", "kick", "cast",
+           "SETTLED_KINETIC_ENERGY"]
 
 log = logging.getLogger("jaxsed")
 
@@ -318,3 +319,34 @@ def tile(scene: Scene, numerics: Numerics, state: SimState, copies: int) -> SimS
     tiled = eqx.tree_at(lambda s: (s.contacts, s.fluid), tiled, (contacts, state.fluid),
                         is_leaf=lambda x: x is None)
     return with_accelerations(scene, numerics, tiled)
+
+
+def kick(state: SimState, fraction: float = 0.01, speed: float = 3.0, seed: int = 0,
+         depth: float = 1.5) -> SimState:
+    """`state` with a random `fraction` of the mobile grains within `depth` of the top of the bed
+    given an upward velocity `speed` (sqrt(g̃ d)): starts impact-sustained transport (saltation,
+    near threshold), which does not start from rest (MODEL.md 2.2 item 4). At least one grain."""
+    if not (0 < fraction <= 1 and speed > 0 and depth > 0):
+        raise ValueError(f"kick: need 0 < fraction <= 1, speed > 0, depth > 0; got {fraction!r}, "
+                         f"{speed!r}, {depth!r}")
+    p = state.particles
+    z, mobile = np.asarray(p.z), ~np.asarray(p.fixed)
+    if not mobile.any():
+        raise ValueError("kick: the state has no mobile grains")
+    surface = np.flatnonzero(mobile & (z > np.quantile(z[mobile], 0.98) - depth))
+    rng = np.random.default_rng(seed)
+    chosen = rng.choice(surface, size=min(max(1, round(fraction * surface.size)), surface.size),
+                        replace=False)
+    vz = np.asarray(p.vz).copy()
+    vz[chosen] = speed
+    return eqx.tree_at(lambda s: s.particles.vz, state, jnp.asarray(vz, p.vz.dtype))
+
+
+def cast(state: SimState, numerics: Numerics) -> SimState:
+    """`state` in the precision of `numerics` (float leaves of the dynamics; the float64 time
+    and accumulators stay float64)."""
+    dtype = jnp.dtype(numerics.dtype)
+    keep = (state.t, state.error_time, state.bottom_impulse)
+    state = jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating)
+                         else a, state)
+    return eqx.tree_at(lambda s: (s.t, s.error_time, s.bottom_impulse), state, keep)

@@ -4,9 +4,10 @@
     jaxsed run [--preset NAME] [--s S --Ga GA --theta TH --e E --length L] [--duration T]
                [--dtype float32|float64] [--out DIR]
 
-Until the fluid coupling lands (issue 3) `run` integrates the dry DEM: it builds and settles the
-bed of the scene, kicks every mobile grain (--kick, in sqrt(g̃ d)) and follows it back to rest,
-writing DIR/summary.json, DIR/samples.npz and DIR/bed.png.
+`run` builds and settles the bed of the scene, relaxes the fluid column over it, switches Θ on
+(kicking a few surface grains for saltation, --kick) and follows the transport, writing
+DIR/summary.json, DIR/samples.npz and DIR/bed.png. The diagnostics of the Bagnold interface and
+checkpoints are issues 4–5.
 """
 
 from __future__ import annotations
@@ -33,12 +34,14 @@ def _parser() -> argparse.ArgumentParser:
     for name, kind, text in (("s", float, "density ratio"), ("Ga", float, "Galileo number"),
                              ("theta", float, "Shields number"), ("e", float, "restitution"),
                              ("mu-c", float, "contact friction"),
-                             ("length", float, "periodic length in d (default 100)"),
+                             ("length", float, "periodic length in d (default 40)"),
                              ("bed-layers", float, "particles per unit length")):
         run.add_argument(f"--{name}", type=kind, default=None, help=text)
     run.add_argument("--duration", type=float, default=20.0, help="simulated time (sqrt(d/g̃))")
     run.add_argument("--save-every", type=float, default=0.5, help="sampling interval")
-    run.add_argument("--kick", type=float, default=1.0, help="rms kick speed of the dry demo")
+    run.add_argument("--kick", type=float, default=None,
+                     help="upward kick (sqrt(g̃ d)) of 5 %% of the surface grains at t = 0 "
+                          "(default 3 for saltation presets, s > 100, else 0)")
     run.add_argument("--dtype", default="float64", help="float32 or float64")
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--out", default=None, help="output folder (default runs/<time stamp>)")
@@ -50,10 +53,10 @@ def _scene(args):
     import jaxsed as js
 
     overrides = {"s": args.s, "Ga": args.Ga, "theta": args.theta, "e": args.e,
-                 "mu_c": args.mu_c, "length": 100.0 if args.length is None else args.length,
+                 "mu_c": args.mu_c, "length": 40.0 if args.length is None else args.length,
                  "bed_layers": args.bed_layers}
     overrides = {k: v for k, v in overrides.items() if v is not None}
-    return js.presets.get(args.preset, fluid=False, **overrides)
+    return js.presets.get(args.preset, **overrides)
 
 
 def _versions() -> dict:
@@ -71,31 +74,30 @@ def _run(args) -> int:
     import jax.numpy as jnp
 
     import jaxsed as js
-    from jaxsed.fields import volume_fraction
+    from jaxsed.bed import kick
+    from jaxsed.fields import bed_surface, volume_fraction
     from jaxsed.plot import bed as plot_bed
 
     scene = _scene(args)
     numerics = js.Numerics(dtype=args.dtype)
     out = Path(args.out or Path("runs") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     out.mkdir(parents=True, exist_ok=True)
-    print(f"jaxsed run: dry DEM (the fluid coupling is issue 3), preset {args.preset}: "
-          f"s={scene.s:g} Ga={scene.Ga:g} theta={scene.theta:g} e={scene.e:g} "
-          f"L={scene.length:g} d, {numerics.dtype}")
+    print(f"jaxsed run: preset {args.preset}: s={scene.s:g} Ga={scene.Ga:g} "
+          f"theta={scene.theta:g} e={scene.e:g} L={scene.length:g} d, {numerics.dtype}")
     tic = time.perf_counter()
     state = js.init(scene, numerics, seed=args.seed)
     build = time.perf_counter() - tic
     p = state.particles
-    print(f"bed: {p.count} grains ({int(jnp.sum(p.fixed))} glued) settled in {build:.1f} s")
-    rng = np.random.default_rng(args.seed + 1)
-    mobile = ~np.asarray(p.fixed)
-    kick = args.kick * rng.normal(0.0, 1.0, (2, p.count)) * mobile
-    kicked = js.init_particles(scene, numerics, x=np.asarray(p.x), z=np.asarray(p.z),
-                               vx=kick[0], vz=np.abs(kick[1]), diameter=np.asarray(p.diameter),
-                               fixed=np.asarray(p.fixed))
-    sol = js.simulate(scene, kicked, args.duration, numerics, save_every=args.save_every,
+    print(f"bed: {p.count} grains ({int(jnp.sum(p.fixed))} glued) settled, fluid relaxed "
+          f"({state.fluid.grid.n_cells} cells up to z = {state.fluid.grid.top:.0f} d) in "
+          f"{build:.1f} s")
+    speed = (3.0 if float(scene.s) > 100 else 0.0) if args.kick is None else args.kick
+    if speed > 0:
+        state = kick(state, fraction=0.05, speed=speed, seed=args.seed)
+    sol = js.simulate(scene, state, args.duration, numerics, save_every=args.save_every,
                       progress=False if args.no_progress else None)
     z, phi = (np.asarray(a) for a in volume_fraction(sol.state, scene.length))
-    surface = float(np.max(np.asarray(sol.state.particles.z)))
+    surface = bed_surface(sol.state, scene.length)
     interior = (z > 2.0) & (z < surface - 2.0)
     summary = dict(
         scene={k: getattr(scene, k) for k in scene.__dataclass_fields__},
@@ -104,17 +106,22 @@ def _run(args) -> int:
         wall_time_s=sol.wall_time, bed_build_s=build,
         particle_steps_per_second=sol.particle_steps_per_second,
         final_kinetic_energy_per_grain=float(sol.samples["kinetic_energy"][-1]),
+        Q_second_half=float(np.mean(sol.samples["Q"][len(sol.samples["Q"]) // 2:])),
+        bottom_stress_second_half=float(np.mean(
+            sol.samples["bottom_stress"][len(sol.samples["Q"]) // 2:])),
         max_overlap=float(np.max(sol.samples["max_overlap"])),
         neighbour_rebuilds=int(sol.samples["n_rebuilds"][-1]),
         bed_interior_phi=float(phi[interior].mean()) if interior.any() else None,
         bed_surface_z=surface, status=sol.status)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
-    np.savez(out / "samples.npz", **sol.samples, z=z, phi=phi)
+    fluid_z, fluid_u = js.fluid_profile(sol.state)
+    np.savez(out / "samples.npz", **sol.samples, z=z, phi=phi, fluid_z=fluid_z, fluid_u=fluid_u)
     plot_bed(sol.state, scene.length, sol.samples).savefig(out / "bed.png", dpi=120)
     print(f"{sol.n_steps} steps in {sol.wall_time:.1f} s: "
           f"{sol.particle_steps_per_second:.3g} particle-steps/s; max overlap "
-          f"{summary['max_overlap']:.4f} d; kinetic energy per grain "
-          f"{summary['final_kinetic_energy_per_grain']:.2e}; bed interior phi "
+          f"{summary['max_overlap']:.4f} d; Q (second half) {summary['Q_second_half']:.4g} "
+          f"rho_p d sqrt(g~ d); stress on the bottom {summary['bottom_stress_second_half']:.4g} "
+          f"(theta = {float(scene.theta):g}); bed interior phi "
           f"{summary['bed_interior_phi'] or float('nan'):.3f}")
     print(f"wrote {out / 'summary.json'}, {out / 'samples.npz'}, {out / 'bed.png'}")
     return 0

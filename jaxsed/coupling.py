@@ -9,8 +9,14 @@ Grains feel, at their centre height z_n, the frozen fluid of the last update:
 
 with u_x linearly interpolated between the wall (u = 0), the cell centres and the top face, and
 ∂τ_f/∂z constant in each cell. Every `Numerics.fluid_every` steps the fluid is advanced by one
-implicit step (5.5) of Δt_f = fluid_every · Δt with the drag densities β = Σ c_n V_nk/V_n / (AΔz)
-and βV = Σ c_n v_x,n V_nk/V_n / (AΔz) of the grains at that instant (glued grains included).
+implicit step (5.5) of Δt_f = fluid_every · Δt with the drag density of the grains at that instant
+(glued grains included), implicit in the change of u:
+
+    F_k = β_k (u_k^(n+1) − u_k^n) + Σ_n c_n (u^n(z_n) − v_x,n) V_nk/V_n / (AΔz),   β_k = Σ_n c_n V_nk/V_n / (AΔz)
+
+MODEL.md 5.1's βV = Σ c_n v_x,n V_nk/V_n/(AΔz) (F_k = β_k u_k − βV_k) would evaluate the drag with
+the cell velocity u_k instead of u(z_n): near the bed surface, where u is convex, the fluid then
+loses ≈ 30 % more than the grains receive (measured; docs/model-notes.md).
 """
 
 from __future__ import annotations
@@ -61,8 +67,8 @@ def _node_values(grid: FluidGrid, values):
     """Values at the nodes: 0 at the wall (no slip), the cell values, linear extrapolation to
     the top face."""
     centres = grid.centres
-    slope = (values[-1] - values[-2]) / (centres[-1] - centres[-2])
-    top = values[-1] + slope * (grid.top - centres[-1])
+    reach = float((grid.top - centres[-1]) / (centres[-1] - centres[-2]))  # python float: weak
+    top = values[-1] + reach * (values[-1] - values[-2])
     return jnp.concatenate([jnp.zeros((1,), values.dtype), values, top[None]])
 
 
@@ -109,10 +115,16 @@ def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, vol
     faces = jnp.asarray(grid.faces, column.u.dtype)
     phi = beta = beta_v = None
     if p is not None and p.count:
-        _, _, c = fluid_forces(ff, column, p.z, p.vx, p.vz, p.diameter, volume)
-        phi, beta, beta_v = grid_fields(faces, p.z, 0.5 * p.diameter,
-                                        jnp.stack([volume, c, c * p.vx]), ff.length,
-                                        column.window)
+        _, lower, weight = _segments(grid, p.z)
+        slip = _interpolate(grid, column.u, lower, weight) - p.vx
+        c = drag_factor(jnp.sqrt(slip * slip + p.vz * p.vz + EPS_SPEED**2), p.diameter, ff.nu,
+                        ff.rho_f)
+        phi, beta, drag = grid_fields(faces, p.z, 0.5 * p.diameter,
+                                      jnp.stack([volume, c, c * slip]), ff.length, column.window)
+        # F_k = β_k (u_k^new − u_k) + Σ_n c_n (u(z_n) − v_n) V_nk/V_n/(AΔz): implicit in the
+        # change of u, and at the current u exactly the drag the grains feel (at their centres),
+        # so no momentum is lost between the grains and the fluid
+        beta_v = beta * column.u - drag
     u, tau = implicit_step(faces, column.u, ff.dt_fluid, ff.theta, ff.nu, ff.rho_f, phi, beta,
                            beta_v, ff.exponent, ff.turbulence)
     du_dt = (u - column.u) / ff.dt_fluid

@@ -16,7 +16,8 @@ __all__ = ["bed"]
 
 def bed(state, length: float, samples: dict | None = None, window: float = 40.0):
     """Three panels: a snapshot of the grains (glued grey, mobile coloured by speed), the volume
-    fraction profile φ(z), and the kinetic energy per grain against time."""
+    fraction profile φ(z) with the fluid velocity u_x(z) when there is a fluid, and against time
+    the transport rate Q (with a fluid) or the kinetic energy per grain (dry)."""
     p = state.particles
     x, z, d = (np.asarray(a, np.float64) for a in (p.x, p.z, p.diameter))
     speed = np.hypot(np.asarray(p.vx), np.asarray(p.vz))
@@ -47,13 +48,29 @@ def bed(state, length: float, samples: dict | None = None, window: float = 40.0)
     ax.set_xlabel(r"volume fraction $\phi$")
     ax.set_ylabel("z / d")
     ax.set_xlim(0, 0.8)
-    ax.legend(loc="upper right", fontsize=8)
+    top = max(z.max() + 2, 5)
+    ax.set_ylim(0, top)
     ax.set_title(r"$\phi(z)$, $\Delta z$ = 0.05 d")
+    if state.fluid is not None:
+        fluid = ax.twiny()
+        centres = state.fluid.grid.centres
+        shown = centres < top
+        fluid.plot(np.asarray(state.fluid.u)[shown], centres[shown], color="C3", lw=1)
+        fluid.set_xlabel(r"fluid $u_x$ / $\sqrt{\tilde g d}$", color="C3")
+        fluid.tick_params(axis="x", colors="C3")
+    ax.legend(loc="upper right", fontsize=8)
 
     ax = fig.add_subplot(grid[0, 3])
-    if samples is not None and len(samples["t"]):
-        ax.semilogy(samples["t"], np.maximum(samples["kinetic_energy"], 1e-16), marker=".")
+    has_samples = samples is not None and len(samples["t"])
+    if state.fluid is not None:
+        if has_samples:
+            ax.plot(samples["t"], samples["Q"], marker=".")
+        ax.set_ylabel(r"transport rate Q / $\rho_p d \sqrt{\tilde g d}$")
+        ax.set_title("transport rate")
+    else:
+        if has_samples:
+            ax.semilogy(samples["t"], np.maximum(samples["kinetic_energy"], 1e-16), marker=".")
+        ax.set_ylabel(r"kinetic energy per grain / $\bar m \tilde g d$")
+        ax.set_title("kinetic energy")
     ax.set_xlabel(r"t / $\sqrt{d/\tilde g}$")
-    ax.set_ylabel(r"kinetic energy per grain / $\bar m \tilde g d$")
-    ax.set_title("kinetic energy")
     return fig

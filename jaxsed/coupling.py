@@ -86,20 +86,24 @@ def _interpolate(grid: FluidGrid, values, lower, weight):
     return nodes[lower] + weight * (nodes[lower + 1] - nodes[lower])
 
 
+def _slip_and_drag(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter):
+    """(cell, lower node, weight, u_x − v_x, c_n) of grains at heights z moving at (vx, vz)."""
+    cell, lower, weight = _segments(column.grid, z)
+    slip = _interpolate(column.grid, column.u, lower, weight) - vx
+    c = drag_factor(jnp.sqrt(slip * slip + vz * vz + EPS_SPEED**2), diameter, ff.nu, ff.rho_f)
+    return cell, lower, weight, slip, c
+
+
 def fluid_forces(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter, volume):
-    """(F_x, F_z, c_n) of the fluid on each grain at height z moving at (vx, vz): drag, F_A and
-    the fluid-acceleration part of the added-mass force."""
+    """(F_x, F_z) of the fluid on each grain at height z moving at (vx, vz): drag, F_A and the
+    fluid-acceleration part of the added-mass force."""
     grid = column.grid
-    cell, lower, weight = _segments(grid, z)
-    u = _interpolate(grid, column.u, lower, weight)
-    urx = u - vx
-    speed = jnp.sqrt(urx * urx + vz * vz + EPS_SPEED**2)
-    c = drag_factor(speed, diameter, ff.nu, ff.rho_f)
+    cell, lower, weight, slip, c = _slip_and_drag(ff, column, z, vx, vz, diameter)
     dtau_dz = jnp.diff(column.tau) / jnp.asarray(np.diff(grid.faces), z.dtype)
-    fx = c * urx + volume * dtau_dz[cell]
+    fx = c * slip + volume * dtau_dz[cell]
     if ff.added_mass is not None:
         fx = fx + ff.added_mass * volume * _interpolate(grid, column.du_dt, lower, weight)
-    return fx, -c * vz, c
+    return fx, -c * vz
 
 
 def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, volume):
@@ -109,10 +113,7 @@ def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, vol
     faces = jnp.asarray(grid.faces, column.u.dtype)
     phi = beta = beta_v = None
     if p is not None and p.count:
-        _, lower, weight = _segments(grid, p.z)
-        slip = _interpolate(grid, column.u, lower, weight) - p.vx
-        c = drag_factor(jnp.sqrt(slip * slip + p.vz * p.vz + EPS_SPEED**2), p.diameter, ff.nu,
-                        ff.rho_f)
+        *_, slip, c = _slip_and_drag(ff, column, p.z, p.vx, p.vz, p.diameter)
         phi, beta, drag = grid_fields(faces, p.z, 0.5 * p.diameter,
                                       jnp.stack([volume, c, c * slip]), ff.length, column.window)
         # F_k = β_k (u_k^new − u_k) + Σ_n c_n (u(z_n) − v_n) V_nk/V_n/(AΔz): implicit in the

@@ -120,7 +120,7 @@ def body_forces(k: StepConstants, p: Particles, fluid: FluidColumn | None):
     fx = jnp.zeros_like(p.vx)
     fz = -k.mass if k.gravity else jnp.zeros_like(p.vz)
     if k.fluid is not None:
-        gx, gz, _ = fluid_forces(k.fluid, fluid, p.z, p.vx, p.vz, p.diameter, k.mass)
+        gx, gz = fluid_forces(k.fluid, fluid, p.z, p.vx, p.vz, p.diameter, k.mass)
         fx, fz = fx + gx, fz + gz
     if k.damping is not None:
         fx = fx - k.damping * k.mass * p.vx

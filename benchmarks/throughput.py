@@ -74,7 +74,7 @@ def measure(size: str, dtype: str, steps: int, repeats: int) -> dict:
     n = jnp.asarray(steps, jnp.int32)
 
     tic = time.perf_counter()
-    out, _ = run_chunk(arr, numerics, state, n, dt)  # compiles, then runs the chunk once
+    out, *_ = run_chunk(arr, numerics, state, n, dt)  # compiles, then runs the chunk once
     jax.block_until_ready(out)
     first_call = time.perf_counter() - tic
     rates, rebuilds = [], []
@@ -82,7 +82,7 @@ def measure(size: str, dtype: str, steps: int, repeats: int) -> dict:
         start = shaken(scene, numerics, bed, seed=2 + r)
         before = int(start.contacts.n_rebuilds)
         tic = time.perf_counter()
-        out, _ = run_chunk(arr, numerics, start, n, dt)
+        out, *_ = run_chunk(arr, numerics, start, n, dt)
         jax.block_until_ready(out)
         elapsed = time.perf_counter() - tic
         assert int(out.error) == 0, js.state.describe_error(int(out.error))
@@ -100,13 +100,13 @@ def measure(size: str, dtype: str, steps: int, repeats: int) -> dict:
 def _timed(arr, numerics, state, n, dt, repeats):
     """(median particle-steps/s, first-call seconds, rebuilds per run) of chunks from `state`."""
     tic = time.perf_counter()
-    out, _ = run_chunk(arr, numerics, state, n, dt)
+    out, *_ = run_chunk(arr, numerics, state, n, dt)
     jax.block_until_ready(out)
     first_call = time.perf_counter() - tic
     rates = []
     for _ in range(repeats):
         tic = time.perf_counter()
-        out, _ = run_chunk(arr, numerics, state, n, dt)
+        out, *_ = run_chunk(arr, numerics, state, n, dt)
         jax.block_until_ready(out)
         rates.append(state.particles.count * int(n) / (time.perf_counter() - tic))
         assert int(out.error) == 0, js.state.describe_error(int(out.error))

@@ -14,6 +14,7 @@ jax.config.update("jax_enable_x64", True)
 from . import presets  # noqa: E402
 from .bed import init, init_particles  # noqa: E402
 from .coupling import fluid_profile  # noqa: E402
+from .diagnostics import BagnoldInterface, Profiles, ProfileSums, bagnold, profiles  # noqa: E402
 from .scene import Numerics, Scene  # noqa: E402
 from .simulate import SimulationError, Solution, simulate  # noqa: E402
 from .state import Contacts, ErrorCode, Particles, SimState  # noqa: E402
@@ -21,4 +22,5 @@ from .state import Contacts, ErrorCode, Particles, SimState  # noqa: E402
 __version__ = "0.1.0"
 
 __all__ = ["Scene", "Numerics", "presets", "init", "init_particles", "simulate", "Solution",
-           "SimulationError", "SimState", "fluid_profile", "Particles", "Contacts", "ErrorCode"]
+           "SimulationError", "SimState", "fluid_profile", "profiles", "bagnold", "Profiles",
+           "ProfileSums", "BagnoldInterface", "Particles", "Contacts", "ErrorCode"]

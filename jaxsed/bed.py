@@ -267,7 +267,7 @@ def settle(scene: Scene, numerics: Numerics, state: SimState, max_time: float = 
     scene_arr = scene_arrays(settling, numerics.dtype)
     elapsed = 0.0
     while True:
-        state, sample, code = run_checked(scene_arr, numerics, state, n, dt, damping)
+        state, sample, _, code = run_checked(scene_arr, numerics, state, n, dt, damping)
         if code:
             raise SimulationError.from_state(state, " (while settling the bed)")
         elapsed += n * dt

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from .neighbors import branch
 from .state import Contacts, Particles
 
-__all__ = ["ContactParams", "contact_forces"]
+__all__ = ["ContactParams", "contact_forces", "pair_forces", "PairForces"]
 
 
 class ContactParams(eqx.Module):
@@ -88,6 +88,54 @@ def _pair_law(cp: ContactParams, dt, delta, delta_dot, v_t, xi, sqrt_k_m_red, to
     return f_n, f_t, xi
 
 
+class PairForces(eqx.Module):
+    """Per-slot contact forces for the diagnostics (stress and energy-flux kernels, MODEL.md 7)."""
+
+    fx: jax.Array
+    """[K, N] force on particle i from its slot-k partner (0 for empty or untouching slots)."""
+    fz: jax.Array
+    dx: jax.Array
+    """[K, N] branch vector r_partner − r_i (minimum image)."""
+    dz: jax.Array
+    partner: jax.Array
+    """[K, N] int32 partner index (N for an empty slot)."""
+    wall_fx: jax.Array
+    """[N] force of the bottom wall on each particle (the wall partner sits at (x_i, 0))."""
+    wall_fz: jax.Array
+
+
+def _slot(cp: ContactParams, p: Particles, c: Contacts, k: int, spin, sqrt_k, dt):
+    """Force on every particle from its slot-`k` partner: (fx, fz, f_t, updated ξ, overlap,
+    touching, dx, dz)."""
+    j = c.nbr[k]  # an empty slot (index N) gathers a clamped neighbour but has reach 0
+    dx, dz = branch(p.cell, p.x_local, p.z, p.cell[j], p.x_local[j], p.z[j], p.cell_width,
+                    p.n_cells)
+    dist = jnp.sqrt(dx * dx + dz * dz)
+    delta = c.reach[k] - dist
+    touching = delta > 0.0
+    inv_dist = 1.0 / jnp.where(touching, dist, 1.0)
+    nx, nz = dx * inv_dist, dz * inv_dist
+    dvx = p.vx[j] - p.vx
+    dvz = p.vz[j] - p.vz
+    v_t = dvx * nz - dvz * nx
+    if cp.rotation:
+        v_t = v_t - (spin + spin[j])
+    f_n, f_t, xi = _pair_law(cp, dt, delta, -(dvx * nx + dvz * nz), v_t, c.xi[k],
+                             sqrt_k * c.sqrt_m_red[k], touching)
+    return -f_n * nx + f_t * nz, -f_n * nz - f_t * nx, f_t, xi, delta, touching, dx, dz
+
+
+def _wall(cp: ContactParams, p: Particles, c: Contacts, radius, spin, dt):
+    """Bottom wall: partner at rest below, n = (0, −1), t = (−1, 0). Returns (fx, fz, torque,
+    updated ξ, overlap, touching)."""
+    delta_w = radius - p.z
+    touching_w = ~p.fixed & (delta_w > 0.0)
+    v_t_w = p.vx - spin if cp.rotation else p.vx
+    f_n_w, f_t_w, xi_wall = _pair_law(cp, dt, delta_w, -p.vz, v_t_w, c.xi_wall,
+                                      cp.sqrt_k_m_wall, touching_w)
+    return -f_t_w, f_n_w, radius * f_t_w, xi_wall, delta_w, touching_w
+
+
 def contact_forces(cp: ContactParams, p: Particles, c: Contacts, radius, dt):
     """Forces and torques of all contacts at the current positions and velocities.
 
@@ -102,37 +150,29 @@ def contact_forces(cp: ContactParams, p: Particles, c: Contacts, radius, dt):
     xi_slots = []
     n_contacts = jnp.zeros((), jnp.int32)
     for k in range(c.capacity):
-        j = c.nbr[k]  # an empty slot (index N) gathers a clamped neighbour but has reach 0
-        dx, dz = branch(p.cell, p.x_local, p.z, p.cell[j], p.x_local[j], p.z[j], p.cell_width,
-                        p.n_cells)
-        dist = jnp.sqrt(dx * dx + dz * dz)
-        delta = c.reach[k] - dist
-        touching = delta > 0.0
-        inv_dist = 1.0 / jnp.where(touching, dist, 1.0)
-        nx, nz = dx * inv_dist, dz * inv_dist
-        dvx = p.vx[j] - p.vx
-        dvz = p.vz[j] - p.vz
-        v_t = dvx * nz - dvz * nx
-        if cp.rotation:
-            v_t = v_t - (spin + spin[j])
-        f_n, f_t, xi = _pair_law(cp, dt, delta, -(dvx * nx + dvz * nz), v_t, c.xi[k],
-                                 sqrt_k * c.sqrt_m_red[k], touching)
-        fx = fx - f_n * nx + f_t * nz
-        fz = fz - f_n * nz - f_t * nx
-        torque = torque + f_t
+        gx, gz, f_t, xi, delta, touching, _, _ = _slot(cp, p, c, k, spin, sqrt_k, dt)
+        fx, fz, torque = fx + gx, fz + gz, torque + f_t
         overlap = jnp.maximum(overlap, jnp.where(touching, delta, 0.0))
         n_contacts = n_contacts + jnp.sum(touching)
         xi_slots.append(xi)
     torque = radius * torque
     n_contacts = n_contacts // 2
-
-    # bottom wall: partner at rest below, n = (0, −1), t = (−1, 0)
-    delta_w = radius - p.z
-    touching_w = ~p.fixed & (delta_w > 0.0)
-    v_t_w = p.vx - spin if cp.rotation else p.vx
-    f_n_w, f_t_w, xi_wall = _pair_law(cp, dt, delta_w, -p.vz, v_t_w, c.xi_wall,
-                                      cp.sqrt_k_m_wall, touching_w)
-    return ContactResult(fx=fx - f_t_w, fz=fz + f_n_w, torque=torque + radius * f_t_w,
+    wx, wz, wt, xi_wall, delta_w, touching_w = _wall(cp, p, c, radius, spin, dt)
+    return ContactResult(fx=fx + wx, fz=fz + wz, torque=torque + wt,
                          xi=jnp.stack(xi_slots), xi_wall=xi_wall,
                          overlap=jnp.maximum(overlap, jnp.where(touching_w, delta_w, 0.0)),
                          n_contacts=n_contacts + jnp.sum(touching_w))
+
+
+def pair_forces(cp: ContactParams, p: Particles, c: Contacts, radius) -> PairForces:
+    """The force of every slot at the current state, springs as stored (no increment: the force
+    the last step applied, with the dashpots at the current velocities)."""
+    spin = radius * p.omega if cp.rotation else None
+    sqrt_k = jnp.sqrt(cp.k_n)
+    zero = jnp.zeros((), p.z.dtype)
+    slots = [_slot(cp, p, c, k, spin, sqrt_k, zero) for k in range(c.capacity)]
+    wx, wz, *_ = _wall(cp, p, c, radius, spin, zero)
+    stack = lambda i: jnp.stack([s[i] for s in slots]) if slots else jnp.zeros((0, p.count),
+                                                                              p.z.dtype)
+    return PairForces(fx=stack(0), fz=stack(1), dx=stack(6), dz=stack(7), partner=c.nbr,
+                      wall_fx=wx, wall_fz=wz)

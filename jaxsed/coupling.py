@@ -51,6 +51,8 @@ class FluidForcing(eqx.Module):
     """C_m ρ_f = 1/(2s) (added mass per unit grain volume), None when switched off."""
     dt_fluid: jax.Array
     """Δt_f = fluid_every · Δt."""
+    inertia: float = eqx.field(static=True)
+    """Factor on the fluid's inertia ρ_f ∂u/∂t (Numerics.fluid_inertia; 1 = the model)."""
     every: int = eqx.field(static=True)
     length: float = eqx.field(static=True)
     exponent: float = eqx.field(static=True)
@@ -120,7 +122,7 @@ def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, vol
         # change of u, and at the current u exactly the drag the grains feel (at their centres),
         # so no momentum is lost between the grains and the fluid
         beta_v = beta * column.u - drag
-    u, tau = implicit_step(faces, column.u, ff.dt_fluid, ff.theta, ff.nu, ff.rho_f, phi, beta,
+    u, tau = implicit_step(faces, column.u, ff.dt_fluid / ff.inertia, ff.theta, ff.nu, ff.rho_f, phi, beta,
                            beta_v, ff.exponent, ff.turbulence)
     du_dt = (u - column.u) / ff.dt_fluid
     column = eqx.tree_at(lambda f: (f.u, f.tau, f.du_dt, f.since_update), column,

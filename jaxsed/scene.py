@@ -171,6 +171,20 @@ class Numerics(eqx.Module):
     fluid_height: float = eqx.field(static=True, default=500.0)
     """Height of the fluid grid's top above the highest grain (d, ≥ 10). Cells are logarithmic
     up there (≈ 50 more per decade), and when a grain reaches the top the grid grows by itself."""
+    fluid_inertia: float = eqx.field(static=True, default=1.0)
+    """Factor on the fluid's inertia ρ_f ∂u/∂t in the fluid update (1 = the model). The column
+    above the grains takes ~ H²/(κ u* H) ≈ 10³ time units to settle to a new bed roughness; a
+    small factor (e.g. 0.01) reaches the same steady state ~100× sooner. For spin-up only: the
+    averaged phase of a run should use 1 (docs/model-notes.md)."""
+    profile_every: int = eqx.field(static=True, default=25)
+    """DEM steps between two samples of the time-averaged profiles (MODEL.md 7). Each sample costs
+    about one step; samples closer than a contact time (≈ 50 steps) are strongly correlated."""
+    profile_dz: float = eqx.field(static=True, default=0.025)
+    """Height (d) of the bins the profiles are accumulated on; `js.profiles(…, dz)` merges them
+    into any integer multiple (MODEL.md 7.1 uses 0.05 d)."""
+    profile_uniform: float = eqx.field(static=True, default=10.0)
+    """Height above the bed surface (d) up to which the profile bins are uniform; above, each bin
+    is 5 % taller than the one below (the rarefied region, MODEL.md 7.1)."""
 
     def __check_init__(self):
         if self.dtype not in DTYPES:
@@ -187,12 +201,18 @@ class Numerics(eqx.Module):
                   ("fluid_dz", self.fluid_dz, 1e-4, "0.0001 <= fluid_dz <= 0.5"),
                   ("fluid_uniform", self.fluid_uniform, 0.0, "fluid_uniform >= 0"),
                   ("fluid_stretch", self.fluid_stretch, 1.0, "1 <= fluid_stretch <= 1.2"),
-                  ("fluid_height", self.fluid_height, 10.0, "fluid_height >= 10"))
+                  ("fluid_height", self.fluid_height, 10.0, "fluid_height >= 10"),
+                  ("fluid_inertia", self.fluid_inertia, 1e-6, "0 < fluid_inertia <= 1"),
+                  ("profile_every", self.profile_every, 1, "profile_every >= 1 (an integer)"),
+                  ("profile_dz", self.profile_dz, 1e-4, "0.0001 <= profile_dz <= 0.5"),
+                  ("profile_uniform", self.profile_uniform, 0.0, "profile_uniform >= 0"))
         for name, value, lo, allowed in checks:
             too_high = ((name == "max_overlap" and value >= 1)
                         or (name == "fluid_dz" and value > 0.5)
                         or (name == "fluid_stretch" and value > 1.2)
-                        or (name == "fluid_every" and value != int(value)))
+                        or (name == "fluid_inertia" and value > 1)
+                        or (name == "profile_dz" and value > 0.5)
+                        or (name in ("fluid_every", "profile_every") and value != int(value)))
             if not (math.isfinite(value) and value >= lo) or too_high:
                 raise ValueError(f"Numerics.{name} = {value!r} is invalid: allowed is {allowed}")
 

@@ -23,6 +23,7 @@ from tqdm.auto import tqdm
 
 from .contacts import contact_forces
 from .coupling import extend_column
+from .diagnostics import Profiles, ProfileSums, accumulate, new_sums, profiles
 from .neighbors import new_contacts, required_capacity
 from .scene import Numerics, Scene
 from .state import ErrorCode, SimState, describe_error
@@ -69,19 +70,35 @@ class Solution:
     wall_time: float
     """Seconds spent in the run, compilation included."""
     particle_steps_per_second: float
-    profiles: object = None
-    """Time-averaged profiles (diagnostics; None until they are accumulated)."""
+    profiles: Profiles | None = None
+    """Time-averaged `Profiles` on 0.05 d bins (None when nothing was averaged)."""
+    sums: ProfileSums | None = None
+    """The raw float64 sums behind `profiles` (`js.profiles(sums, scene, dz)` re-bins them; pass
+    them to `simulate(…, sums=)` to extend the average)."""
 
 
 @eqx.filter_jit
 @eqx.debug.assert_max_traces(max_traces=None)
 def run_chunk(scene: Scene, numerics: Numerics, state: SimState, n_steps, dt,
-              damping: float | None = None):
-    """Run `n_steps` steps and return (state, sample). `scene` holds arrays (see scene_arrays)."""
+              damping: float | None = None, sums: ProfileSums | None = None):
+    """Run `n_steps` steps and return (state, sample, sums). `scene` holds arrays (see
+    scene_arrays). With `sums`, the profiles are sampled every `numerics.profile_every` steps
+    (and at the chunk's end) and added to them."""
     k = make_constants(scene, numerics, state.particles, dt, damping)
     state = eqx.tree_at(lambda s: s.max_overlap, state, jnp.zeros_like(state.max_overlap))
-    state = run_steps(k, state, n_steps)
-    return state, _sample(k, scene, state)
+    if sums is None:
+        state = run_steps(k, state, n_steps)
+    else:
+        def sampled(carry):
+            s, acc, done = carry
+            m = jnp.minimum(numerics.profile_every, n_steps - done)
+            s = run_steps(k, s, m)
+            return s, accumulate(acc, k, s), done + m
+
+        state, sums, _ = jax.lax.while_loop(
+            lambda carry: (carry[2] < n_steps) & (carry[0].error == 0), sampled,
+            (state, sums, jnp.zeros((), jnp.int32)))
+    return state, _sample(k, scene, state), sums
 
 
 def _sample(k, scene: Scene, state: SimState) -> dict:
@@ -136,11 +153,12 @@ def grow_capacity(state: SimState, numerics: Numerics, code: int,
 
 
 def run_checked(scene_arr: Scene, numerics: Numerics, state: SimState, n: int, dt: float,
-                damping: float | None = None):
-    """One chunk with overflow repair; returns (state, sample, error code of the result)."""
+                damping: float | None = None, sums: ProfileSums | None = None):
+    """One chunk with overflow repair; returns (state, sample, sums, error code of the result)."""
     while True:
-        new_state, sample = run_chunk(scene_arr, numerics, state, jnp.asarray(n, jnp.int32),
-                                      jnp.asarray(dt, numerics.dtype), damping)
+        new_state, sample, new_sums_ = run_chunk(scene_arr, numerics, state,
+                                                 jnp.asarray(n, jnp.int32),
+                                                 jnp.asarray(dt, numerics.dtype), damping, sums)
         code = int(jax.device_get(new_state.error))
         if code & ErrorCode.CAPACITY and not code & ~ErrorCode.CAPACITY:
             if code & ErrorCode.FLUID_TOP:
@@ -148,14 +166,18 @@ def run_checked(scene_arr: Scene, numerics: Numerics, state: SimState, n: int, d
             if code & (ErrorCode.NEIGHBOR_OVERFLOW | ErrorCode.WINDOW_OVERFLOW):
                 state = grow_capacity(state, numerics, code, failed=new_state)
             continue
-        return new_state, sample, code
+        return new_state, sample, new_sums_, code
 
 
 def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics | None = None,
              save_every: float | None = None, progress: bool | None = None,
-             throw: bool = True) -> Solution:
+             throw: bool = True, average: float | None = None,
+             sums: ProfileSums | None = None) -> Solution:
     """Integrate `state` for `duration` (in sqrt(d/g̃)), sampling every `save_every`.
 
+    The profiles are time-averaged over the last `average` time units (None = the whole run,
+    0 = none; sampled every `Numerics.profile_every` steps) and returned in `Solution.profiles`
+    (bins of 0.05 d) and, as raw sums, in `Solution.sums`; pass `sums` to continue an average.
     Raises `SimulationError` on instability unless ``throw=False``; grows the neighbour buffers
     and re-runs the chunk by itself on overflow. `progress` None shows a bar on a terminal.
     """
@@ -165,6 +187,8 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
         raise ValueError(f"duration = {duration!r} is invalid: allowed is duration >= 0")
     if save_every is not None and not (math.isfinite(save_every) and save_every > 0):
         raise ValueError(f"save_every = {save_every!r} is invalid: allowed is save_every > 0")
+    if average is not None and not (math.isfinite(average) and average >= 0):
+        raise ValueError(f"average = {average!r} is invalid: allowed is None or average >= 0")
     if scene.fluid and state.fluid is None:
         raise ValueError("Scene.fluid = True but the state has no fluid column: build the state "
                          "with js.init / js.init_particles from a scene with fluid=True")
@@ -178,14 +202,24 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
     show = (sys.stderr.isatty() and n_chunks > 1) if progress is None else progress
     bar = tqdm(total=n_total * dt, unit="t", disable=not show, desc="jaxsed",
                bar_format="{l_bar}{bar}| t={n:.1f}/{total:.1f} [{elapsed}<{remaining}{postfix}]")
+    averaged = n_total if average is None else min(n_total, int(round(average / dt)))
+    if p.count == 0 or (averaged == 0 and sums is None):
+        averaged = 0
+    elif sums is None:
+        sums = new_sums(scene, numerics, state)
+    average_from = n_total - averaged  # a chunk boundary falls here
     samples, code, done = [], 0, 0
     t0, impulse0 = jax.device_get((state.t, state.bottom_impulse))
     start = time.perf_counter()
     with bar:
         while done < n_total:
             n = min(per_chunk, n_total - done)
+            if done < average_from:
+                n = min(n, average_from - done)
             tic = time.perf_counter()
-            state, sample, code = run_checked(scene_arr, numerics, state, n, dt)
+            state, sample, new, code = run_checked(scene_arr, numerics, state, n, dt,
+                                                   sums=sums if done >= average_from else None)
+            sums = new if done >= average_from else sums
             samples.append(jax.device_get(sample))
             if code:
                 break
@@ -200,5 +234,11 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
         elapsed > 0, elapsed, np.nan) / scene.length
     if code and throw:
         raise SimulationError.from_state(state)
+    prof = None
+    if sums is not None and float(sums.n_samples) > 0:
+        dz = 0.05 if abs(0.05 / sums.bins.dz - round(0.05 / sums.bins.dz)) < 1e-6 else None
+        prof = profiles(sums, scene_arr, dz)
     return Solution(state=state, samples=stacked, status=code, n_steps=done, dt=dt,
-                    wall_time=wall, particle_steps_per_second=p.count * done / max(wall, 1e-12))
+                    wall_time=wall, particle_steps_per_second=p.count * done / max(wall, 1e-12),
+                    profiles=prof, sums=sums)
+

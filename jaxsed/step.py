@@ -94,6 +94,7 @@ def make_constants(scene: Scene, numerics: Numerics, p: Particles, dt,
             nu=scene.nu, rho_f=scene.rho_f, theta=scene.theta,
             added_mass=0.5 * scene.rho_f if scene.added_mass else None,
             dt_fluid=jnp.asarray(dt, dtype) * numerics.fluid_every, every=numerics.fluid_every,
+            inertia=numerics.fluid_inertia,
             length=scene.length, exponent=scene.fluid_stress_exponent,
             turbulence=scene.turbulence)
     effective = mass if fluid is None or fluid.added_mass is None else mass * (

@@ -60,10 +60,10 @@ def test_vmap_over_e_equals_a_loop():
     dt = jnp.asarray(time_step(scene, numerics, 0.8), numerics.dtype)
     es = jnp.asarray([0.3, 0.6, 0.9])
     n = jnp.asarray(1500, jnp.int32)
-    batched, _ = jax.vmap(lambda e: run_chunk(eqx.tree_at(lambda s: s.e, arr, e), numerics,
+    batched, *_ = jax.vmap(lambda e: run_chunk(eqx.tree_at(lambda s: s.e, arr, e), numerics,
                                               state, n, dt))(es)
     for b, e in enumerate(es):
-        single, _ = run_chunk(eqx.tree_at(lambda s: s.e, arr, e), numerics, state, n, dt)
+        single, *_ = run_chunk(eqx.tree_at(lambda s: s.e, arr, e), numerics, state, n, dt)
         for field in ("x", "z", "vx", "vz", "omega"):
             np.testing.assert_allclose(getattr(batched.particles, field)[b],
                                        getattr(single.particles, field), rtol=0, atol=1e-10)

@@ -1,0 +1,469 @@
+"""Time-averaged granular profiles and the Bagnold interface (MODEL.md Sec. 7).
+
+Three pure steps, each usable on its own:
+
+1. `new_sums` sets up a `ProfileSums`: float64 running sums on a fixed bin grid (uniform bins of
+   `Numerics.profile_dz` up to `Numerics.profile_uniform` above the bed surface, then each bin
+   5 % taller, up to the top of the fluid grid). `accumulate` adds one sample of the state to it
+   (the driver calls it every `Numerics.profile_every` steps inside the jitted chunk, so no
+   trajectory is stored). Sums are additive: two runs' sums of the same grid can be added.
+2. `profiles(sums, scene, dz)` turns the sums into `Profiles` on bins of `dz` (an integer multiple
+   of the base bin; the stretched upper bins are merged by the same factor).
+3. `bagnold(prof, scene)` locates the Bagnold interface z_r and evaluates the quantities of
+   MODEL.md 7.5 there (`BagnoldInterface`).
+
+`profiles` and `bagnold` are jnp functions of arrays: they vmap over a batch of sums and are
+differentiable with respect to the sums and the scene's Θ, s and Ga.
+
+Kernels (MODEL.md 7.1–7.2): particle quantities use the box kernel at the centre; contact stresses
+use the segment kernel K between the two centres, exactly (the length of the segment inside each
+bin, accumulated in O(N + bins) by a cumulative sum); a wall contact is a segment from the centre
+down to the wall. Units: ρ_p = d = g̃ = 1, so stresses are in ρ_p g̃ d and φ⟨·⟩ needs no ρ_p.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .contacts import pair_forces
+from .coupling import _interpolate, _segments
+from .fluid import FluidGrid
+from .scene import Numerics, Scene
+from .state import SimState
+from .step import StepConstants, body_forces, make_constants, scene_arrays, time_step
+
+__all__ = ["ProfileSums", "Profiles", "BagnoldInterface", "new_sums", "accumulate", "profiles",
+           "bagnold", "sample_state", "shear_power", "PARTICLE_SUMS", "CONTACT_SUMS", "COLLISION_SUMS"]
+
+PARTICLE_SUMS = ("V", "vx", "vz", "vxvx", "vzvz", "vxvz", "vzvxvx", "vzvzvz", "vzvzvx",
+                 "up", "up_vx", "up_vz", "down", "down_vx", "down_vz",
+                 "ax", "az", "axvx", "axvz", "azvx", "azvz")
+"""Box-kernel sums Σ_n V_n A_n (A = 1, v_x, …, H(v_z), a_x v_x, …) per bin; a = non-contact
+acceleration (MODEL.md 7.2), up/down = H(±v_z)."""
+CONTACT_SUMS = ("xx", "zz", "zx", "xz", "flux_xx", "flux_xz", "flux_zx", "flux_zz")
+"""Segment-kernel sums over ordered pairs (m, n), F = force on m by n, r = x^m − x^n:
+ij = Σ F_j r_i K h (xx: F_x r_x, zz: F_z r_z, zx: F_x r_z, xz: F_z r_x) and
+flux_jk = Σ F_j v̄_k r_z K h with v̄ = (v^m + v^n)/2 (K h is the fraction of the segment in the bin)."""
+COLLISION_SUMS = ("xx", "xz", "zx", "zz")
+"""Box-kernel (at z^m) sums Σ F_i (v_j^m − v_j^n) of the collisional dissipation Γ^coll_ij."""
+FLUID_SUMS = ("u", "tau")
+"""Bin-width integrals of the fluid solution: ∫ u_x dz and ∫ τ_f dz over each bin."""
+
+
+class ProfileSums(eqx.Module):
+    """Running float64 sums of the samples of a run on a fixed bin grid (see module doc)."""
+
+    n_samples: jax.Array
+    """Number of samples added."""
+    escaped: jax.Array
+    """Particle-samples above the grid's top (dropped from the sums; should stay 0)."""
+    particle: jax.Array
+    """[len(PARTICLE_SUMS), B]."""
+    contact: jax.Array
+    """[len(CONTACT_SUMS), B]."""
+    collision: jax.Array
+    """[len(COLLISION_SUMS), B]."""
+    fluid: jax.Array
+    """[len(FLUID_SUMS), B] (zeros for a dry scene)."""
+    bins: FluidGrid = eqx.field(static=True)
+    length: float = eqx.field(static=True)
+
+
+def new_sums(scene: Scene, numerics: Numerics, state: SimState,
+             bins: FluidGrid | None = None) -> ProfileSums:
+    """Empty sums on `bins`, by default the bin grid of `numerics` for this state (the bed
+    surface is found on the host)."""
+    from .fields import bed_surface
+
+    zeros = lambda names, b: jnp.zeros((len(names), b.n_cells), jnp.float64)
+    if bins is not None:
+        return ProfileSums(n_samples=jnp.zeros((), jnp.float64),
+                           escaped=jnp.zeros((), jnp.float64), particle=zeros(PARTICLE_SUMS, bins),
+                           contact=zeros(CONTACT_SUMS, bins),
+                           collision=zeros(COLLISION_SUMS, bins), fluid=zeros(FLUID_SUMS, bins),
+                           bins=bins, length=float(scene.length))
+    p = state.particles
+    surface = bed_surface(state, scene.length) if p.count else 0.0
+    highest = float(jnp.max(p.z + 0.5 * p.diameter)) if p.count else 0.0
+    top = state.fluid.grid.top if state.fluid is not None else highest + 50.0
+    top = max(top, surface + numerics.profile_uniform + numerics.profile_dz)
+    bins = FluidGrid.covering(numerics.profile_dz, surface + numerics.profile_uniform, top)
+    return new_sums(scene, numerics, state, bins)
+
+
+@eqx.filter_jit
+def _sample_state(scene: Scene, numerics: Numerics, state: SimState, sums: ProfileSums, dt):
+    return accumulate(sums, make_constants(scene, numerics, state.particles, dt), state)
+
+
+def sample_state(scene: Scene, numerics: Numerics, state: SimState,
+                 sums: ProfileSums | None = None) -> ProfileSums:
+    """`sums` (new ones if None) plus one sample of `state`, outside a run: profiles of a
+    snapshot, or of states the user produced."""
+    sums = new_sums(scene, numerics, state) if sums is None else sums
+    p = state.particles
+    dt = time_step(scene, numerics, float(jnp.min(p.diameter)) if p.count else 1.0)
+    return _sample_state(scene_arrays(scene, numerics.dtype), numerics, state, sums,
+                         jnp.asarray(dt, numerics.dtype))
+
+
+def _bin_scatter(bins: FluidGrid, cell, weights):
+    """Σ of the rows of `weights` [F, n] into the bins `cell` [n] → [F, B]."""
+    return jax.vmap(lambda w: jnp.zeros(bins.n_cells, jnp.float64).at[cell].add(w))(weights)
+
+
+def _below(bins: FluidGrid, faces, z, density):
+    """Σ_s density_s · (length of [0, z_s] inside each bin), for the rows of `density` [F, n]."""
+    cell = bins.cell_of(z)
+    part = _bin_scatter(bins, cell, density * (z - faces[cell])[None])
+    count = _bin_scatter(bins, cell, density)
+    above = jnp.sum(count, axis=1, keepdims=True) - jnp.cumsum(count, axis=1)
+    return above * jnp.diff(faces)[None] + part
+
+
+def _segment_sums(bins: FluidGrid, faces, z_lo, z_hi, weights):
+    """Σ_s w_s · (fraction of the segment [z_lo, z_hi] inside each bin), exact for the box kernel
+    (MODEL.md 7.2's K times the bin height); a segment shorter than 1e-9 counts at its point."""
+    length = z_hi - z_lo
+    point = length < 1e-9
+    density = jnp.where(point, 0.0, weights / jnp.where(point, 1.0, length))
+    spread = _below(bins, faces, z_hi, density) - _below(bins, faces, z_lo, density)
+    return spread + _bin_scatter(bins, bins.cell_of(z_lo), jnp.where(point, weights, 0.0))
+
+
+def _non_contact_accelerations(k: StepConstants, state: SimState):
+    """a^n of MODEL.md 7.2: every non-contact force per dry mass, with the added-mass reaction
+    −C_m ρ_f V (dv/dt − ∂_t u) at the actual acceleration (its ∂_t u part is in body_forces)."""
+    p = state.particles
+    fx, fz = body_forces(k, p, state.fluid)
+    if k.fluid is not None and k.fluid.added_mass is not None:
+        fx = fx - k.fluid.added_mass * k.mass * p.ax
+        fz = fz - k.fluid.added_mass * k.mass * p.az
+    return fx / k.mass, fz / k.mass
+
+
+def accumulate(sums: ProfileSums, k: StepConstants, state: SimState) -> ProfileSums:
+    """`sums` plus one sample of `state` (pure; traced inside the chunk)."""
+    bins = sums.bins
+    faces = jnp.asarray(bins.faces, jnp.float64)
+    p = state.particles
+    f64 = lambda a: a.astype(jnp.float64)
+    z, vx, vz, volume = f64(p.z), f64(p.vx), f64(p.vz), f64(k.mass)
+    inside = (z >= 0.0) & (z < bins.top)
+    cell = bins.cell_of(z)
+    ax, az = (f64(a) for a in _non_contact_accelerations(k, state))
+    up, down = (vz > 0.0).astype(jnp.float64), (vz < 0.0).astype(jnp.float64)
+    one = jnp.ones_like(z)
+    per_particle = jnp.stack([one, vx, vz, vx * vx, vz * vz, vx * vz, vz * vx * vx, vz * vz * vz,
+                              vz * vz * vx, up, up * vx, up * vz, down, down * vx, down * vz,
+                              ax, az, ax * vx, ax * vz, az * vx, az * vz])
+    particle = _bin_scatter(bins, cell, per_particle * jnp.where(inside, volume, 0.0)[None])
+
+    pf = pair_forces(k.contact, p, state.contacts, k.radius)
+    j = jnp.minimum(pf.partner, p.count - 1)
+    valid = (pf.partner < p.count) & inside[None, :] & inside[j]
+    fx, fz = f64(pf.fx), f64(pf.fz)
+    rx, rz = -f64(pf.dx), -f64(pf.dz)  # x^m − x^n, m = the slot's owner, n = its partner
+    vbx, vbz = 0.5 * (vx[None] + vx[j]), 0.5 * (vz[None] + vz[j])
+    zm = jnp.broadcast_to(z[None], rz.shape)
+    lo, hi = jnp.minimum(zm, zm - rz), jnp.maximum(zm, zm - rz)
+    pair = jnp.stack([fx * rx, fz * rz, fx * rz, fz * rx,
+                      fx * vbx * rz, fx * vbz * rz, fz * vbx * rz, fz * vbz * rz])
+    pair = jnp.where(valid[None], pair, 0.0)
+    # the wall as partner at (x_m, 0): r = (0, z_m), v^n = 0, counted once (both orderings)
+    wx, wz = f64(pf.wall_fx) * 2.0, f64(pf.wall_fz) * 2.0
+    wall = jnp.where(inside, 1.0, 0.0) * jnp.stack(
+        [0.0 * z, wz * z, wx * z, 0.0 * z, wx * 0.5 * vx * z, wx * 0.5 * vz * z,
+         wz * 0.5 * vx * z, wz * 0.5 * vz * z])
+    n_pair = pair.shape[0]
+    contact = _segment_sums(bins, faces, jnp.concatenate([lo.reshape(-1), 0.0 * z]),
+                            jnp.concatenate([hi.reshape(-1), z]),
+                            jnp.concatenate([pair.reshape(n_pair, -1), wall], axis=1))
+
+    dvx, dvz = vx[None] - vx[j], vz[None] - vz[j]
+    coll = jnp.where(valid[None], jnp.stack([fx * dvx, fx * dvz, fz * dvx, fz * dvz]), 0.0)
+    wall_coll = jnp.stack([wx * vx, wx * vz, wz * vx, wz * vz]) * 0.5
+    collision = _bin_scatter(bins, cell, jnp.sum(coll, axis=1) + jnp.where(inside, wall_coll, 0.0))
+
+    fluid = sums.fluid
+    if state.fluid is not None:
+        fluid = fluid + _fluid_integrals(bins, faces, state)
+    return eqx.tree_at(
+        lambda s: (s.n_samples, s.escaped, s.particle, s.contact, s.collision, s.fluid), sums,
+        (sums.n_samples + 1.0, sums.escaped + jnp.sum(~inside), sums.particle + particle,
+         sums.contact + contact, sums.collision + collision, fluid))
+
+
+def _fluid_integrals(bins: FluidGrid, faces, state: SimState):
+    """∫ u_x dz and ∫ τ_f dz over each bin (midpoint rule on 4 sub-points per bin)."""
+    column = state.fluid
+    grid = column.grid
+    sub = (np.arange(4) + 0.5) / 4.0
+    z = faces[:-1, None] + jnp.diff(faces)[:, None] * jnp.asarray(sub)[None, :]
+    z = jnp.minimum(z, grid.top).astype(column.u.dtype)
+    _, lower, weight = _segments(grid, z.reshape(-1))
+    u = _interpolate(grid, column.u, lower, weight).reshape(z.shape)
+    grid_faces = jnp.asarray(grid.faces, column.tau.dtype)
+    tau = jnp.interp(z.reshape(-1), grid_faces, column.tau).reshape(z.shape)
+    width = jnp.diff(faces)
+    return jnp.stack([jnp.mean(u, axis=1).astype(jnp.float64) * width,
+                      jnp.mean(tau, axis=1).astype(jnp.float64) * width])
+
+
+class Profiles(eqx.Module):
+    """Time-averaged profiles on bins (MODEL.md 7.1–7.4); every field is an array over bins.
+
+    Stresses in ρ_p g̃ d, velocities in sqrt(g̃ d), rates in sqrt(g̃/d). Empty bins give 0."""
+
+    z: jax.Array
+    """Bin centres (height above the wall)."""
+    dz: jax.Array
+    """Bin heights."""
+    n_samples: jax.Array
+    phi: jax.Array
+    """Volume fraction φ (box kernel at the centres)."""
+    vx: jax.Array
+    """⟨v_x⟩ (volume-weighted mean)."""
+    vz: jax.Array
+    ux: jax.Array
+    """Fluid velocity u_x (bin average of the fluid solution; 0 for a dry scene)."""
+    tau_f_fluid: jax.Array
+    """Fluid shear stress τ_f from the fluid solution (5.2), bin average."""
+    Pt_xx: jax.Array
+    """Kinetic stress ρ_p φ ⟨c_i c_j⟩."""
+    Pt_zz: jax.Array
+    Pt_zx: jax.Array
+    Pc_xx: jax.Array
+    """Contact stress (1/2Δ) Σ F_j (x_i^m − x_i^n) K (segment kernel)."""
+    Pc_zz: jax.Array
+    Pc_zx: jax.Array
+    """Contact stress with i = z, j = x: Σ F_x (z^m − z^n) K / 2Δ."""
+    Pc_xz: jax.Array
+    """Contact stress with i = x, j = z (≠ Pc_zx where contacts carry torque)."""
+    P_xx: jax.Array
+    P_zz: jax.Array
+    """Normal bed pressure P^t_zz + P^c_zz."""
+    P_zx: jax.Array
+    """−P_zx is the particle shear stress."""
+    gamma_dot: jax.Array
+    """d⟨v_x⟩/dz (central differences)."""
+    mu: jax.Array
+    """−P_zx/P_zz."""
+    mu_t: jax.Array
+    mu_c: jax.Array
+    tau_f: jax.Array
+    """τ + P_zx (the fluid stress the momentum balance implies)."""
+    I: jax.Array  # noqa: E741 — the paper's name
+    """Inertial number γ̇ d / sqrt(P_zz/ρ_p)."""
+    J: jax.Array
+    """Viscous number ρ_f ν γ̇ / P_zz."""
+    K: jax.Array
+    """Viscoinertial number sqrt(I² + 2|J|)."""
+    ax: jax.Array
+    """⟨a_x⟩, mean non-contact acceleration (momentum balance P'_zx = ρ_p φ ⟨a_x⟩)."""
+    az: jax.Array
+    phi_up: jax.Array
+    """φ⟨H(v_z)⟩ (grains moving up); `_down` for H(−v_z)."""
+    phi_down: jax.Array
+    vx_up: jax.Array
+    vx_down: jax.Array
+    vz_up: jax.Array
+    vz_down: jax.Array
+    production_xz: jax.Array
+    """½ P_zz γ̇, production of the cross-correlation energy −ρ_p φ ⟨c_z c_x⟩ (MODEL.md 7.4)."""
+    production_ii: jax.Array
+    """−P_zx γ̇, production of ρ_p φ ⟨c²⟩."""
+    drag_xz: jax.Array
+    """Γ^drag_(xz) = −ρ_p φ ⟨a_(x c_z)⟩ (symmetrised)."""
+    drag_ii: jax.Array
+    """Γ^drag_ii = −ρ_p φ ⟨a_i c_i⟩."""
+    coll_xz: jax.Array
+    """Γ^coll_(xz), collisional dissipation (box kernel at z^m)."""
+    coll_ii: jax.Array
+    flux_xz: jax.Array
+    """q_z(xz): kinetic (ρ_p φ/2)⟨c_z c_x c_z⟩ plus contact part, c_k at a contact = mean of the
+    partners' velocities minus ⟨v_k⟩ at the kernel point [I]."""
+    flux_ii: jax.Array
+    """q_zii."""
+    dflux_xz: jax.Array
+    """d q_z(xz)/dz: balance −dflux_xz = production_xz + drag_xz + coll_xz."""
+    dflux_ii: jax.Array
+    """d q_zii/dz: balance dflux_ii = production_ii − drag_ii − coll_ii."""
+
+
+def _merge(a, factor: int):
+    """Sum consecutive groups of `factor` bins along the last axis (the last group may be short)."""
+    n = a.shape[-1]
+    pad = (-n) % factor
+    a = jnp.concatenate([a, jnp.zeros(a.shape[:-1] + (pad,), a.dtype)], axis=-1)
+    return a.reshape(a.shape[:-1] + ((n + pad) // factor, factor)).sum(-1)
+
+
+def _ratio(a, b):
+    """a/b where b ≠ 0, else 0 (safe under jax.grad)."""
+    ok = b != 0.0
+    return jnp.where(ok, a / jnp.where(ok, b, 1.0), 0.0)
+
+
+def _derivative(f, z):
+    """Central differences on non-uniform centres (one-sided at the ends)."""
+    inner = (f[2:] - f[:-2]) / (z[2:] - z[:-2])
+    first = (f[1] - f[0]) / (z[1] - z[0])
+    last = (f[-1] - f[-2]) / (z[-1] - z[-2])
+    return jnp.concatenate([first[None], inner, last[None]])
+
+
+def merge_factor(sums: ProfileSums, dz: float | None) -> int:
+    """Base bins per output bin for the bin height `dz` (None = the base bins)."""
+    if dz is None:
+        return 1
+    factor = dz / sums.bins.dz
+    if not (math.isfinite(factor) and factor >= 1 - 1e-9 and abs(factor - round(factor)) < 1e-6):
+        raise ValueError(f"dz = {dz!r} is invalid: allowed are integer multiples of the "
+                         f"accumulated bin height Numerics.profile_dz = {sums.bins.dz}")
+    return int(round(factor))
+
+
+@eqx.filter_jit
+def profiles(sums: ProfileSums, scene: Scene, dz: float | None = 0.05) -> Profiles:
+    """`Profiles` of the accumulated `sums` on bins of height `dz` (MODEL.md 7.1: 0.05 d)."""
+    factor = merge_factor(sums, dz)
+    faces = np.asarray(sums.bins.faces)[::factor]
+    faces = np.append(faces, sums.bins.top) if faces[-1] < sums.bins.top else faces
+    h = jnp.asarray(np.diff(faces))
+    z = jnp.asarray(0.5 * (faces[1:] + faces[:-1]))
+    n = jnp.maximum(sums.n_samples, 1.0)
+    norm = sums.length * h * n  # Δ Δz × samples
+    s = dict(zip(PARTICLE_SUMS, _merge(sums.particle, factor)))
+    c = dict(zip(CONTACT_SUMS, _merge(sums.contact, factor)))
+    g = dict(zip(COLLISION_SUMS, _merge(sums.collision, factor)))
+    fluid = dict(zip(FLUID_SUMS, _merge(sums.fluid, factor)))
+    mean = {name: _ratio(value, s["V"]) for name, value in s.items()}
+    phi = s["V"] / norm
+    vx, vz = mean["vx"], mean["vz"]
+    Pt_xx = phi * (mean["vxvx"] - vx * vx)
+    Pt_zz = phi * (mean["vzvz"] - vz * vz)
+    Pt_zx = phi * (mean["vxvz"] - vx * vz)
+    Pc = {name: c[name] / (2.0 * norm) for name in ("xx", "zz", "zx", "xz")}
+    P_xx, P_zz, P_zx = Pt_xx + Pc["xx"], Pt_zz + Pc["zz"], Pt_zx + Pc["zx"]
+    gamma_dot = _derivative(vx, z)
+    I = _ratio(gamma_dot, jnp.sqrt(jnp.maximum(P_zz, 0.0)))  # noqa: E741
+    J = _ratio(scene.rho_f * scene.nu * gamma_dot, P_zz)
+    ax, az = mean["ax"], mean["az"]
+    drag = {f"{i}{j}": -phi * (mean[f"a{i}v{j}"] - mean[f"a{i}"] * mean[f"v{j}"])
+            for i in "xz" for j in "xz"}
+    coll = {name: -g[name] / (2.0 * norm) for name in COLLISION_SUMS}
+    czxx = mean["vzvxvx"] - vz * mean["vxvx"] - 2 * vx * mean["vxvz"] + 2 * vz * vx * vx
+    czzz = mean["vzvzvz"] - 3 * vz * mean["vzvz"] + 2 * vz**3
+    czzx = mean["vzvzvx"] - vx * mean["vzvz"] - 2 * vz * mean["vxvz"] + 2 * vz * vz * vx
+    flux = {name: c[f"flux_{name}"] / (2.0 * norm) for name in ("xx", "xz", "zx", "zz")}
+    # contact flux with c_k = v̄_k − ⟨v_k⟩: subtract ⟨v_k⟩ times the contact stress P^c_zj
+    q_xz = 0.5 * phi * czzx + 0.5 * (flux["xz"] - vz * Pc["zx"] + flux["zx"] - vx * Pc["zz"])
+    q_ii = 0.5 * phi * (czxx + czzz) + (flux["xx"] - vx * Pc["zx"] + flux["zz"] - vz * Pc["zz"])
+    return Profiles(
+        z=z, dz=h, n_samples=sums.n_samples, phi=phi, vx=vx, vz=vz,
+        ux=fluid["u"] / (h * n), tau_f_fluid=fluid["tau"] / (h * n),
+        Pt_xx=Pt_xx, Pt_zz=Pt_zz, Pt_zx=Pt_zx, Pc_xx=Pc["xx"], Pc_zz=Pc["zz"], Pc_zx=Pc["zx"],
+        Pc_xz=Pc["xz"], P_xx=P_xx, P_zz=P_zz, P_zx=P_zx, gamma_dot=gamma_dot,
+        mu=_ratio(-P_zx, P_zz), mu_t=_ratio(-Pt_zx, Pt_zz), mu_c=_ratio(-Pc["zx"], Pc["zz"]),
+        tau_f=scene.theta + P_zx, I=I, J=J, K=jnp.sqrt(I * I + 2.0 * jnp.abs(J)),
+        ax=ax, az=az, phi_up=phi * mean["up"], phi_down=phi * mean["down"],
+        vx_up=_ratio(s["up_vx"], s["up"]), vx_down=_ratio(s["down_vx"], s["down"]),
+        vz_up=_ratio(s["up_vz"], s["up"]), vz_down=_ratio(s["down_vz"], s["down"]),
+        production_xz=0.5 * P_zz * gamma_dot, production_ii=-P_zx * gamma_dot,
+        drag_xz=0.5 * (drag["xz"] + drag["zx"]), drag_ii=drag["xx"] + drag["zz"],
+        coll_xz=0.5 * (coll["xz"] + coll["zx"]), coll_ii=coll["xx"] + coll["zz"],
+        flux_xz=q_xz, flux_ii=q_ii, dflux_xz=_derivative(q_xz, z), dflux_ii=_derivative(q_ii, z))
+
+
+class BagnoldInterface(eqx.Module):
+    """The quantities of MODEL.md 7.5 at the Bagnold interface z_r (floats, or a batch)."""
+
+    z_r: jax.Array
+    """Height of the maximum of P_zz γ̇ (γ̇ of ⟨v_x⟩ smoothed over 0.5 d; sub-bin: vertex of a
+    parabola through 5 bins)."""
+    mu_b: jax.Array
+    """Friction coefficient −P_zx/P_zz at z_r."""
+    mu_t_b: jax.Array
+    mu_c_b: jax.Array
+    Q: jax.Array
+    """Transport rate ∫ ρ_p φ ⟨v_x⟩ dz over the whole column."""
+    Q_r: jax.Array
+    """∫ above z_r."""
+    Q_r_over_Q: jax.Array
+    M: jax.Array
+    """Transported mass ρ_p ∫_{z_r}^∞ φ dz."""
+    vx_bar: jax.Array
+    """Q_r / M."""
+    phi_r: jax.Array
+    tau_f_r: jax.Array
+    """τ + P_zx(z_r)."""
+    Pt_over_P_r: jax.Array
+    I_r: jax.Array
+    J_r: jax.Array
+    K_r: jax.Array
+
+
+def _smoothed(prof: Profiles, values, width: float):
+    """Running mean of `values` (per bin) over [z − width/2, z + width/2] at each bin centre,
+    from the piecewise-linear cumulative integral (exact for bin-constant values, any bins)."""
+    lower = prof.z - 0.5 * prof.dz
+    faces = jnp.concatenate([lower, lower[-1:] + prof.dz[-1:]])
+    cumulative = jnp.concatenate([jnp.zeros(1, values.dtype), jnp.cumsum(values * prof.dz)])
+    up = jnp.interp(prof.z + 0.5 * width, faces, cumulative)
+    down = jnp.interp(prof.z - 0.5 * width, faces, cumulative)
+    return up - down
+
+
+def shear_power(prof: Profiles, smooth: float = 0.5):
+    """P_zz γ̇_s, with γ̇_s the derivative of ⟨v_x⟩ averaged (φ-weighted) over `smooth` d.
+
+    The raw γ̇ of thin bins is noise-dominated inside the bed, where P_zz is large: a grain
+    layering of the box kernel leaves bins with few samples. Smoothing over a fixed height
+    (not a number of bins) makes z_r independent of the bin size."""
+    momentum = _smoothed(prof, prof.phi * prof.vx, smooth)
+    volume = _smoothed(prof, prof.phi, smooth)
+    return prof.P_zz * _derivative(_ratio(momentum, volume), prof.z), volume
+
+
+def _interface_height(prof: Profiles, smooth: float):
+    """z_r: discrete maximum of `shear_power` among bins holding grains, refined to the vertex
+    of the least-squares parabola through the 5 bins around it (kept within ±1 bin)."""
+    power, volume = shear_power(prof, smooth)
+    n = power.shape[0]
+    i = jnp.argmax(jnp.where(volume > 0.0, power, -jnp.inf))
+    window = jnp.clip(i + jnp.arange(-2, 3), 0, n - 1)
+    x = prof.z[window] - prof.z[i]
+    design = jnp.stack([jnp.ones_like(x), x, x * x], axis=1)
+    coef = jnp.linalg.lstsq(design, power[window])[0]
+    lo = prof.z[jnp.maximum(i - 1, 0)] - prof.z[i]
+    hi = prof.z[jnp.minimum(i + 1, n - 1)] - prof.z[i]
+    concave = coef[2] < 0.0
+    vertex = jnp.where(concave, -coef[1] / (2.0 * jnp.where(concave, coef[2], -1.0)), 0.0)
+    return prof.z[i] + jnp.clip(vertex, lo, hi)
+
+
+@eqx.filter_jit
+def bagnold(prof: Profiles, scene: Scene, smooth: float = 0.5) -> BagnoldInterface:
+    """`BagnoldInterface` of time-averaged `Profiles` (MODEL.md 7.5); `smooth` (d) is the height
+    over which ⟨v_x⟩ is averaged for the γ̇ that locates z_r (`shear_power`)."""
+    z_r = _interface_height(prof, smooth)
+    at = lambda f: jnp.interp(z_r, prof.z, f)
+    upper_face = prof.z + 0.5 * prof.dz
+    above = jnp.clip(upper_face - z_r, 0.0, prof.dz)  # length of each bin above z_r
+    flux = prof.phi * prof.vx
+    Q = jnp.sum(flux * prof.dz)
+    Q_r = jnp.sum(flux * above)
+    M = jnp.sum(prof.phi * above)
+    P_zz, P_zx = at(prof.P_zz), at(prof.P_zx)
+    I, J = at(prof.I), at(prof.J)  # noqa: E741
+    return BagnoldInterface(
+        z_r=z_r, mu_b=_ratio(-P_zx, P_zz), mu_t_b=_ratio(-at(prof.Pt_zx), at(prof.Pt_zz)),
+        mu_c_b=_ratio(-at(prof.Pc_zx), at(prof.Pc_zz)), Q=Q, Q_r=Q_r, Q_r_over_Q=_ratio(Q_r, Q),
+        M=M, vx_bar=_ratio(Q_r, M), phi_r=at(prof.phi), tau_f_r=scene.theta + P_zx,
+        Pt_over_P_r=_ratio(at(prof.Pt_zz), P_zz), I_r=I, J_r=J, K_r=at(prof.K))

@@ -1,0 +1,206 @@
+"""Diagnostics (MODEL.md 7): exact answers on synthetic states, the static-bed pressure, the
+Bagnold interface on a transport run, vmap and gradients."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsed as js
+from jaxsed.bed import kick, with_fluid
+from jaxsed.diagnostics import merge_factor, new_sums, sample_state, shear_power
+from jaxsed.fields import bed_surface
+from jaxsed.fluid import FluidGrid
+
+from conftest import BED_LENGTH
+
+BINS = FluidGrid(dz=0.025, n_uniform=400, n_stretched=1)  # uniform up to z = 10
+DRY = js.Scene(fluid=False, gravity=False, length=20.0)
+NUM = js.Numerics()
+
+
+def _snapshot(scene, **particles):
+    state = js.init_particles(scene, NUM, **particles)
+    return sample_state(scene, NUM, state, new_sums(scene, NUM, state, BINS))
+
+
+def _bin(z, dz=BINS.dz):
+    return int(z // dz)
+
+
+def test_kinetic_stress_of_a_gas_with_prescribed_velocities_is_exact():
+    """Three separated grains in one bin: φ, ⟨v⟩ and P^t = ρ_p φ ⟨c c⟩ by hand; no contacts."""
+    vx, vz = np.array([1.0, 3.0, -0.5]), np.array([0.5, -0.5, 2.0])
+    sums = _snapshot(DRY, x=[1.0, 5.0, 9.0], z=[2.01, 2.01, 2.01], vx=vx, vz=vz)
+    prof = js.profiles(sums, DRY, dz=None)
+    k = _bin(2.01)
+    phi = 3 * (np.pi / 6) / (DRY.length * BINS.dz)
+    cx, cz = vx - vx.mean(), vz - vz.mean()
+    np.testing.assert_allclose(prof.phi[k], phi, rtol=1e-12)
+    np.testing.assert_allclose([prof.vx[k], prof.vz[k]], [vx.mean(), vz.mean()], rtol=1e-12)
+    np.testing.assert_allclose([prof.Pt_xx[k], prof.Pt_zz[k], prof.Pt_zx[k]],
+                               phi * np.array([np.mean(cx * cx), np.mean(cz * cz),
+                                               np.mean(cx * cz)]), rtol=1e-12)
+    # the kinetic energy flux (ρ_p φ/2)⟨c_z c_i c_i⟩ (no contact part)
+    np.testing.assert_allclose(prof.flux_ii[k], 0.5 * phi * np.mean(cz * (cx**2 + cz**2)),
+                               rtol=1e-12)
+    assert float(jnp.sum(jnp.abs(prof.Pc_zz))) == 0.0
+    others = np.delete(np.arange(prof.phi.shape[0]), k)
+    assert float(jnp.max(jnp.abs(prof.phi[others]))) == 0.0
+
+
+def test_contact_stress_of_two_grains_across_bins_is_the_segment_kernel():
+    """Grains at rest at z = 1.01 and 1.91 (overlap 0.1): P^c_zz = f_n/L on the bins the centre
+    segment crosses, the end bins in proportion, zero elsewhere; P^c_zx = P^c_xz = 0."""
+    z_lo, z_hi = 1.01, 1.91
+    sums = _snapshot(DRY, x=[3.0, 3.0], z=[z_lo, z_hi])
+    prof = js.profiles(sums, DRY, dz=None)
+    f_n = NUM.stiffness * np.pi / 6 * 0.1  # k_n = stiffness · m̄, at rest: no dashpot
+    lower = np.asarray(prof.z - 0.5 * prof.dz)
+    inside = np.clip(np.minimum(z_hi, lower + BINS.dz) - np.maximum(z_lo, lower), 0, None)
+    expected = f_n / DRY.length * inside / BINS.dz
+    np.testing.assert_allclose(prof.Pc_zz, expected, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(inside[_bin(z_lo)] / BINS.dz, 0.6, rtol=1e-9)  # partial end bin
+    np.testing.assert_allclose(prof.Pc_zx, 0.0, atol=1e-12)
+    np.testing.assert_allclose(prof.Pc_xx, 0.0, atol=1e-12)
+    # a horizontal contact (same height) counts in the bin of both centres
+    sums = _snapshot(DRY, x=[3.0, 3.9], z=[2.01, 2.01])
+    prof = js.profiles(sums, DRY, dz=None)
+    np.testing.assert_allclose(prof.Pc_xx[_bin(2.01)], f_n * 0.9 / (DRY.length * BINS.dz),
+                               rtol=1e-9)
+
+
+def test_rigid_block_transport_rate():
+    """A block of grains all moving at v: Q = ρ_p φ v h summed = Σ m v / L, Q_r ≤ Q."""
+    x, z = np.meshgrid(np.arange(20) + 0.5, 1.0 + np.arange(4) * 1.0)
+    v = 0.7
+    sums = _snapshot(DRY, x=x.ravel(), z=z.ravel(), vx=np.full(x.size, v))
+    prof = js.profiles(sums, DRY)
+    bag = js.bagnold(prof, DRY)
+    mass = x.size * np.pi / 6
+    np.testing.assert_allclose(float(bag.Q), mass * v / DRY.length, rtol=1e-12)
+    np.testing.assert_allclose(float(jnp.sum(prof.phi * prof.dz)) * v, float(bag.Q), rtol=1e-12)
+    assert float(bag.Q_r) <= float(bag.Q) + 1e-15
+
+
+def test_wall_contact_carries_the_grain_weight_to_the_wall():
+    """One grain resting on the wall: P_zz = m g̃/L on [0, z] (the wall is a partner at z = 0)."""
+    scene = js.Scene(fluid=False, length=20.0)
+    z = 0.5 - np.pi / 6 / (NUM.stiffness * np.pi / 6)  # static overlap m g̃ / k_n
+    sums = _snapshot(scene, x=[3.0], z=[z])
+    prof = js.profiles(sums, scene, dz=None)
+    below = np.asarray(prof.z + 0.5 * prof.dz) <= z
+    np.testing.assert_allclose(prof.Pc_zz[below], np.pi / 6 / scene.length, rtol=1e-6)
+    assert float(jnp.max(prof.Pc_zz[np.asarray(prof.z - 0.5 * prof.dz) > z])) == 0.0
+
+
+def test_static_bed_pressure_is_the_weight_above(dry_bed):
+    """Settled bed, time-averaged: P_zz(z) = ρ_p g̃ ∫_z^∞ φ dz' within 2 % at every depth above
+    the glued layer (where the pressure is at least 10 % of its value at the bottom)."""
+    scene = js.Scene(fluid=False, length=BED_LENGTH)
+    sol = js.simulate(scene, dry_bed, 2.0, NUM)
+    prof = sol.profiles
+    z, phi, h = (np.asarray(a) for a in (prof.z, prof.phi, prof.dz))
+    weight = np.cumsum((phi * h)[::-1])[::-1] - 0.5 * phi * h
+    P = np.asarray(prof.P_zz)
+    depth = (z > 1.5) & (weight > 0.1 * weight[z > 1.5].max())
+    assert depth.sum() > 150
+    np.testing.assert_allclose(P[depth], weight[depth], rtol=0.02)
+    # a static bed: no shear stress, no mean motion
+    assert float(jnp.max(jnp.abs(prof.P_zx[depth]))) < 1e-3 * weight.max()
+    assert float(sol.sums.escaped) == 0.0
+
+
+def test_bin_size_must_divide():
+    sums = new_sums(DRY, NUM, js.init_particles(DRY, NUM, x=[1.0], z=[1.0]), BINS)
+    assert merge_factor(sums, 0.1) == 4
+    with pytest.raises(ValueError, match="dz = 0.06"):
+        js.profiles(sums, DRY, dz=0.06)
+    with pytest.raises(ValueError, match="average"):
+        js.simulate(DRY, js.init_particles(DRY, NUM, x=[1.0], z=[1.0]), 0.1, NUM, average=-1.0)
+
+
+@pytest.fixture(scope="module")
+def transport(dry_bed):
+    """Turbulent bedload (Θ = 0.1) on L = 40 d: 5 time units of spin-up after a kick, then 15
+    averaged. Returns (scene, solution)."""
+    scene = js.presets.get("turbulent-bedload", theta=0.1, length=BED_LENGTH)
+    state = with_fluid(scene, NUM, dry_bed, bed_surface(dry_bed, scene.length), relax=True)
+    state = kick(state, fraction=0.05, speed=1.0, seed=0)
+    sol = js.simulate(scene, state, 5.0, NUM, average=0)
+    return scene, js.simulate(scene, sol.state, 15.0, NUM, save_every=5.0)
+
+
+def test_transport_profiles_balance_the_weight(transport):
+    """P_zz(z) = −∫_z^∞ ρ_p φ ⟨a_z⟩ dz' (a = non-contact accelerations) within 2 % and the
+    Bagnold interface sits in the transport layer with P_zz(z_r) ≈ M g̃."""
+    scene, sol = transport
+    prof, bag = sol.profiles, js.bagnold(sol.profiles, scene)
+    z, phi, h = (np.asarray(a) for a in (prof.z, prof.phi, prof.dz))
+    az = np.asarray(prof.az)
+    below = -(np.cumsum((phi * az * h)[::-1])[::-1] - 0.5 * phi * az * h)
+    sel = (z > 1.5) & (below > 0.05 * below.max())
+    np.testing.assert_allclose(np.asarray(prof.P_zz)[sel], below[sel], rtol=0.02)
+    assert float(bag.Q) > 0.05 and 0.5 < float(bag.Q_r_over_Q) <= 1.0
+    assert 0.3 < float(bag.mu_b) < 1.2
+    P_r = float(jnp.interp(bag.z_r, prof.z, prof.P_zz))
+    np.testing.assert_allclose(P_r, float(bag.M), rtol=0.1)
+
+
+def test_interface_height_does_not_depend_on_the_bin_size(transport):
+    """z_r from bins of 0.025, 0.05 and 0.1 d agree within one coarse bin (0.1 d)."""
+    scene, sol = transport
+    z_r = [float(js.bagnold(js.profiles(sol.sums, scene, dz), scene).z_r)
+           for dz in (0.025, 0.05, 0.1)]
+    assert max(z_r) - min(z_r) < 0.1, z_r
+
+
+def test_vmap_over_a_batch_equals_a_loop(transport, dry_bed):
+    scene, sol = transport
+    other = eqx.tree_at(lambda s: s.particle, sol.sums, sol.sums.particle * 1.1)
+    batch = jax.tree.map(lambda a, b: jnp.stack([a, b]), sol.sums, other)
+    thetas = jnp.asarray([0.1, 0.12])
+    scenes = eqx.tree_at(lambda s: s.theta, scene, thetas)
+    batched = eqx.filter_vmap(lambda s, sc: js.bagnold(js.profiles(s, sc), sc),
+                              in_axes=(0, eqx.if_array(0)))(batch, scenes)
+    for i, sums in enumerate((sol.sums, other)):
+        single = js.bagnold(js.profiles(sums, scene.replace(theta=float(thetas[i]))),
+                            scene.replace(theta=float(thetas[i])))
+        for name in single.__dataclass_fields__:
+            np.testing.assert_allclose(getattr(batched, name)[i], getattr(single, name),
+                                       rtol=1e-12, atol=1e-15, err_msg=name)
+    assert float(batched.Q[1]) != float(batched.Q[0])
+
+
+def test_gradients_match_finite_differences(transport):
+    """d(M, μ_b, J_r)/d(sums) along a random direction and dJ_r/dGa, τ_f(z_r)/dΘ, float64."""
+    scene, sol = transport
+    rng = np.random.default_rng(0)
+    direction = jnp.asarray(rng.normal(size=sol.sums.particle.shape)) * sol.sums.particle * 1e-2
+
+    def diagnostics(eps, ga, theta):
+        sums = eqx.tree_at(lambda s: s.particle, sol.sums, sol.sums.particle + eps * direction)
+        sc = eqx.tree_at(lambda s: (s.Ga, s.theta), scene, (ga, theta))
+        bag = js.bagnold(js.profiles(sums, sc), sc)
+        return jnp.stack([bag.M, bag.mu_b, bag.J_r, bag.tau_f_r])
+
+    args = (jnp.asarray(0.0), jnp.asarray(float(scene.Ga)), jnp.asarray(float(scene.theta)))
+    jac = jax.jacobian(diagnostics, argnums=(0, 1, 2))(*args)
+    assert all(bool(jnp.all(jnp.isfinite(j))) for j in jac)
+    for arg, j in enumerate(jac):
+        step = 1e-6 * max(1.0, abs(float(args[arg])))
+        plus = list(args); plus[arg] = args[arg] + step
+        minus = list(args); minus[arg] = args[arg] - step
+        fd = (diagnostics(*plus) - diagnostics(*minus)) / (2 * step)
+        np.testing.assert_allclose(j, fd, rtol=1e-4, atol=1e-9)
+    assert float(jnp.abs(jac[0][0])) > 0  # the direction moves M: the test compares something
+
+
+def test_shear_power_peaks_in_the_transport_layer(transport):
+    scene, sol = transport
+    prof = sol.profiles
+    power, _ = shear_power(prof)
+    bag = js.bagnold(prof, scene)
+    assert abs(float(prof.z[jnp.argmax(power)]) - float(bag.z_r)) <= 0.05
+    assert 0.001 < float(bag.phi_r) < 0.6

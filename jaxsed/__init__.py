@@ -21,6 +21,14 @@ from .state import Contacts, ErrorCode, Particles, SimState  # noqa: E402
 
 __version__ = "0.1.0"
 
-__all__ = ["Scene", "Numerics", "presets", "init", "init_particles", "simulate", "Solution",
+
+def __getattr__(name):
+    if name == "plot":  # matplotlib is imported on first use only
+        import importlib
+
+        return importlib.import_module(".plot", __name__)
+    raise AttributeError(f"module 'jaxsed' has no attribute {name!r}")
+
+__all__ = ["Scene", "Numerics", "presets", "plot", "init", "init_particles", "simulate", "Solution",
            "SimulationError", "SimState", "fluid_profile", "profiles", "bagnold", "Profiles",
            "ProfileSums", "BagnoldInterface", "Particles", "Contacts", "ErrorCode"]

@@ -1,13 +1,14 @@
 """The `jaxsed` command line (API.md Sec. 6).
 
     jaxsed presets
-    jaxsed run [--preset NAME] [--s S --Ga GA --theta TH --e E --length L] [--duration T]
-               [--dtype float32|float64] [--out DIR]
+    jaxsed run [--preset NAME] [--s S --Ga GA --theta TH --e E --length L] [--spinup T]
+               [--duration T --average T] [--dtype float32|float64] [--out DIR]
 
 `run` builds and settles the bed of the scene, relaxes the fluid column over it, switches Θ on
-(kicking a few surface grains for saltation, --kick) and follows the transport, writing
-DIR/summary.json, DIR/samples.npz and DIR/bed.png. The diagnostics of the Bagnold interface and
-checkpoints are issues 4–5.
+(kicking a few surface grains for saltation, --kick), spins the transport up with a light fluid
+(--spinup) and follows it, time-averaging the profiles, writing DIR/summary.json (with every
+BagnoldInterface field), DIR/samples.npz, DIR/bed.png, DIR/profiles.npz and DIR/profiles.png.
+Checkpoints and resuming are issue 5.
 """
 
 from __future__ import annotations
@@ -37,7 +38,12 @@ def _parser() -> argparse.ArgumentParser:
                              ("length", float, "periodic length in d (default 40)"),
                              ("bed-layers", float, "particles per unit length")):
         run.add_argument(f"--{name}", type=kind, default=None, help=text)
+    run.add_argument("--spinup", type=float, default=10.0,
+                     help="spin-up time before the run, with the fluid inertia scaled by 0.01 "
+                          "so the column settles (Numerics.fluid_inertia); not averaged")
     run.add_argument("--duration", type=float, default=20.0, help="simulated time (sqrt(d/g̃))")
+    run.add_argument("--average", type=float, default=None,
+                     help="average the profiles over the last T time units (default: all)")
     run.add_argument("--save-every", type=float, default=0.5, help="sampling interval")
     run.add_argument("--kick", type=float, default=None,
                      help="upward kick (sqrt(g̃ d)) of 5 %% of the surface grains at t = 0 "
@@ -70,6 +76,13 @@ def _versions() -> dict:
                 device=str(jax.devices()[0]), machine=platform.platform())
 
 
+def _save(fig, path: Path):
+    import matplotlib.pyplot as plt
+
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def _run(args) -> int:
     import jax.numpy as jnp
 
@@ -80,6 +93,10 @@ def _run(args) -> int:
 
     scene = _scene(args)
     numerics = js.Numerics(dtype=args.dtype)
+    for option in ("spinup", "duration", "average"):
+        value = getattr(args, option)
+        if value is not None and not value >= 0:
+            raise ValueError(f"--{option} {value}: allowed is a time >= 0")
     out = Path(args.out or Path("runs") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     out.mkdir(parents=True, exist_ok=True)
     print(f"jaxsed run: preset {args.preset}: s={scene.s:g} Ga={scene.Ga:g} "
@@ -94,8 +111,13 @@ def _run(args) -> int:
     speed = (3.0 if float(scene.s) > 100 else 0.0) if args.kick is None else args.kick
     if speed > 0:
         state = kick(state, fraction=0.05, speed=speed, seed=args.seed)
+    progress = False if args.no_progress else None
+    if args.spinup > 0:
+        print(f"spin-up: {args.spinup:g} time units with the fluid inertia x 0.01")
+        state = js.simulate(scene, state, args.spinup, numerics.replace(fluid_inertia=0.01),
+                            save_every=args.save_every, progress=progress, average=0).state
     sol = js.simulate(scene, state, args.duration, numerics, save_every=args.save_every,
-                      progress=False if args.no_progress else None)
+                      progress=progress, average=args.average)
     z, phi = (np.asarray(a) for a in volume_fraction(sol.state, scene.length))
     surface = bed_surface(sol.state, scene.length)
     interior = (z > 2.0) & (z < surface - 2.0)
@@ -113,17 +135,32 @@ def _run(args) -> int:
         neighbour_rebuilds=int(sol.samples["n_rebuilds"][-1]),
         bed_interior_phi=float(phi[interior].mean()) if interior.any() else None,
         bed_surface_z=surface, status=sol.status)
+    if sol.profiles is not None:
+        bag = js.bagnold(sol.profiles, scene)
+        summary["bagnold"] = {name: float(getattr(bag, name)) for name in bag.__dataclass_fields__}
+        summary["profile_samples"] = int(sol.profiles.n_samples)
+        np.savez(out / "profiles.npz", **{name: np.asarray(getattr(sol.profiles, name))
+                                          for name in sol.profiles.__dataclass_fields__})
+        _save(js.plot.profiles(sol.profiles, bag), out / "profiles.png")
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     fluid_z, fluid_u = js.fluid_profile(sol.state)
     np.savez(out / "samples.npz", **sol.samples, z=z, phi=phi, fluid_z=fluid_z, fluid_u=fluid_u)
-    plot_bed(sol.state, scene.length, sol.samples).savefig(out / "bed.png", dpi=120)
+    _save(plot_bed(sol.state, scene.length, sol.samples), out / "bed.png")
     print(f"{sol.n_steps} steps in {sol.wall_time:.1f} s: "
           f"{sol.particle_steps_per_second:.3g} particle-steps/s; max overlap "
           f"{summary['max_overlap']:.4f} d; Q (second half) {summary['Q_second_half']:.4g} "
           f"rho_p d sqrt(g~ d); stress on the bottom {summary['bottom_stress_second_half']:.4g} "
           f"(theta = {float(scene.theta):g}); bed interior phi "
           f"{summary['bed_interior_phi'] or float('nan'):.3f}")
-    print(f"wrote {out / 'summary.json'}, {out / 'samples.npz'}, {out / 'bed.png'}")
+    if "bagnold" in summary:
+        b = summary["bagnold"]
+        print(f"Bagnold interface: z_r = {b['z_r']:.3f} d, mu_b = {b['mu_b']:.3f}, "
+              f"Q = {b['Q']:.4g}, Q_r/Q = {b['Q_r_over_Q']:.3f}, M = {b['M']:.4g}, "
+              f"phi(z_r) = {b['phi_r']:.3f}, tau_f(z_r) = {b['tau_f_r']:.4g} "
+              f"({summary['profile_samples']} samples)")
+    written = [out / name for name in ("summary.json", "samples.npz", "bed.png", "profiles.npz",
+                                       "profiles.png") if (out / name).exists()]
+    print("wrote " + ", ".join(str(w) for w in written))
     return 0
 
 

@@ -410,8 +410,9 @@ class BagnoldInterface(eqx.Module):
 
 
 def _smoothed(prof: Profiles, values, width: float):
-    """Running mean of `values` (per bin) over [z − width/2, z + width/2] at each bin centre,
-    from the piecewise-linear cumulative integral (exact for bin-constant values, any bins)."""
+    """∫ values dz over [z − width/2, z + width/2] at each bin centre (divide by `width` for the
+    running mean), from the piecewise-linear cumulative integral: exact for bin-constant values
+    on any bins."""
     lower = prof.z - 0.5 * prof.dz
     faces = jnp.concatenate([lower, lower[-1:] + prof.dz[-1:]])
     cumulative = jnp.concatenate([jnp.zeros(1, values.dtype), jnp.cumsum(values * prof.dz)])

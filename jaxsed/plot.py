@@ -1,17 +1,15 @@
-"""Figures a person would rather look at than read (matplotlib, headless-safe)."""
+"""Figures a person would rather look at than read (matplotlib; its backend is left to the user:
+on a machine without a display matplotlib falls back to Agg by itself)."""
 
 from __future__ import annotations
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.collections import EllipseCollection
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.collections import EllipseCollection  # noqa: E402
+from .fields import volume_fraction
 
-from .fields import volume_fraction  # noqa: E402
-
-__all__ = ["bed"]
+__all__ = ["bed", "profiles"]
 
 
 def bed(state, length: float, samples: dict | None = None, window: float = 40.0):
@@ -73,4 +71,53 @@ def bed(state, length: float, samples: dict | None = None, window: float = 40.0)
         ax.set_ylabel(r"kinetic energy per grain / $\bar m \tilde g d$")
         ax.set_title("kinetic energy")
     ax.set_xlabel(r"t / $\sqrt{d/\tilde g}$")
+    return fig
+
+
+def profiles(prof, bag, below: float = 4.0, above: float | None = None):
+    """The seed paper's Fig. 1 layout against z − z_r (z_r dashed): Q_{>z}/Q, μ = −P_zx/P_zz and
+    −P_zx/τ, then φ, ⟨v_x⟩ with the fluid u_x, and the stress balance (τ_f − P_zx)/τ with τ_f
+    from the fluid solution. `below`/`above` (d) frame the plot around z_r (above: up to where
+    φ falls below 1e-4)."""
+    z, phi, h = (np.asarray(a, np.float64) for a in (prof.z, prof.phi, prof.dz))
+    z_r = float(bag.z_r)
+    tau = float(bag.tau_f_r) - float(np.interp(z_r, z, np.asarray(prof.P_zx)))  # = Θ
+    flux = phi * np.asarray(prof.vx) * h
+    q_above = np.cumsum(flux[::-1])[::-1] - 0.5 * flux
+    Q = float(bag.Q)
+    if above is None:
+        holding = z[phi > 1e-4]
+        above = max(float(holding.max()) - z_r, 2.0) if holding.size else 10.0
+    shown = (z > z_r - below) & (z < z_r + above)
+    rel = z[shown] - z_r
+    fig, axes = plt.subplots(2, 3, figsize=(12, 7.5), sharey=True, constrained_layout=True)
+
+    def panel(ax, values, xlabel, title, **kwargs):
+        ax.plot(np.asarray(values)[shown], rel, lw=1.2, **kwargs)
+        ax.axhline(0.0, color="k", ls="--", lw=0.8)
+        ax.set_xlabel(xlabel)
+        ax.set_title(title, fontsize=10)
+
+    panel(axes[0, 0], q_above / Q if Q else 0 * z, r"$Q_{>z}/Q$", "transport above z")
+    axes[0, 0].set_xlim(-0.05, 1.1)
+    axes[0, 0].set_ylabel(r"$(z - z_r)$ / d")
+    mu = np.where(np.asarray(prof.P_zz) > 1e-6, np.asarray(prof.mu), np.nan)
+    panel(axes[0, 1], mu, r"$\mu = -P_{zx}/P_{zz}$",
+          rf"friction: $\mu_b$ = {float(bag.mu_b):.3f} at $z_r$")
+    axes[0, 1].set_xlim(0, 1.5)
+    panel(axes[0, 2], -np.asarray(prof.P_zx) / tau, r"$-P_{zx}/\tau$", "particle shear stress")
+    panel(axes[1, 0], phi, r"volume fraction $\phi$",
+          rf"$\phi(z_r)$ = {float(bag.phi_r):.3f}")
+    axes[1, 0].set_ylabel(r"$(z - z_r)$ / d")
+    panel(axes[1, 1], np.where(phi > 1e-6, np.asarray(prof.vx), np.nan), r"velocity / $\sqrt{\tilde g d}$", "grains and fluid",
+          label=r"grains $\langle v_x \rangle$")
+    axes[1, 1].plot(np.asarray(prof.ux)[shown], rel, lw=1.2, color="C3", label=r"fluid $u_x$")
+    axes[1, 1].legend(fontsize=8)
+    total = (np.asarray(prof.tau_f_fluid) - np.asarray(prof.P_zx)) / tau
+    panel(axes[1, 2], total, r"$(\tau_f - P_{zx})/\tau$", "momentum balance (1 when steady)")
+    axes[1, 2].plot(np.asarray(prof.tau_f_fluid)[shown] / tau, rel, lw=1, color="C3",
+                    label=r"$\tau_f/\tau$ (fluid)")
+    axes[1, 2].legend(fontsize=8)
+    fig.suptitle(rf"time-averaged profiles ({int(prof.n_samples)} samples); $z_r$ = {z_r:.2f} d, "
+                 rf"Q = {Q:.4g}, $Q_r/Q$ = {float(bag.Q_r_over_Q):.3f}, M = {float(bag.M):.4g}")
     return fig

@@ -168,14 +168,17 @@ class Numerics(eqx.Module):
     """Height above the bed surface (d) up to which the fluid grid is uniform."""
     fluid_stretch: float = eqx.field(static=True, default=1.05)
     """Growth factor of each fluid cell over the one below, above the uniform part (≤ 1.2)."""
-    fluid_height: float = eqx.field(static=True, default=500.0)
-    """Height of the fluid grid's top above the highest grain (d, ≥ 10). Cells are logarithmic
-    up there (≈ 50 more per decade), and when a grain reaches the top the grid grows by itself."""
+    fluid_height: float = eqx.field(static=True, default=50.0)
+    """Height of the fluid grid's top above the highest grain (d, ≥ 10; MODEL.md 5.4: ≥ 10 d
+    above every grain, ≥ 50 d above the bed). Above the grains τ_f = Θ in the steady state, so
+    the height does not change it, but the column's spin-up time grows ∝ height (≈ 4 height/u*,
+    measured: ≈ 400 time units for 50 d at Θ = 0.1, s = 2.65; see fluid_inertia). When a grain
+    reaches the top the grid grows by itself."""
     fluid_inertia: float = eqx.field(static=True, default=1.0)
     """Factor on the fluid's inertia ρ_f ∂u/∂t in the fluid update (1 = the model). The column
-    above the grains takes ~ H²/(κ u* H) ≈ 10³ time units to settle to a new bed roughness; a
-    small factor (e.g. 0.01) reaches the same steady state ~100× sooner. For spin-up only: the
-    averaged phase of a run should use 1 (docs/model-notes.md)."""
+    above the grains settles to a new bed roughness in ≈ 4 H/u* (H its height): hundreds of
+    time units; a factor 0.01 reaches the same steady state ~100× sooner. For spin-up only:
+    the averaged phase of a run should use 1 (docs/model-notes.md)."""
     profile_every: int = eqx.field(static=True, default=25)
     """DEM steps between two samples of the time-averaged profiles (MODEL.md 7). Each sample costs
     about one step; samples closer than a contact time (≈ 50 steps) are strongly correlated."""

@@ -9,7 +9,7 @@ import pytest
 
 import jaxsed as js
 from jaxsed.bed import kick, with_fluid
-from jaxsed.diagnostics import merge_factor, new_sums, sample_state, shear_power
+from jaxsed.diagnostics import _smoothed, merge_factor, new_sums, sample_state, shear_power
 from jaxsed.fields import bed_surface
 from jaxsed.fluid import FluidGrid
 
@@ -204,3 +204,39 @@ def test_shear_power_peaks_in_the_transport_layer(transport):
     bag = js.bagnold(prof, scene)
     assert abs(float(prof.z[jnp.argmax(power)]) - float(bag.z_r)) <= 0.05
     assert 0.001 < float(bag.phi_r) < 0.6
+
+
+@pytest.mark.slow
+def test_steady_transport_satisfies_the_momentum_balances(dry_bed):
+    """Turbulent bedload (Θ = 0.15, L = 40 d), 20 time units of spin-up, 60 averaged, with the
+    fluid inertia scaled by 0.01 (Numerics.fluid_inertia) so that the column is in equilibrium
+    with the fluctuating transport; with the model's inertia the 50 d column lags by hundreds of
+    time units (docs/model-notes.md). Checks (MODEL.md 7.2, 8.3): P_zi(z) = −∫_z^∞ ρ_p φ⟨a_i⟩
+    within 5 %, τ_f(z) − P_zx(z) = τ within 5 % at every height above the glued layer (τ_f from
+    the fluid solution), P_zz(z_r) = M g̃ within 5 %."""
+    scene = js.presets.get("turbulent-bedload", theta=0.15, length=BED_LENGTH)
+    numerics = js.Numerics(fluid_inertia=0.01)
+    state = with_fluid(scene, numerics, dry_bed, bed_surface(dry_bed, scene.length), relax=True)
+    state = kick(state, fraction=0.05, speed=1.0, seed=0)
+    state = js.simulate(scene, state, 20.0, numerics, average=0).state
+    sol = js.simulate(scene, state, 60.0, numerics, save_every=10.0)
+    prof, bag = sol.profiles, js.bagnold(sol.profiles, scene)
+    z, phi, h = (np.asarray(a) for a in (prof.z, prof.phi, prof.dz))
+    above_glue = z > 1.0
+    for component, accel in (("P_zx", prof.ax), ("P_zz", prof.az)):
+        density = phi * np.asarray(accel) * h
+        expected = -(np.cumsum(density[::-1])[::-1] - 0.5 * density)
+        P = np.asarray(getattr(prof, component))
+        err = np.abs(P - expected)[above_glue & (phi > 0.01)]
+        print(component, "largest error", err.max(), "of", np.abs(P).max())
+        assert err.max() < 0.05 * np.abs(P).max(), component
+    # the fluid spreads a grain's drag over its volume, the particle stresses use its centre:
+    # the two sides agree pointwise only after averaging over a grain diameter
+    total = np.asarray(_smoothed(prof, prof.tau_f_fluid - prof.P_zx, 1.0)) / 1.0
+    raw = np.asarray(prof.tau_f_fluid - prof.P_zx)
+    inside = (z > 1.5) & (z < z.max() - 1)
+    print("tau_f - P_zx range", total[inside].min(), total[inside].max(), "raw",
+          raw[inside].min(), raw[inside].max(), "Q", float(bag.Q))
+    np.testing.assert_allclose(total[inside], float(scene.theta), rtol=0.05)
+    P_r = float(jnp.interp(bag.z_r, prof.z, prof.P_zz))
+    np.testing.assert_allclose(P_r, float(bag.M), rtol=0.05)

@@ -105,8 +105,8 @@ class PairForces(eqx.Module):
 
 
 def _slot(cp: ContactParams, p: Particles, c: Contacts, k: int, spin, sqrt_k, dt):
-    """Force on every particle from its slot-`k` partner: (fx, fz, f_t, updated ξ, overlap,
-    touching, dx, dz)."""
+    """Slot `k` of every particle: (f_n, f_t, n_x, n_z, updated ξ, overlap, touching, dx, dz);
+    the force on the particle is −f_n n + f_t t with t = (n_z, −n_x)."""
     j = c.nbr[k]  # an empty slot (index N) gathers a clamped neighbour but has reach 0
     dx, dz = branch(p.cell, p.x_local, p.z, p.cell[j], p.x_local[j], p.z[j], p.cell_width,
                     p.n_cells)
@@ -122,18 +122,18 @@ def _slot(cp: ContactParams, p: Particles, c: Contacts, k: int, spin, sqrt_k, dt
         v_t = v_t - (spin + spin[j])
     f_n, f_t, xi = _pair_law(cp, dt, delta, -(dvx * nx + dvz * nz), v_t, c.xi[k],
                              sqrt_k * c.sqrt_m_red[k], touching)
-    return -f_n * nx + f_t * nz, -f_n * nz - f_t * nx, f_t, xi, delta, touching, dx, dz
+    return f_n, f_t, nx, nz, xi, delta, touching, dx, dz
 
 
 def _wall(cp: ContactParams, p: Particles, c: Contacts, radius, spin, dt):
-    """Bottom wall: partner at rest below, n = (0, −1), t = (−1, 0). Returns (fx, fz, torque,
-    updated ξ, overlap, touching)."""
+    """Bottom wall: partner at rest below, n = (0, −1), t = (−1, 0). Returns (f_n, f_t, updated
+    ξ, overlap, touching); the force on the grain is (−f_t, f_n), its torque R f_t."""
     delta_w = radius - p.z
     touching_w = ~p.fixed & (delta_w > 0.0)
     v_t_w = p.vx - spin if cp.rotation else p.vx
     f_n_w, f_t_w, xi_wall = _pair_law(cp, dt, delta_w, -p.vz, v_t_w, c.xi_wall,
                                       cp.sqrt_k_m_wall, touching_w)
-    return -f_t_w, f_n_w, radius * f_t_w, xi_wall, delta_w, touching_w
+    return f_n_w, f_t_w, xi_wall, delta_w, touching_w
 
 
 def contact_forces(cp: ContactParams, p: Particles, c: Contacts, radius, dt):
@@ -150,15 +150,17 @@ def contact_forces(cp: ContactParams, p: Particles, c: Contacts, radius, dt):
     xi_slots = []
     n_contacts = jnp.zeros((), jnp.int32)
     for k in range(c.capacity):
-        gx, gz, f_t, xi, delta, touching, _, _ = _slot(cp, p, c, k, spin, sqrt_k, dt)
-        fx, fz, torque = fx + gx, fz + gz, torque + f_t
+        f_n, f_t, nx, nz, xi, delta, touching, _, _ = _slot(cp, p, c, k, spin, sqrt_k, dt)
+        fx = fx - f_n * nx + f_t * nz
+        fz = fz - f_n * nz - f_t * nx
+        torque = torque + f_t
         overlap = jnp.maximum(overlap, jnp.where(touching, delta, 0.0))
         n_contacts = n_contacts + jnp.sum(touching)
         xi_slots.append(xi)
     torque = radius * torque
     n_contacts = n_contacts // 2
-    wx, wz, wt, xi_wall, delta_w, touching_w = _wall(cp, p, c, radius, spin, dt)
-    return ContactResult(fx=fx + wx, fz=fz + wz, torque=torque + wt,
+    f_n_w, f_t_w, xi_wall, delta_w, touching_w = _wall(cp, p, c, radius, spin, dt)
+    return ContactResult(fx=fx - f_t_w, fz=fz + f_n_w, torque=torque + radius * f_t_w,
                          xi=jnp.stack(xi_slots), xi_wall=xi_wall,
                          overlap=jnp.maximum(overlap, jnp.where(touching_w, delta_w, 0.0)),
                          n_contacts=n_contacts + jnp.sum(touching_w))
@@ -170,9 +172,13 @@ def pair_forces(cp: ContactParams, p: Particles, c: Contacts, radius) -> PairFor
     spin = radius * p.omega if cp.rotation else None
     sqrt_k = jnp.sqrt(cp.k_n)
     zero = jnp.zeros((), p.z.dtype)
-    slots = [_slot(cp, p, c, k, spin, sqrt_k, zero) for k in range(c.capacity)]
-    wx, wz, *_ = _wall(cp, p, c, radius, spin, zero)
-    stack = lambda i: jnp.stack([s[i] for s in slots]) if slots else jnp.zeros((0, p.count),
-                                                                              p.z.dtype)
-    return PairForces(fx=stack(0), fz=stack(1), dx=stack(6), dz=stack(7), partner=c.nbr,
-                      wall_fx=wx, wall_fz=wz)
+    fx, fz, dx, dz = [], [], [], []
+    for k in range(c.capacity):
+        f_n, f_t, nx, nz, _, _, _, bx, bz = _slot(cp, p, c, k, spin, sqrt_k, zero)
+        fx.append(-f_n * nx + f_t * nz)
+        fz.append(-f_n * nz - f_t * nx)
+        dx.append(bx)
+        dz.append(bz)
+    f_n_w, f_t_w, *_ = _wall(cp, p, c, radius, spin, zero)
+    return PairForces(fx=jnp.stack(fx), fz=jnp.stack(fz), dx=jnp.stack(dx), dz=jnp.stack(dz),
+                      partner=c.nbr, wall_fx=-f_t_w, wall_fz=f_n_w)

@@ -55,6 +55,10 @@ FLUID_SUMS = ("u", "tau")
 """Bin-width integrals of the fluid solution: ∫ u_x dz and ∫ τ_f dz over each bin."""
 
 
+ROUND_UNIFORM = 5.0
+ROUND_TOP = 50.0
+
+
 class ProfileSums(eqx.Module):
     """Running float64 sums of the samples of a run on a fixed bin grid (see module doc)."""
 
@@ -90,9 +94,13 @@ def new_sums(scene: Scene, numerics: Numerics, state: SimState,
     p = state.particles
     surface = bed_surface(state, scene.length) if p.count else 0.0
     highest = float(jnp.max(p.z + 0.5 * p.diameter)) if p.count else 0.0
-    top = state.fluid.grid.top if state.fluid is not None else highest + 50.0
-    top = max(top, surface + numerics.profile_uniform + numerics.profile_dz)
-    bins = FluidGrid.covering(numerics.profile_dz, surface + numerics.profile_uniform, top)
+    # heights rounded up (5 d, 50 d) so that later runs of the same bed get the same bins and
+    # reuse the compiled chunk
+    uniform_top = ROUND_UNIFORM * math.ceil((surface + numerics.profile_uniform) / ROUND_UNIFORM)
+    top = (state.fluid.grid.top if state.fluid is not None
+           else ROUND_TOP * math.ceil((highest + ROUND_TOP) / ROUND_TOP))
+    top = max(top, uniform_top + numerics.profile_dz)
+    bins = FluidGrid.covering(numerics.profile_dz, uniform_top, top)
     return new_sums(scene, numerics, state, bins)
 
 

@@ -80,10 +80,11 @@ class Solution:
 @eqx.filter_jit
 @eqx.debug.assert_max_traces(max_traces=None)
 def run_chunk(scene: Scene, numerics: Numerics, state: SimState, n_steps, dt,
-              damping: float | None = None, sums: ProfileSums | None = None):
+              damping: float | None = None, sums: ProfileSums | None = None, sampling=True):
     """Run `n_steps` steps and return (state, sample, sums). `scene` holds arrays (see
-    scene_arrays). With `sums`, the profiles are sampled every `numerics.profile_every` steps
-    (and at the chunk's end) and added to them."""
+    scene_arrays). With `sums` and `sampling` (a traced bool: one program serves the averaged
+    and the unaveraged chunks of a run), the profiles are sampled every
+    `numerics.profile_every` steps (and at the chunk's end) and added to them."""
     k = make_constants(scene, numerics, state.particles, dt, damping)
     state = eqx.tree_at(lambda s: s.max_overlap, state, jnp.zeros_like(state.max_overlap))
     if sums is None:
@@ -93,7 +94,8 @@ def run_chunk(scene: Scene, numerics: Numerics, state: SimState, n_steps, dt,
             s, acc, done = carry
             m = jnp.minimum(numerics.profile_every, n_steps - done)
             s = run_steps(k, s, m)
-            return s, accumulate(acc, k, s), done + m
+            acc = jax.lax.cond(sampling, lambda a: accumulate(a, k, s), lambda a: a, acc)
+            return s, acc, done + m
 
         state, sums, _ = jax.lax.while_loop(
             lambda carry: (carry[2] < n_steps) & (carry[0].error == 0), sampled,
@@ -153,12 +155,14 @@ def grow_capacity(state: SimState, numerics: Numerics, code: int,
 
 
 def run_checked(scene_arr: Scene, numerics: Numerics, state: SimState, n: int, dt: float,
-                damping: float | None = None, sums: ProfileSums | None = None):
+                damping: float | None = None, sums: ProfileSums | None = None,
+                sampling: bool = True):
     """One chunk with overflow repair; returns (state, sample, sums, error code of the result)."""
     while True:
         new_state, sample, new_sums_ = run_chunk(scene_arr, numerics, state,
                                                  jnp.asarray(n, jnp.int32),
-                                                 jnp.asarray(dt, numerics.dtype), damping, sums)
+                                                 jnp.asarray(dt, numerics.dtype), damping, sums,
+                                                 jnp.asarray(sampling))
         code = int(jax.device_get(new_state.error))
         if code & ErrorCode.CAPACITY and not code & ~ErrorCode.CAPACITY:
             if code & ErrorCode.FLUID_TOP:
@@ -217,9 +221,8 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
             if done < average_from:
                 n = min(n, average_from - done)
             tic = time.perf_counter()
-            state, sample, new, code = run_checked(scene_arr, numerics, state, n, dt,
-                                                   sums=sums if done >= average_from else None)
-            sums = new if done >= average_from else sums
+            state, sample, sums, code = run_checked(scene_arr, numerics, state, n, dt,
+                                                    sums=sums, sampling=done >= average_from)
             samples.append(jax.device_get(sample))
             if code:
                 break

@@ -133,15 +133,17 @@ def transport(dry_bed):
 
 
 def test_transport_profiles_balance_the_weight(transport):
-    """P_zz(z) = −∫_z^∞ ρ_p φ ⟨a_z⟩ dz' (a = non-contact accelerations) within 2 % and the
-    Bagnold interface sits in the transport layer with P_zz(z_r) ≈ M g̃."""
+    """P_zz(z) = −∫_z^∞ ρ_p φ ⟨a_z⟩ dz' (a = non-contact accelerations) within 0.5 % of the bed
+    pressure at every height above the glued layer (15 time units of a still-developing flow:
+    the slow test holds the steady run to the same form), and the Bagnold interface sits in the
+    transport layer with P_zz(z_r) ≈ M g̃."""
     scene, sol = transport
     prof, bag = sol.profiles, js.bagnold(sol.profiles, scene)
     z, phi, h = (np.asarray(a) for a in (prof.z, prof.phi, prof.dz))
     az = np.asarray(prof.az)
     below = -(np.cumsum((phi * az * h)[::-1])[::-1] - 0.5 * phi * az * h)
-    sel = (z > 1.5) & (below > 0.05 * below.max())
-    np.testing.assert_allclose(np.asarray(prof.P_zz)[sel], below[sel], rtol=0.02)
+    error = np.abs(np.asarray(prof.P_zz) - below)[z > 1.0]
+    assert error.max() < 0.005 * below.max(), error.max()
     assert float(bag.Q) > 0.05 and 0.5 < float(bag.Q_r_over_Q) <= 1.0
     assert 0.3 < float(bag.mu_b) < 1.2
     P_r = float(jnp.interp(bag.z_r, prof.z, prof.P_zz))
@@ -213,7 +215,8 @@ def test_steady_transport_satisfies_the_momentum_balances(dry_bed):
     with the fluctuating transport; with the model's inertia the 50 d column lags by hundreds of
     time units (docs/model-notes.md). Checks (MODEL.md 7.2, 8.3): P_zi(z) = −∫_z^∞ ρ_p φ⟨a_i⟩
     within 5 %, τ_f(z) − P_zx(z) = τ within 5 % at every height above the glued layer (τ_f from
-    the fluid solution), P_zz(z_r) = M g̃ within 5 %."""
+    the fluid solution), P_zz(z_r) = M g̃ within 5 %, and both fluctuation-energy balances
+    integrated over the column within 5 % of the production."""
     scene = js.presets.get("turbulent-bedload", theta=0.15, length=BED_LENGTH)
     numerics = js.Numerics(fluid_inertia=0.01)
     state = with_fluid(scene, numerics, dry_bed, bed_surface(dry_bed, scene.length), relax=True)
@@ -240,3 +243,10 @@ def test_steady_transport_satisfies_the_momentum_balances(dry_bed):
     np.testing.assert_allclose(total[inside], float(scene.theta), rtol=0.05)
     P_r = float(jnp.interp(bag.z_r, prof.z, prof.P_zz))
     np.testing.assert_allclose(P_r, float(bag.M), rtol=0.05)
+    # fluctuation energy (MODEL.md 7.4) integrated over the column, where the fluxes vanish:
+    # production = drag + collisional dissipation (measured 1.8 % and 3.4 % apart)
+    column = lambda f: float(jnp.sum(f * prof.dz))
+    production = column(prof.production_ii)
+    assert abs(production - column(prof.drag_ii) - column(prof.coll_ii)) < 0.05 * production
+    assert abs(column(prof.production_xz + prof.drag_xz + prof.coll_xz)) < 0.05 * column(
+        prof.production_xz)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import math
 import platform
 import sys
 import time
@@ -48,7 +49,13 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--kick", type=float, default=None,
                      help="upward kick (sqrt(g̃ d)) of 5 %% of the surface grains at t = 0 "
                           "(default 3 for saltation presets, s > 100, else 0)")
-    run.add_argument("--dtype", default="float64", help="float32 or float64")
+    run.add_argument("--dtype", default=None, help="float32 or float64 (default float64)")
+    run.add_argument("--checkpoint-every", type=float, default=5.0,
+                     help="simulated time between checkpoints (DIR/checkpoints, atomic)")
+    run.add_argument("--keep", type=int, default=3, help="checkpoints kept (the latest K)")
+    run.add_argument("--resume", nargs="?", const=True, default=None, metavar="DIR",
+                     help="continue the interrupted run in DIR (or in --out DIR) from its last "
+                          "checkpoint; ends with the same result as an uninterrupted run")
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--out", default=None, help="output folder (default runs/<time stamp>)")
     run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -83,22 +90,26 @@ def _save(fig, path: Path):
     plt.close(fig)
 
 
-def _run(args) -> int:
+def _segments(length: float, every: float) -> list[tuple[float, float]]:
+    """[a, b) pieces of a phase of `length` between two checkpoints."""
+    count = max(1, math.ceil(length / every - 1e-9)) if length > 0 else 0
+    return [(i * every, min((i + 1) * every, length)) for i in range(count)]
+
+
+def _start(args, js):
+    """A new run: (scene, numerics, state, schedule) with the bed built and kicked."""
     import jax.numpy as jnp
 
-    import jaxsed as js
     from jaxsed.bed import kick
-    from jaxsed.fields import bed_surface, volume_fraction
-    from jaxsed.plot import bed as plot_bed
 
     scene = _scene(args)
-    numerics = js.Numerics(dtype=args.dtype)
-    for option in ("spinup", "duration", "average"):
+    numerics = js.Numerics(dtype=args.dtype or "float64")
+    for option in ("spinup", "duration", "average", "checkpoint_every"):
         value = getattr(args, option)
         if value is not None and not value >= 0:
-            raise ValueError(f"--{option} {value}: allowed is a time >= 0")
-    out = Path(args.out or Path("runs") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
-    out.mkdir(parents=True, exist_ok=True)
+            raise ValueError(f"--{option.replace('_', '-')} {value}: allowed is a time >= 0")
+    if not args.checkpoint_every > 0:
+        raise ValueError(f"--checkpoint-every {args.checkpoint_every}: allowed is a time > 0")
     print(f"jaxsed run: preset {args.preset}: s={scene.s:g} Ga={scene.Ga:g} "
           f"theta={scene.theta:g} e={scene.e:g} L={scene.length:g} d, {numerics.dtype}")
     tic = time.perf_counter()
@@ -111,47 +122,130 @@ def _run(args) -> int:
     speed = (3.0 if float(scene.s) > 100 else 0.0) if args.kick is None else args.kick
     if speed > 0:
         state = kick(state, fraction=0.05, speed=speed, seed=args.seed)
+    schedule = dict(spinup=args.spinup, duration=args.duration,
+                    average=args.duration if args.average is None else min(args.average,
+                                                                            args.duration),
+                    save_every=args.save_every, checkpoint_every=args.checkpoint_every,
+                    segment=0, samples={}, build_s=build, wall_s=0.0, preset=args.preset)
+    return scene, numerics, state, None, schedule
+
+
+def _resume(args, js, out: Path):
+    """The latest checkpoint of `out`; explicit scene options must match it."""
+    from jaxsed.checkpoint import read_checkpoint
+
+    ckpt = read_checkpoint(out / "checkpoints")
+    given = {"s": args.s, "Ga": args.Ga, "theta": args.theta, "e": args.e, "mu_c": args.mu_c,
+             "length": args.length, "bed_layers": args.bed_layers}
+    for name, value in given.items():
+        if value is not None and float(getattr(ckpt.scene, name)) != value:
+            raise ValueError(f"--resume: the run in {out} has {name} = "
+                             f"{float(getattr(ckpt.scene, name)):g}, not {value:g}")
+    if args.dtype is not None and args.dtype != ckpt.numerics.dtype:
+        raise ValueError(f"--resume: the run in {out} is {ckpt.numerics.dtype}, not {args.dtype}")
+    schedule = ckpt.extra
+    print(f"jaxsed run: resuming {out} at t = {float(ckpt.state.t):.4g} "
+          f"(checkpoint {schedule['segment']})")
+    return ckpt.scene, ckpt.numerics, ckpt.state, ckpt.sums, schedule
+
+
+def _run(args) -> int:
+    import jaxsed as js
+    from jaxsed.checkpoint import Manager
+    from jaxsed.fields import bed_surface, volume_fraction
+    from jaxsed.plot import bed as plot_bed
+    from jaxsed.step import time_step
+
+    if args.resume is not None:
+        out = Path(args.out if args.resume is True else args.resume)
+        if args.resume is True and args.out is None:
+            raise ValueError("--resume: name the run folder (--resume DIR or --out DIR)")
+        scene, numerics, state, sums, schedule = _resume(args, js, out)
+    else:
+        scene, numerics, state, sums, schedule = _start(args, js)
+        out = Path(args.out or Path("runs") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
+        if (out / "checkpoints").exists():
+            raise ValueError(f"--out {out} holds a run already: resume it with --resume {out} "
+                             f"or choose another folder")
+    out.mkdir(parents=True, exist_ok=True)
+    manager = Manager(out / "checkpoints", keep=args.keep)
     progress = False if args.no_progress else None
-    if args.spinup > 0:
-        print(f"spin-up: {args.spinup:g} time units with the fluid inertia x 0.01")
-        state = js.simulate(scene, state, args.spinup, numerics.replace(fluid_inertia=0.01),
-                            save_every=args.save_every, progress=progress, average=0).state
-    sol = js.simulate(scene, state, args.duration, numerics, save_every=args.save_every,
-                      progress=progress, average=args.average)
-    z, phi = (np.asarray(a) for a in volume_fraction(sol.state, scene.length))
-    surface = bed_surface(sol.state, scene.length)
+    light = numerics.replace(fluid_inertia=0.01)
+    pieces = ([("spinup", a, b) for a, b in _segments(schedule["spinup"],
+                                                       schedule["checkpoint_every"])]
+              + [("main", a, b) for a, b in _segments(schedule["duration"],
+                                                     schedule["checkpoint_every"])])
+    samples = {k: list(v) for k, v in schedule["samples"].items()}
+    tic = time.perf_counter()
+    try:
+        for index in range(schedule["segment"], len(pieces)):
+            phase, a, b = pieces[index]
+            if phase == "spinup":
+                if a == 0.0:
+                    print(f"spin-up: {schedule['spinup']:g} time units with the fluid inertia "
+                          f"x 0.01")
+                sol = js.simulate(scene, state, b - a, light, save_every=schedule["save_every"],
+                                  progress=progress, average=0)
+            else:
+                averaged = max(0.0, b - max(a, schedule["duration"] - schedule["average"]))
+                sol = js.simulate(scene, state, b - a, numerics,
+                                  save_every=schedule["save_every"], progress=progress,
+                                  average=averaged, sums=sums)
+                sums = sol.sums
+                for name, values in sol.samples.items():
+                    samples.setdefault(name, []).extend(float(v) for v in values)
+            state = sol.state
+            schedule.update(segment=index + 1, samples=samples,
+                            wall_s=schedule["wall_s"] + time.perf_counter() - tic)
+            tic = time.perf_counter()
+            manager.save(index + 1, state, scene, numerics, sums, extra=schedule)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: the last checkpoint is {schedule['segment']} of {len(pieces)}; "
+              f"continue with: jaxsed run --resume {out}", file=sys.stderr)
+        return 130
+    finally:
+        manager.close()
+    samples = {k: np.asarray(v) for k, v in samples.items()}
+    p = state.particles
+    prof = js.profiles(sums, scene) if sums is not None else None
+    wall = schedule["wall_s"]
+    dt = time_step(scene, numerics, float(np.min(np.asarray(p.diameter))))
+    main_steps = int(round(schedule["duration"] / dt))
+    rate = p.count * main_steps / max(wall, 1e-12)
+    z, phi = (np.asarray(a) for a in volume_fraction(state, scene.length))
+    surface = bed_surface(state, scene.length)
     interior = (z > 2.0) & (z < surface - 2.0)
+    half = len(samples["Q"]) // 2
     summary = dict(
         scene={k: getattr(scene, k) for k in scene.__dataclass_fields__},
         numerics={k: getattr(numerics, k) for k in numerics.__dataclass_fields__},
-        versions=_versions(), particles=p.count, steps=sol.n_steps, dt=sol.dt,
-        wall_time_s=sol.wall_time, bed_build_s=build,
-        particle_steps_per_second=sol.particle_steps_per_second,
-        final_kinetic_energy_per_grain=float(sol.samples["kinetic_energy"][-1]),
-        Q_second_half=float(np.mean(sol.samples["Q"][len(sol.samples["Q"]) // 2:])),
-        bottom_stress_second_half=float(np.mean(
-            sol.samples["bottom_stress"][len(sol.samples["Q"]) // 2:])),
-        max_overlap=float(np.max(sol.samples["max_overlap"])),
-        neighbour_rebuilds=int(sol.samples["n_rebuilds"][-1]),
+        schedule={k: schedule[k] for k in ("preset", "spinup", "duration", "average",
+                                            "save_every", "checkpoint_every")},
+        versions=_versions(), particles=p.count, steps=main_steps, dt=dt,
+        wall_time_s=wall, bed_build_s=schedule["build_s"], particle_steps_per_second=rate,
+        final_kinetic_energy_per_grain=float(samples["kinetic_energy"][-1]),
+        Q_second_half=float(np.mean(samples["Q"][half:])),
+        bottom_stress_second_half=float(np.mean(samples["bottom_stress"][half:])),
+        max_overlap=float(np.max(samples["max_overlap"])),
+        neighbour_rebuilds=int(samples["n_rebuilds"][-1]),
         bed_interior_phi=float(phi[interior].mean()) if interior.any() else None,
-        bed_surface_z=surface, status=sol.status)
-    if sol.profiles is not None:
-        bag = js.bagnold(sol.profiles, scene)
+        bed_surface_z=surface, status=int(state.error))
+    if prof is not None:
+        bag = js.bagnold(prof, scene)
         summary["bagnold"] = {name: float(getattr(bag, name)) for name in bag.__dataclass_fields__}
-        summary["profile_samples"] = int(sol.profiles.n_samples)
-        np.savez(out / "profiles.npz", **{name: np.asarray(getattr(sol.profiles, name))
-                                          for name in sol.profiles.__dataclass_fields__})
-        _save(js.plot.profiles(sol.profiles, bag), out / "profiles.png")
+        summary["profile_samples"] = int(prof.n_samples)
+        np.savez(out / "profiles.npz", **{name: np.asarray(getattr(prof, name))
+                                          for name in prof.__dataclass_fields__})
+        _save(js.plot.profiles(prof, bag), out / "profiles.png")
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
-    fluid_z, fluid_u = js.fluid_profile(sol.state)
-    np.savez(out / "samples.npz", **sol.samples, z=z, phi=phi, fluid_z=fluid_z, fluid_u=fluid_u)
-    _save(plot_bed(sol.state, scene.length, sol.samples), out / "bed.png")
-    print(f"{sol.n_steps} steps in {sol.wall_time:.1f} s: "
-          f"{sol.particle_steps_per_second:.3g} particle-steps/s; max overlap "
-          f"{summary['max_overlap']:.4f} d; Q (second half) {summary['Q_second_half']:.4g} "
-          f"rho_p d sqrt(g~ d); stress on the bottom {summary['bottom_stress_second_half']:.4g} "
-          f"(theta = {float(scene.theta):g}); bed interior phi "
-          f"{summary['bed_interior_phi'] or float('nan'):.3f}")
+    fluid_z, fluid_u = js.fluid_profile(state)
+    np.savez(out / "samples.npz", **samples, z=z, phi=phi, fluid_z=fluid_z, fluid_u=fluid_u)
+    _save(plot_bed(state, scene.length, samples), out / "bed.png")
+    print(f"{main_steps} steps in {wall:.1f} s (spin-up included): {rate:.3g} particle-steps/s; "
+          f"max overlap {summary['max_overlap']:.4f} d; Q (second half) "
+          f"{summary['Q_second_half']:.4g} rho_p d sqrt(g~ d); stress on the bottom "
+          f"{summary['bottom_stress_second_half']:.4g} (theta = {float(scene.theta):g}); bed "
+          f"interior phi {summary['bed_interior_phi'] or float('nan'):.3f}")
     if "bagnold" in summary:
         b = summary["bagnold"]
         print(f"Bagnold interface: z_r = {b['z_r']:.3f} d, mu_b = {b['mu_b']:.3f}, "
@@ -172,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
         for name in js.presets.names():
             print(js.presets.describe(name))
         return 0
-    if args.dtype not in ("float32", "float64"):
+    if args.dtype not in (None, "float32", "float64"):
         print(f"jaxsed: error: --dtype {args.dtype!r}: choose float32 or float64", file=sys.stderr)
         return 2
     try:

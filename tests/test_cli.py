@@ -38,3 +38,53 @@ def test_invalid_option_exits_nonzero_naming_it(tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "Scene.e" in err
     assert main(["run", "--dtype", "float16", "--out", str(tmp_path)]) == 2
     assert "--dtype" in capsys.readouterr().err
+
+
+TINY = ["--length", "12", "--bed-layers", "3", "--spinup", "0.2", "--duration", "1.0",
+        "--checkpoint-every", "0.25", "--save-every", "0.05", "--no-progress"]
+
+
+def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
+    """SIGKILL a run after its second checkpoint, resume it: the summary's Bagnold interface and
+    transport rate equal those of an uninterrupted run (float64, CPU), bit for bit."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    whole = tmp_path / "whole"
+    assert main(["run", *TINY, "--out", str(whole)]) == 0
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "jaxsed.cli", "run", *TINY, "--out",
+                             str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        steps = [p.name for p in (killed / "checkpoints").glob("*") if p.name.isdigit()]
+        if len(steps) >= 2:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "summary.json").exists()
+    assert main(["run", "--resume", str(killed), "--no-progress"]) == 0
+    a = json.loads((whole / "summary.json").read_text())
+    b = json.loads((killed / "summary.json").read_text())
+    assert a["bagnold"] == b["bagnold"] and a["Q_second_half"] == b["Q_second_half"]
+    assert a["profile_samples"] == b["profile_samples"] > 0
+    np.testing.assert_array_equal(np.load(whole / "samples.npz")["Q"],
+                                  np.load(killed / "samples.npz")["Q"])
+
+
+def test_resume_with_other_options_fails_naming_them(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", *TINY[:-7], "--duration", "0.2", "--checkpoint-every", "0.1",
+                 "--no-progress", "--out", str(out)]) == 0
+    assert main(["run", "--resume", str(out), "--theta", "0.3"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "theta" in err
+    assert main(["run", "--resume", str(out), "--dtype", "float32"]) == 2
+    assert "float32" in capsys.readouterr().err
+    assert main(["run", *TINY, "--out", str(out)]) == 2  # a second run into the same folder
+    assert "--resume" in capsys.readouterr().err

@@ -1,0 +1,168 @@
+"""Checkpoints of a run (orbax-checkpoint): the whole `SimState`, the profile sums, the scene and
+the numerics, written atomically (orbax writes into a temporary folder and renames it).
+
+    js.save_checkpoint(path, state, scene, numerics, sums=None)   # one checkpoint folder
+    state = js.load_checkpoint(path, scene=None, numerics=None)  # the SimState (API.md)
+    ckpt = js.checkpoint.read_checkpoint(path)                   # Checkpoint(state, scene, …)
+    manager = js.checkpoint.Manager(folder, keep=3)              # numbered, last K kept
+
+Arrays go through orbax's standard handler; the static part of the pytrees (shapes, grids,
+capacities) and the scene/numerics go into a JSON item beside them, so a checkpoint restores
+without the user rebuilding anything. `load_checkpoint(…, scene=, numerics=)` refuses a
+checkpoint made with another scene or numerics, naming the field.
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import pickle
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+from .scene import Numerics, Scene
+from .state import SimState
+
+__all__ = ["Checkpoint", "save_checkpoint", "load_checkpoint", "read_checkpoint", "Manager",
+           "CheckpointMismatch"]
+
+FORMAT = 1
+
+
+class CheckpointMismatch(ValueError):
+    """A checkpoint does not belong to the scene / numerics it is loaded for."""
+
+
+@dataclasses.dataclass
+class Checkpoint:
+    state: SimState
+    scene: Scene
+    numerics: Numerics
+    sums: object = None
+    """`diagnostics.ProfileSums` saved with the state (None if there were none)."""
+    extra: dict = dataclasses.field(default_factory=dict)
+    """JSON-able run bookkeeping saved with it (e.g. the CLI's schedule)."""
+
+
+def _fields(module) -> dict:
+    return {name: (float(v) if isinstance(v := getattr(module, name), (jax.Array, np.ndarray))
+                   else v) for name in module.__dataclass_fields__}
+
+
+def _storable(tree):
+    """Typed PRNG keys as their raw uint32 data (orbax stores plain arrays)."""
+    def plain(x):
+        if not jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+            return x
+        if isinstance(x, jax.ShapeDtypeStruct):
+            return jax.eval_shape(jax.random.key_data, x)
+        return jax.random.key_data(x)
+
+    return jax.tree.map(plain, tree)
+
+
+def _items(state: SimState, scene: Scene, numerics: Numerics, sums, extra):
+    tree = {"state": state, "sums": sums}
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
+    meta = dict(format=FORMAT, scene=_fields(scene), numerics=_fields(numerics),
+                t=float(state.t), particles=int(state.particles.count), extra=extra or {},
+                skeleton=base64.b64encode(pickle.dumps(abstract)).decode("ascii"))
+    return ocp.args.Composite(arrays=ocp.args.StandardSave(_storable(tree)),
+                              meta=ocp.args.JsonSave(meta))
+
+
+def _restore(meta: dict, read_arrays) -> Checkpoint:
+    if meta.get("format") != FORMAT:
+        raise CheckpointMismatch(f"checkpoint format {meta.get('format')!r} is not {FORMAT}")
+    abstract = pickle.loads(base64.b64decode(meta["skeleton"]))
+    arrays = read_arrays(_storable(abstract))
+    tree = jax.tree.map(lambda target, x: jax.random.wrap_key_data(x) if jnp.issubdtype(
+        target.dtype, jax.dtypes.prng_key) else x, abstract, arrays)
+    return Checkpoint(state=tree["state"], scene=Scene(**meta["scene"]),
+                      numerics=Numerics(**meta["numerics"]), sums=tree["sums"],
+                      extra=meta.get("extra", {}))
+
+
+def _check(ckpt: Checkpoint, scene: Scene | None, numerics: Numerics | None, where) -> None:
+    for label, given, saved in (("Scene", scene, ckpt.scene), ("Numerics", numerics,
+                                                                ckpt.numerics)):
+        if given is None:
+            continue
+        theirs, ours = _fields(saved), _fields(given)
+        for name in ours:
+            if theirs.get(name) != ours[name]:
+                raise CheckpointMismatch(
+                    f"checkpoint {where} was made with {label}.{name} = {theirs.get(name)!r}, "
+                    f"not {ours[name]!r}: resume with the checkpoint's own {label.lower()} "
+                    f"(or start a new run)")
+
+
+def save_checkpoint(path, state: SimState, scene: Scene, numerics: Numerics, sums=None,
+                    extra: dict | None = None) -> Path:
+    """Write one checkpoint folder at `path` (must not exist); atomic: a crash leaves either
+    nothing or a complete checkpoint."""
+    path = Path(path).absolute()
+    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as checkpointer:
+        checkpointer.save(path, _items(state, scene, numerics, sums, extra))
+    return path
+
+
+def load_checkpoint(path, scene: Scene | None = None,
+                    numerics: Numerics | None = None) -> SimState:
+    """The `SimState` of a checkpoint (see `read_checkpoint`)."""
+    return read_checkpoint(path, scene, numerics).state
+
+
+def read_checkpoint(path, scene: Scene | None = None,
+                    numerics: Numerics | None = None) -> Checkpoint:
+    """Read a checkpoint folder (or a `Manager` folder: its latest checkpoint). With `scene` /
+    `numerics`, raises `CheckpointMismatch` (a ValueError) naming the first field that differs."""
+    path = Path(path).absolute()
+    if not (path / "meta").exists():
+        manager = Manager(path)
+        if manager.latest() is None:
+            raise FileNotFoundError(f"no checkpoint in {path}")
+        return manager.restore(scene=scene, numerics=numerics)
+    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as checkpointer:
+        meta = checkpointer.restore(path, ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        ckpt = _restore(meta, lambda target: checkpointer.restore(path, ocp.args.Composite(
+            arrays=ocp.args.StandardRestore(target)))["arrays"])
+    _check(ckpt, scene, numerics, path)
+    return ckpt
+
+
+class Manager:
+    """Numbered checkpoints in `folder` (orbax CheckpointManager), the last `keep` kept."""
+
+    def __init__(self, folder, keep: int = 3):
+        if keep < 1:
+            raise ValueError(f"keep = {keep!r} is invalid: allowed is keep >= 1")
+        self.folder = Path(folder).absolute()
+        self._manager = ocp.CheckpointManager(
+            self.folder, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True),
+            item_names=("arrays", "meta"))
+
+    def latest(self) -> int | None:
+        return self._manager.latest_step()
+
+    def save(self, step: int, state: SimState, scene: Scene, numerics: Numerics, sums=None,
+             extra: dict | None = None) -> None:
+        self._manager.save(step, args=_items(state, scene, numerics, sums, extra), force=True)
+        self._manager.wait_until_finished()
+
+    def restore(self, step: int | None = None, scene: Scene | None = None,
+                numerics: Numerics | None = None) -> Checkpoint:
+        step = self.latest() if step is None else step
+        meta = self._manager.restore(step, args=ocp.args.Composite(
+            meta=ocp.args.JsonRestore()))["meta"]
+        ckpt = _restore(meta, lambda target: self._manager.restore(step, args=ocp.args.Composite(
+            arrays=ocp.args.StandardRestore(target)))["arrays"])
+        _check(ckpt, scene, numerics, self.folder / str(step))
+        return ckpt
+
+    def close(self) -> None:
+        self._manager.close()

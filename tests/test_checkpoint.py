@@ -1,0 +1,67 @@
+"""Checkpoints: exact restart, clear mismatch errors, the last K kept, atomic folders."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsed as js
+from jaxsed.checkpoint import CheckpointMismatch, Manager, read_checkpoint
+from jaxsed.step import time_step
+
+
+def _leaves(tree):
+    return [np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+                       else x) for x in jax.tree.leaves(tree)]
+
+
+@pytest.fixture(scope="module")
+def run():
+    """A small coupled bed (L = 10 d, 3 layers, Θ = 0.3) and the step count of T1."""
+    scene = js.Scene(length=10.0, theta=0.3, bed_layers=3)
+    numerics = js.Numerics()
+    state = js.init(scene, numerics, seed=0)
+    dt = time_step(scene, numerics, float(jnp.min(state.particles.diameter)))
+    return scene, numerics, state, 500 * dt
+
+
+def test_restart_is_exact(run, tmp_path):
+    """simulate(T1 + T2) = simulate(T1) → save → load → simulate(T2), every array of the state
+    and of the profile sums (float64, CPU)."""
+    scene, numerics, state, t1 = run
+    whole = js.simulate(scene, state, 2 * t1, numerics, save_every=t1)
+    first = js.simulate(scene, state, t1, numerics, save_every=t1)
+    js.save_checkpoint(tmp_path / "c", first.state, scene, numerics, sums=first.sums)
+    ckpt = read_checkpoint(tmp_path / "c", scene, numerics)
+    assert isinstance(js.load_checkpoint(tmp_path / "c"), js.SimState)
+    second = js.simulate(ckpt.scene, ckpt.state, t1, ckpt.numerics, save_every=t1, sums=ckpt.sums)
+    for a, b in zip(_leaves(whole.state), _leaves(second.state)):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(_leaves(whole.sums), _leaves(second.sums)):
+        np.testing.assert_array_equal(a, b)
+    assert float(second.state.t) == pytest.approx(2 * t1)
+    assert not np.array_equal(_leaves(whole.state)[1], _leaves(state)[1])  # it moved
+
+
+def test_mismatched_scene_or_numerics_is_refused_by_name(run, tmp_path):
+    scene, numerics, state, _ = run
+    js.save_checkpoint(tmp_path / "c", state, scene, numerics)
+    with pytest.raises(CheckpointMismatch, match="Scene.theta = 0.3, not 0.2"):
+        js.load_checkpoint(tmp_path / "c", scene.replace(theta=0.2))
+    with pytest.raises(ValueError, match="Numerics.dtype = 'float64', not 'float32'"):
+        js.load_checkpoint(tmp_path / "c", None, numerics.replace(dtype="float32"))
+    with pytest.raises(FileNotFoundError):
+        js.load_checkpoint(tmp_path / "nothing")
+
+
+def test_manager_keeps_the_last_k_and_loads_the_latest(run, tmp_path):
+    scene, numerics, state, _ = run
+    manager = Manager(tmp_path / "m", keep=2)
+    for step in range(1, 5):
+        manager.save(step, state, scene, numerics, extra={"step": step})
+    manager.close()
+    assert sorted(p.name for p in (tmp_path / "m").iterdir() if p.name.isdigit()) == ["3", "4"]
+    assert read_checkpoint(tmp_path / "m").extra == {"step": 4}
+    assert not [p for p in (tmp_path / "m").rglob("*tmp*")]  # no half-written folder left
+    with pytest.raises(ValueError, match="keep"):
+        Manager(tmp_path / "n", keep=0)

@@ -211,7 +211,8 @@ def _run(args) -> int:
     wall = schedule["wall_s"]
     dt = time_step(scene, numerics, float(np.min(np.asarray(p.diameter))))
     main_steps = int(round(schedule["duration"] / dt))
-    rate = p.count * main_steps / max(wall, 1e-12)
+    all_steps = main_steps + int(round(schedule["spinup"] / dt))
+    rate = p.count * all_steps / max(wall, 1e-12)
     z, phi = (np.asarray(a) for a in volume_fraction(state, scene.length))
     surface = bed_surface(state, scene.length)
     interior = (z > 2.0) & (z < surface - 2.0)
@@ -241,7 +242,7 @@ def _run(args) -> int:
     fluid_z, fluid_u = js.fluid_profile(state)
     np.savez(out / "samples.npz", **samples, z=z, phi=phi, fluid_z=fluid_z, fluid_u=fluid_u)
     _save(plot_bed(state, scene.length, samples), out / "bed.png")
-    print(f"{main_steps} steps in {wall:.1f} s (spin-up included): {rate:.3g} particle-steps/s; "
+    print(f"{all_steps} steps (spin-up included) in {wall:.1f} s: {rate:.3g} particle-steps/s; "
           f"max overlap {summary['max_overlap']:.4f} d; Q (second half) "
           f"{summary['Q_second_half']:.4g} rho_p d sqrt(g~ d); stress on the bottom "
           f"{summary['bottom_stress_second_half']:.4g} (theta = {float(scene.theta):g}); bed "

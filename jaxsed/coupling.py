@@ -122,8 +122,8 @@ def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, vol
         # change of u, and at the current u exactly the drag the grains feel (at their centres),
         # so no momentum is lost between the grains and the fluid
         beta_v = beta * column.u - drag
-    u, tau = implicit_step(faces, column.u, ff.dt_fluid / ff.inertia, ff.theta, ff.nu, ff.rho_f, phi, beta,
-                           beta_v, ff.exponent, ff.turbulence)
+    u, tau = implicit_step(faces, column.u, ff.dt_fluid / ff.inertia, ff.theta, ff.nu,
+                           ff.rho_f, phi, beta, beta_v, ff.exponent, ff.turbulence)
     du_dt = (u - column.u) / ff.dt_fluid
     column = eqx.tree_at(lambda f: (f.u, f.tau, f.du_dt, f.since_update), column,
                          (u, tau, du_dt, jnp.zeros_like(column.since_update)))

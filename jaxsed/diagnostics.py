@@ -38,7 +38,8 @@ from .state import SimState
 from .step import StepConstants, body_forces, make_constants, scene_arrays, time_step
 
 __all__ = ["ProfileSums", "Profiles", "BagnoldInterface", "new_sums", "accumulate", "profiles",
-           "bagnold", "sample_state", "shear_power", "PARTICLE_SUMS", "CONTACT_SUMS", "COLLISION_SUMS"]
+           "bagnold", "sample_state", "shear_power", "window_integral", "PARTICLE_SUMS",
+           "CONTACT_SUMS", "COLLISION_SUMS"]
 
 PARTICLE_SUMS = ("V", "vx", "vz", "vxvx", "vzvz", "vxvz", "vzvxvx", "vzvzvz", "vzvzvx",
                  "up", "up_vx", "up_vz", "down", "down_vx", "down_vz",
@@ -48,7 +49,7 @@ acceleration (MODEL.md 7.2), up/down = H(±v_z)."""
 CONTACT_SUMS = ("xx", "zz", "zx", "xz", "flux_xx", "flux_xz", "flux_zx", "flux_zz")
 """Segment-kernel sums over ordered pairs (m, n), F = force on m by n, r = x^m − x^n:
 ij = Σ F_j r_i K h (xx: F_x r_x, zz: F_z r_z, zx: F_x r_z, xz: F_z r_x) and
-flux_jk = Σ F_j v̄_k r_z K h with v̄ = (v^m + v^n)/2 (K h is the fraction of the segment in the bin)."""
+flux_jk = Σ F_j v̄_k r_z K h with v̄ = (v^m + v^n)/2 (K h: the fraction of the segment in the bin)."""
 COLLISION_SUMS = ("xx", "xz", "zx", "zz")
 """Box-kernel (at z^m) sums Σ F_i (v_j^m − v_j^n) of the collisional dissipation Γ^coll_ij."""
 FLUID_SUMS = ("u", "tau")
@@ -417,7 +418,7 @@ class BagnoldInterface(eqx.Module):
     K_r: jax.Array
 
 
-def _smoothed(prof: Profiles, values, width: float):
+def window_integral(prof: Profiles, values, width: float):
     """∫ values dz over [z − width/2, z + width/2] at each bin centre (divide by `width` for the
     running mean), from the piecewise-linear cumulative integral: exact for bin-constant values
     on any bins."""
@@ -435,8 +436,8 @@ def shear_power(prof: Profiles, smooth: float = 0.5):
     The raw γ̇ of thin bins is noise-dominated inside the bed, where P_zz is large: a grain
     layering of the box kernel leaves bins with few samples. Smoothing over a fixed height
     (not a number of bins) makes z_r independent of the bin size."""
-    momentum = _smoothed(prof, prof.phi * prof.vx, smooth)
-    volume = _smoothed(prof, prof.phi, smooth)
+    momentum = window_integral(prof, prof.phi * prof.vx, smooth)
+    volume = window_integral(prof, prof.phi, smooth)
     return prof.P_zz * _derivative(_ratio(momentum, volume), prof.z), volume
 
 

@@ -7,6 +7,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.collections import EllipseCollection
 
+from .diagnostics import window_integral
 from .fields import volume_fraction
 
 __all__ = ["bed", "profiles"]
@@ -107,9 +108,13 @@ def profiles(prof, bag, below: float = 4.0, above: float | None = None):
     axes[0, 1].set_xlim(0, 1.5)
     panel(axes[0, 2], -np.asarray(prof.P_zx) / tau, r"$-P_{zx}/\tau$", "particle shear stress")
     panel(axes[1, 0], phi, r"volume fraction $\phi$",
-          rf"$\phi(z_r)$ = {float(bag.phi_r):.3f}")
+          rf"$\phi(z_r)$ = {float(bag.phi_r):.3f}", color="0.7", label="bins (grain centres)")
+    mean = np.asarray(window_integral(prof, prof.phi, 1.0))  # over 1 d: the mean
+    axes[1, 0].plot(mean[shown], rel, lw=1.5, color="C0", label="mean over 1 d")
+    axes[1, 0].legend(fontsize=8)
     axes[1, 0].set_ylabel(r"$(z - z_r)$ / d")
-    panel(axes[1, 1], np.where(phi > 1e-6, np.asarray(prof.vx), np.nan), r"velocity / $\sqrt{\tilde g d}$", "grains and fluid",
+    panel(axes[1, 1], np.where(phi > 1e-6, np.asarray(prof.vx), np.nan),
+          r"velocity / $\sqrt{\tilde g d}$", "grains and fluid",
           label=r"grains $\langle v_x \rangle$")
     axes[1, 1].plot(np.asarray(prof.ux)[shown], rel, lw=1.2, color="C3", label=r"fluid $u_x$")
     axes[1, 1].legend(fontsize=8)

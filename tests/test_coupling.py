@@ -87,7 +87,7 @@ def dressed(dry_bed, scene, numerics=None):
 def static_bed(dry_bed):
     """Turbulent flow over a bed below threshold (s = 2.65, Ga = 100, Θ = 0.02; Re* = 14)."""
     scene = js.Scene(s=2.65, Ga=100.0, theta=0.02, length=BED_LENGTH)
-    numerics = js.Numerics(fluid_height=800.0)  # the fit reaches z⁺ = 10⁴ ≈ 700 d
+    numerics = js.Numerics(fluid_height=800.0)  # the fit reaches z⁺ = 1e4, 700 d
     return scene, js.simulate(scene, dressed(dry_bed, scene, numerics), 5.0, numerics)
 
 

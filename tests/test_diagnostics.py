@@ -9,7 +9,7 @@ import pytest
 
 import jaxsed as js
 from jaxsed.bed import kick, with_fluid
-from jaxsed.diagnostics import _smoothed, merge_factor, new_sums, sample_state, shear_power
+from jaxsed.diagnostics import merge_factor, new_sums, sample_state, shear_power, window_integral
 from jaxsed.fields import bed_surface
 from jaxsed.fluid import FluidGrid
 
@@ -235,7 +235,7 @@ def test_steady_transport_satisfies_the_momentum_balances(dry_bed):
         assert err.max() < 0.05 * np.abs(P).max(), component
     # the fluid spreads a grain's drag over its volume, the particle stresses use its centre:
     # the two sides agree pointwise only after averaging over a grain diameter
-    total = np.asarray(_smoothed(prof, prof.tau_f_fluid - prof.P_zx, 1.0)) / 1.0
+    total = np.asarray(window_integral(prof, prof.tau_f_fluid - prof.P_zx, 1.0)) / 1.0
     raw = np.asarray(prof.tau_f_fluid - prof.P_zx)
     inside = (z > 1.5) & (z < z.max() - 1)
     print("tau_f - P_zx range", total[inside].min(), total[inside].max(), "raw",

@@ -14,7 +14,9 @@ benchmarks/results/throughput-<date>.json with machine and versions.
 The coupled case (issue 3) is turbulent bedload, s = 2.65, Ga = 20, Θ = 0.1, on the same beds with
 the fluid relaxed over them and 2 time units of spin-up, fluid updated every 10 steps. The fluid
 update's share of the step time is measured by running the same chunk with the update switched
-off (fluid_every larger than the chunk: the grains still feel the frozen fluid every step).
+off (fluid_every larger than the chunk: the grains still feel the frozen fluid every step), and
+the cost of the profile sampling (issue 4, every Numerics.profile_every steps) by the same chunk
+with it on.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ import numpy as np
 
 import jaxsed as js
 from jaxsed.bed import tile, with_fluid
+from jaxsed.diagnostics import new_sums
 from jaxsed.fields import bed_surface
 from jaxsed.simulate import run_chunk
 from jaxsed.step import scene_arrays, time_step
@@ -97,16 +100,17 @@ def measure(size: str, dtype: str, steps: int, repeats: int) -> dict:
                 peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 
 
-def _timed(arr, numerics, state, n, dt, repeats):
-    """(median particle-steps/s, first-call seconds, rebuilds per run) of chunks from `state`."""
+def _timed(arr, numerics, state, n, dt, repeats, sums=None):
+    """(median particle-steps/s, first-call seconds, rebuilds per run) of chunks from `state`
+    (with `sums`: the profiles sampled every Numerics.profile_every steps)."""
     tic = time.perf_counter()
-    out, *_ = run_chunk(arr, numerics, state, n, dt)
+    out, *_ = run_chunk(arr, numerics, state, n, dt, None, sums)
     jax.block_until_ready(out)
     first_call = time.perf_counter() - tic
     rates = []
     for _ in range(repeats):
         tic = time.perf_counter()
-        out, *_ = run_chunk(arr, numerics, state, n, dt)
+        out, *_ = run_chunk(arr, numerics, state, n, dt, None, sums)
         jax.block_until_ready(out)
         rates.append(state.particles.count * int(n) / (time.perf_counter() - tic))
         assert int(out.error) == 0, js.state.describe_error(int(out.error))
@@ -131,6 +135,8 @@ def measure_coupled(size: str, dtype: str, steps: int, repeats: int) -> dict:
     rate_frozen, _, _ = _timed(scene_arrays(scene, dtype), frozen, state, n, dt, repeats)
     rate_dry, _, _ = _timed(scene_arrays(dry_scene.replace(length=length), dtype), numerics,
                             eqx.tree_at(lambda s: s.fluid, state, None), n, dt, repeats)
+    rate_profiles, _, _ = _timed(scene_arrays(scene, dtype), numerics, state, n, dt, repeats,
+                                 new_sums(scene, numerics, state))
     step, step_frozen, step_dry = 1 / rate, 1 / rate_frozen, 1 / rate_dry
     return dict(size=size, dtype=dtype, case="coupled", particles=state.particles.count,
                 length=length, steps=steps, dt=float(dt), fluid_every=10,
@@ -139,6 +145,8 @@ def measure_coupled(size: str, dtype: str, steps: int, repeats: int) -> dict:
                 dry_particle_steps_per_second=rate_dry,
                 fluid_update_share=(step - step_frozen) / step,
                 fluid_forces_share=(step_frozen - step_dry) / step,
+                profiles_particle_steps_per_second=rate_profiles,
+                profiles_overhead=rate / rate_profiles - 1.0,
                 rebuilds_per_run=[rebuilds], compile_seconds=first_call - steps / rate,
                 bed_build_seconds=build, neighbour_slots=state.contacts.capacity,
                 window=state.contacts.window,
@@ -171,7 +179,8 @@ def main():
                 r.setdefault("case", case)
                 results.append(r)
                 extra = (f"  fluid update {100 * r['fluid_update_share']:.1f} %, fluid forces "
-                         f"{100 * r['fluid_forces_share']:.1f} % of the step"
+                         f"{100 * r['fluid_forces_share']:.1f} % of the step; profile "
+                         f"sampling +{100 * r['profiles_overhead']:.1f} %"
                          if case == "coupled" else "")
                 print(f"{case:7s} {size:6s} {dtype:8s} N={r['particles']:6d}  "
                       f"{r['particle_steps_per_second']:.3g} particle-steps/s  "

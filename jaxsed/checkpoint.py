@@ -49,8 +49,13 @@ class Checkpoint:
 
 
 def _fields(module) -> dict:
-    return {name: (float(v) if isinstance(v := getattr(module, name), (jax.Array, np.ndarray))
-                   else v) for name in module.__dataclass_fields__}
+    """JSON-able field values of a Scene / Numerics (arrays as floats, dataclasses as dicts)."""
+    def plain(value):
+        if isinstance(value, (jax.Array, np.ndarray)):
+            return float(value)
+        return dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value
+
+    return {name: plain(getattr(module, name)) for name in module.__dataclass_fields__}
 
 
 def _storable(tree):

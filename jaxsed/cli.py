@@ -39,6 +39,12 @@ def _parser() -> argparse.ArgumentParser:
                              ("length", float, "periodic length in d (default 40)"),
                              ("bed-layers", float, "particles per unit length")):
         run.add_argument(f"--{name}", type=kind, default=None, help=text)
+    for name, text in (("d", "grain diameter (m): with --rho-p, --rho-f, --nu and --u-star or "
+                              "--tau, the scene comes from physical units (Scene.from_physical)"),
+                       ("rho-p", "grain density (kg/m^3)"), ("rho-f", "fluid density (kg/m^3)"),
+                       ("nu", "kinematic viscosity (m^2/s)"), ("g", "gravity (m/s^2, 9.81)"),
+                       ("u-star", "shear velocity (m/s)"), ("tau", "fluid shear stress (Pa)")):
+        run.add_argument(f"--{name}", type=float, default=None, help=text)
     run.add_argument("--spinup", type=float, default=10.0,
                      help="spin-up time before the run, with the fluid inertia scaled by 0.01 "
                           "so the column settles (Numerics.fluid_inertia); not averaged")
@@ -62,6 +68,9 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+PHYSICAL = ("d", "rho_p", "rho_f", "nu", "g", "u_star", "tau")
+
+
 def _scene(args):
     import jaxsed as js
 
@@ -69,7 +78,29 @@ def _scene(args):
                  "mu_c": args.mu_c, "length": 40.0 if args.length is None else args.length,
                  "bed_layers": args.bed_layers}
     overrides = {k: v for k, v in overrides.items() if v is not None}
-    return js.presets.get(args.preset, **overrides)
+    physical = {k: getattr(args, k) for k in PHYSICAL if getattr(args, k) is not None}
+    if not physical:
+        return js.presets.get(args.preset, **overrides)
+    clash = sorted({"s", "Ga", "theta"} & set(overrides))
+    if clash:
+        raise ValueError(f"--{clash[0]} cannot be combined with physical units (--d ...): "
+                         "s, Ga and theta follow from them")
+    missing = [k for k in ("d", "rho_p", "rho_f", "nu") if k not in physical]
+    if missing:
+        raise ValueError(f"--{missing[0].replace('_', '-')} is needed with physical units")
+    base = js.presets.get(args.preset)
+    overrides.setdefault("e", float(base.e))
+    scene = js.Scene.from_physical(**physical, **overrides)
+    print(f"from physical units: s = {float(scene.s):.4g}, Ga = {float(scene.Ga):.4g}, "
+          f"theta = {float(scene.theta):.4g} (d = {scene.scales.d:g} m, sqrt(g~ d) = "
+          f"{scene.scales.velocity:.4g} m/s, sqrt(d/g~) = {scene.scales.time:.4g} s)")
+    return scene
+
+
+def _json_fields(module) -> dict:
+    from jaxsed.checkpoint import _fields
+
+    return _fields(module)
 
 
 def _versions() -> dict:
@@ -218,8 +249,7 @@ def _run(args) -> int:
     interior = (z > 2.0) & (z < surface - 2.0)
     half = len(samples["Q"]) // 2
     summary = dict(
-        scene={k: getattr(scene, k) for k in scene.__dataclass_fields__},
-        numerics={k: getattr(numerics, k) for k in numerics.__dataclass_fields__},
+        scene=_json_fields(scene), numerics=_json_fields(numerics),
         schedule={k: schedule[k] for k in ("preset", "spinup", "duration", "average",
                                             "save_every", "checkpoint_every")},
         versions=_versions(), particles=p.count, steps=main_steps, dt=dt,
@@ -235,6 +265,8 @@ def _run(args) -> int:
         bag = js.bagnold(prof, scene)
         summary["bagnold"] = {name: float(getattr(bag, name)) for name in bag.__dataclass_fields__}
         summary["profile_samples"] = int(prof.n_samples)
+        if scene.scales is not None:
+            summary["bagnold_si"] = scene.scales.bagnold_si(bag)
         np.savez(out / "profiles.npz", **{name: np.asarray(getattr(prof, name))
                                           for name in prof.__dataclass_fields__})
         _save(js.plot.profiles(prof, bag), out / "profiles.png")
@@ -253,6 +285,11 @@ def _run(args) -> int:
               f"Q = {b['Q']:.4g}, Q_r/Q = {b['Q_r_over_Q']:.3f}, M = {b['M']:.4g}, "
               f"phi(z_r) = {b['phi_r']:.3f}, tau_f(z_r) = {b['tau_f_r']:.4g} "
               f"({summary['profile_samples']} samples)")
+        if "bagnold_si" in summary:
+            si = summary["bagnold_si"]
+            print(f"in SI: z_r = {si['z_r']:.4g} m, Q = {si['Q']:.4g} kg/(m s), M = "
+                  f"{si['M']:.4g} kg/m^2, vx_bar = {si['vx_bar']:.4g} m/s, tau_f(z_r) = "
+                  f"{si['tau_f_r']:.4g} Pa")
     written = [out / name for name in ("summary.json", "samples.npz", "bed.png", "profiles.npz",
                                        "profiles.png") if (out / name).exists()]
     print("wrote " + ", ".join(str(w) for w in written))

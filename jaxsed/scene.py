@@ -7,13 +7,14 @@ acceleration g̃ = (1 − 1/s) g. Physical floats are pytree leaves, so `jax.vma
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
 import equinox as eqx
 import jax
 
-__all__ = ["Scene", "Numerics"]
+__all__ = ["Scene", "Numerics", "PhysicalScales"]
 
 TANGENTIAL_LAWS = ("spring", "viscous")
 DTYPES = ("float32", "float64")
@@ -34,6 +35,42 @@ def _check_range(name: str, value: Any, lo: float, hi: float, lo_open: bool, hi_
     bad = bad or (v <= lo if lo_open else v < lo) or (v >= hi if hi_open else v > hi)
     if bad:
         raise ValueError(f"Scene.{name} = {v!r} is invalid: allowed range is {allowed}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicalScales:
+    """The SI units of a scene built by `Scene.from_physical`: results convert back with them."""
+
+    d: float
+    """Mean grain diameter (m)."""
+    rho_p: float
+    """Grain density (kg/m³)."""
+    g_tilde: float
+    """Buoyancy-reduced gravity (1 − ρ_f/ρ_p) g (m/s²)."""
+
+    @property
+    def velocity(self) -> float:
+        """sqrt(g̃ d) in m/s."""
+        return math.sqrt(self.g_tilde * self.d)
+
+    @property
+    def time(self) -> float:
+        """sqrt(d/g̃) in s."""
+        return math.sqrt(self.d / self.g_tilde)
+
+    @property
+    def stress(self) -> float:
+        """ρ_p g̃ d in Pa."""
+        return self.rho_p * self.g_tilde * self.d
+
+    def bagnold_si(self, bag) -> dict:
+        """The dimensional fields of a `BagnoldInterface`: z_r (m), Q and Q_r (kg/(m s)),
+        M (kg/m²), vx_bar (m/s), tau_f_r (Pa)."""
+        rate = self.rho_p * self.d * self.velocity
+        return dict(z_r=float(bag.z_r) * self.d, Q=float(bag.Q) * rate,
+                    Q_r=float(bag.Q_r) * rate, M=float(bag.M) * self.rho_p * self.d,
+                    vx_bar=float(bag.vx_bar) * self.velocity,
+                    tau_f_r=float(bag.tau_f_r) * self.stress)
 
 
 class Scene(eqx.Module):
@@ -82,6 +119,39 @@ class Scene(eqx.Module):
     """Clamp the normal force at zero (no adhesion); γ_n is then chosen for the clamped law."""
     duran_constant_damping: bool = eqx.field(static=True, default=False)
     """Use D12's constant γ_n = 4.7 m̄ sqrt(g̃/d) instead of the per-pair γ_n(e, m_red)."""
+    scales: PhysicalScales | None = eqx.field(static=True, default=None)
+    """SI units of the scene when built by `from_physical` (None: dimensionless only)."""
+
+    @classmethod
+    def from_physical(cls, d: float, rho_p: float, rho_f: float, nu: float, g: float = 9.81,
+                      u_star: float | None = None, tau: float | None = None,
+                      **rest) -> "Scene":
+        """The dimensionless scene of grains of diameter `d` (m) and density `rho_p` (kg/m³) in
+        a fluid of density `rho_f` and kinematic viscosity `nu` (m²/s) under gravity `g` (m/s²),
+        sheared by `u_star` (m/s) or `tau` = ρ_f u*² (Pa); `rest` are other Scene fields.
+
+            s = ρ_p/ρ_f,  Ga = sqrt((s − 1) g d³)/ν,  Θ = τ/((ρ_p − ρ_f) g d)   (MODEL.md 1.1)
+        """
+        given = dict(d=d, rho_p=rho_p, rho_f=rho_f, nu=nu, g=g)
+        for name, value in given.items():
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"Scene.from_physical: {name} = {value!r} is invalid: allowed "
+                                 f"is {name} > 0 (SI units)")
+        if (u_star is None) == (tau is None):
+            raise ValueError("Scene.from_physical: give exactly one of u_star (m/s) or tau (Pa)")
+        if rho_p <= rho_f:
+            raise ValueError(f"Scene.from_physical: rho_p = {rho_p!r} must exceed rho_f = "
+                             f"{rho_f!r} (the grains must sink: s > 1)")
+        if u_star is not None and not (math.isfinite(u_star) and u_star >= 0):
+            raise ValueError(f"Scene.from_physical: u_star = {u_star!r} is invalid: allowed is "
+                             "u_star >= 0")
+        tau = rho_f * u_star**2 if tau is None else tau
+        if not (math.isfinite(tau) and tau >= 0):
+            raise ValueError(f"Scene.from_physical: tau = {tau!r} is invalid: allowed is tau >= 0")
+        s = rho_p / rho_f
+        scales = PhysicalScales(d=float(d), rho_p=float(rho_p), g_tilde=(1.0 - 1.0 / s) * g)
+        return cls(s=s, Ga=math.sqrt((s - 1.0) * g * d**3) / nu,
+                   theta=tau / ((rho_p - rho_f) * g * d), scales=scales, **rest)
 
     def __check_init__(self):
         _check_range("s", self.s, 1.0, math.inf, True, True, "s > 1")
@@ -104,6 +174,8 @@ class Scene(eqx.Module):
         if self.tangential not in TANGENTIAL_LAWS:
             raise ValueError(f"Scene.tangential = {self.tangential!r} is invalid: allowed values "
                              f"are {TANGENTIAL_LAWS}")
+        if self.scales is not None and not isinstance(self.scales, PhysicalScales):
+            object.__setattr__(self, "scales", PhysicalScales(**self.scales))  # from JSON
         for name in ("fluid", "turbulence", "added_mass", "gravity", "rotation", "clamp_normal",
                      "duran_constant_damping"):
             if not isinstance(getattr(self, name), bool):
@@ -179,9 +251,10 @@ class Numerics(eqx.Module):
     above the grains settles to a new bed roughness in ≈ 4 H/u* (H its height): hundreds of
     time units; a factor 0.01 reaches the same steady state ~100× sooner. For spin-up only:
     the averaged phase of a run should use 1 (docs/model-notes.md)."""
-    profile_every: int = eqx.field(static=True, default=25)
-    """DEM steps between two samples of the time-averaged profiles (MODEL.md 7). Each sample costs
-    about one step; samples closer than a contact time (≈ 50 steps) are strongly correlated."""
+    profile_every: int = eqx.field(static=True, default=100)
+    """DEM steps between two samples of the time-averaged profiles (MODEL.md 7). A sample costs
+    ≈ 15 steps (coupled bed, 1 270 grains, float32: +60 % run time at 25, benchmarks/RESULTS.md);
+    samples closer than a few contact times (≈ 50 steps each) are strongly correlated anyway."""
     profile_dz: float = eqx.field(static=True, default=0.025)
     """Height (d) of the bins the profiles are accumulated on; `js.profiles(…, dz)` merges them
     into any integer multiple (MODEL.md 7.1 uses 0.05 d)."""

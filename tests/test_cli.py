@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from jaxsed.cli import main
 
@@ -88,3 +89,19 @@ def test_resume_with_other_options_fails_naming_them(tmp_path, capsys):
     assert "float32" in capsys.readouterr().err
     assert main(["run", *TINY, "--out", str(out)]) == 2  # a second run into the same folder
     assert "--resume" in capsys.readouterr().err
+
+
+def test_physical_units_options_build_the_scene(capsys):
+    from jaxsed.cli import _parser, _scene
+
+    args = _parser().parse_args(["run", "--d", "2e-4", "--rho-p", "2650", "--rho-f", "1000",
+                                 "--nu", "1e-6", "--u-star", "0.02"])
+    scene = _scene(args)
+    assert float(scene.s) == pytest.approx(2.65) and scene.scales.d == 2e-4
+    assert "Ga = 11.38" in capsys.readouterr().out
+    assert main(["run", "--d", "2e-4", "--rho-p", "2650", "--nu", "1e-6", "--u-star",
+                 "0.02"]) == 2
+    assert "--rho-f" in capsys.readouterr().err
+    assert main(["run", "--d", "2e-4", "--rho-p", "2650", "--rho-f", "1000", "--nu", "1e-6",
+                 "--u-star", "0.02", "--theta", "0.1"]) == 2
+    assert "--theta" in capsys.readouterr().err

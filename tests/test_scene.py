@@ -56,3 +56,28 @@ def test_presets():
     assert js.presets.get("viscous-bedload").Ga == 0.1
     with pytest.raises(ValueError, match="unknown preset"):
         js.presets.get("sand-in-honey")
+
+
+def test_from_physical_gives_the_dimensionless_numbers_and_remembers_the_units():
+    """Sand (0.2 mm, 2650 kg/m³) in water (ν = 1e-6 m²/s) at u* = 2 cm/s."""
+    scene = js.Scene.from_physical(d=2e-4, rho_p=2650.0, rho_f=1000.0, nu=1e-6, u_star=0.02,
+                                   length=40.0)
+    g_tilde = 1.65 / 2.65 * 9.81
+    assert float(scene.s) == pytest.approx(2.65)
+    assert float(scene.Ga) == pytest.approx((1.65 * 9.81 * 8e-12) ** 0.5 / 1e-6)
+    assert float(scene.theta) == pytest.approx(1000 * 0.02**2 / (1650 * 9.81 * 2e-4))
+    assert scene.scales.velocity == pytest.approx((g_tilde * 2e-4) ** 0.5)
+    assert scene.length == 40.0 and scene.replace(theta=0.2).scales == scene.scales
+    # tau instead of u*, and the way back: u* = sqrt(s Θ) sqrt(g̃ d)
+    same = js.Scene.from_physical(d=2e-4, rho_p=2650.0, rho_f=1000.0, nu=1e-6, tau=0.4)
+    assert float(same.theta) == pytest.approx(float(scene.theta))
+    assert float(scene.u_star) * scene.scales.velocity == pytest.approx(0.02)
+
+
+def test_from_physical_rejects_bad_input_by_name():
+    with pytest.raises(ValueError, match="nu = -1"):
+        js.Scene.from_physical(d=2e-4, rho_p=2650.0, rho_f=1000.0, nu=-1.0, u_star=0.02)
+    with pytest.raises(ValueError, match="exactly one of u_star"):
+        js.Scene.from_physical(d=2e-4, rho_p=2650.0, rho_f=1000.0, nu=1e-6)
+    with pytest.raises(ValueError, match="must exceed rho_f"):
+        js.Scene.from_physical(d=2e-4, rho_p=900.0, rho_f=1000.0, nu=1e-6, tau=0.1)

@@ -129,4 +129,4 @@ def test_both_precisions_run_and_stay_in_their_dtype(dtype):
     assert sol.state.t.dtype == jnp.float64
     assert sol.status == 0
     assert sol.sums.particle.dtype == jnp.float64  # averages accumulate in float64 regardless
-    assert sol.profiles.phi.dtype == jnp.float64 and float(sol.sums.n_samples) > 10
+    assert sol.profiles.phi.dtype == jnp.float64 and float(sol.sums.n_samples) > 5

@@ -45,6 +45,7 @@ def _parser() -> argparse.ArgumentParser:
                        ("nu", "kinematic viscosity (m^2/s)"), ("g", "gravity (m/s^2, 9.81)"),
                        ("u-star", "shear velocity (m/s)"), ("tau", "fluid shear stress (Pa)")):
         run.add_argument(f"--{name}", type=float, default=None, help=text)
+    _field_options(run)
     run.add_argument("--spinup", type=float, default=10.0,
                      help="spin-up time before the run, with the fluid inertia scaled by 0.01 "
                           "so the column settles (Numerics.fluid_inertia); not averaged")
@@ -69,6 +70,42 @@ def _parser() -> argparse.ArgumentParser:
 
 
 PHYSICAL = ("d", "rho_p", "rho_f", "nu", "g", "u_star", "tau")
+SCENE_OPTIONS = ("s", "Ga", "theta", "e", "mu_c", "length", "bed_layers")
+"""Scene fields with their own option above; every other field gets --scene-like flags below."""
+
+
+def _boolean(text: str) -> bool:
+    if text.lower() in ("1", "true", "yes", "on"):
+        return True
+    if text.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"{text!r} is not a boolean (true/false)")
+
+
+def _field_options(run) -> None:
+    """An option for every other Scene and Numerics field (`--k-t-ratio`, `--stiffness`, …),
+    typed from its default; validation stays with Scene / Numerics."""
+    import dataclasses
+
+    from jaxsed.scene import Numerics, Scene
+
+    for cls, prefix in ((Scene, "scene"), (Numerics, "numerics")):
+        for field in dataclasses.fields(cls):
+            if field.name in SCENE_OPTIONS + ("scales", "dtype"):
+                continue
+            default = field.default
+            kind = (_boolean if isinstance(default, bool) else int if isinstance(default, int)
+                    else str if isinstance(default, str) else float)
+            run.add_argument(f"--{field.name.replace('_', '-')}", type=kind, default=None,
+                             dest=f"{prefix}_{field.name}",
+                             help=f"{cls.__name__}.{field.name} (default {default!r})")
+
+
+def _given(args, prefix: str) -> dict:
+    """The Scene ("scene") or Numerics ("numerics") fields set on the command line."""
+    start = prefix + "_"
+    return {k[len(start):]: v for k, v in vars(args).items()
+            if k.startswith(start) and v is not None}
 
 
 def _scene(args):
@@ -78,6 +115,7 @@ def _scene(args):
                  "mu_c": args.mu_c, "length": 40.0 if args.length is None else args.length,
                  "bed_layers": args.bed_layers}
     overrides = {k: v for k, v in overrides.items() if v is not None}
+    overrides.update(_given(args, "scene"))
     physical = {k: getattr(args, k) for k in PHYSICAL if getattr(args, k) is not None}
     if not physical:
         return js.presets.get(args.preset, **overrides)
@@ -134,7 +172,7 @@ def _start(args, js):
     from jaxsed.bed import kick
 
     scene = _scene(args)
-    numerics = js.Numerics(dtype=args.dtype or "float64")
+    numerics = js.Numerics(dtype=args.dtype or "float64", **_given(args, "numerics"))
     for option in ("spinup", "duration", "average", "checkpoint_every"):
         value = getattr(args, option)
         if value is not None and not value >= 0:
@@ -147,6 +185,9 @@ def _start(args, js):
     state = js.init(scene, numerics, seed=args.seed)
     build = time.perf_counter() - tic
     p = state.particles
+    if state.fluid is None:
+        raise ValueError("--fluid false: jaxsed run follows fluid-driven transport; use "
+                         "js.simulate for dry scenes")
     print(f"bed: {p.count} grains ({int(jnp.sum(p.fixed))} glued) settled, fluid relaxed "
           f"({state.fluid.grid.n_cells} cells up to z = {state.fluid.grid.top:.0f} d) in "
           f"{build:.1f} s")
@@ -172,6 +213,11 @@ def _resume(args, js, out: Path):
         if value is not None and float(getattr(ckpt.scene, name)) != value:
             raise ValueError(f"--resume: the run in {out} has {name} = "
                              f"{float(getattr(ckpt.scene, name)):g}, not {value:g}")
+    for label, saved in (("scene", ckpt.scene), ("numerics", ckpt.numerics)):
+        for name, value in _given(args, label).items():
+            if getattr(saved, name) != value:
+                raise ValueError(f"--resume: the run in {out} has {name} = "
+                                 f"{getattr(saved, name)!r}, not {value!r}")
     if args.dtype is not None and args.dtype != ckpt.numerics.dtype:
         raise ValueError(f"--resume: the run in {out} is {ckpt.numerics.dtype}, not {args.dtype}")
     schedule = ckpt.extra

@@ -105,3 +105,25 @@ def test_physical_units_options_build_the_scene(capsys):
     assert main(["run", "--d", "2e-4", "--rho-p", "2650", "--rho-f", "1000", "--nu", "1e-6",
                  "--u-star", "0.02", "--theta", "0.1"]) == 2
     assert "--theta" in capsys.readouterr().err
+
+
+def test_every_scene_and_numerics_field_is_an_option(capsys):
+    import dataclasses
+
+    import jaxsed as js
+    from jaxsed.cli import _given, _parser, _scene
+
+    args = _parser().parse_args(["run", "--stiffness", "8000", "--k-t-ratio", "0.3",
+                                 "--rotation", "false", "--fluid-every", "5", "--theta", "0.2"])
+    scene = _scene(args)
+    numerics = js.Numerics(**_given(args, "numerics"))
+    assert (scene.k_t_ratio, scene.rotation, float(scene.theta)) == (0.3, False, 0.2)
+    assert (numerics.stiffness, numerics.fluid_every) == (8000.0, 5)
+    help_text = _parser()._subparsers._group_actions[0].choices["run"].format_help()
+    for cls in (js.Scene, js.Numerics):
+        for field in dataclasses.fields(cls):
+            if field.name != "scales":
+                assert f"--{field.name.replace('_', '-')}" in help_text, field.name
+    assert main(["run", "--stiffness", "-1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Numerics.stiffness" in err

@@ -15,10 +15,18 @@ def dry_bed():
 
 @pytest.fixture(scope="module", autouse=True)
 def _release_compiled_programs():
-    """Drop JAX's compiled programs after each test module: the suite compiles hundreds of
-    chunk programs (every shape is its own), and holding all of them took the process to 5.4 GB
-    and an abort inside the XLA compiler near the end of the run."""
+    """Drop JAX's compiled programs after a test module once the process holds more than 3 GB:
+    the suite compiles hundreds of chunk programs (every shape is its own), and holding all of
+    them took the process to 5.4 GB and an abort inside the XLA compiler near the end."""
     yield
+    import os
+
     import jax
 
-    jax.clear_caches()
+    try:
+        with open("/proc/self/statm") as statm:
+            resident = int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:  # not Linux: always release
+        resident = 1 << 62
+    if resident > 3 << 30:
+        jax.clear_caches()

@@ -28,7 +28,7 @@ def test_bed_is_settled_with_the_requested_size(bed):
     scene, numerics, state = bed
     p = state.particles
     assert p.count == round(scene.bed_layers * scene.length)
-    sol = js.simulate(scene, state, 1.0, numerics)
+    sol = js.simulate(scene, state, 1.0, numerics, average=0)
     assert sol.samples["kinetic_energy"][-1] < SETTLED_KINETIC_ENERGY
     assert float(np.max(np.abs(np.asarray(sol.state.particles.z) - np.asarray(p.z)))) < 1e-3
     assert np.all(np.asarray(p.z)[~np.asarray(p.fixed)] > 0.5)
@@ -54,7 +54,7 @@ def test_tiled_bed_is_the_periodic_continuation(bed):
     tiled = np.sort(np.asarray(long.contacts.xi)[np.asarray(long.contacts.xi) != 0])
     assert springs.size > 100
     np.testing.assert_array_equal(tiled, np.sort(np.tile(springs, 3)))  # history carried over
-    sol = js.simulate(long_scene, long, 1.0, numerics)
+    sol = js.simulate(long_scene, long, 1.0, numerics, average=0)
     assert sol.samples["kinetic_energy"][-1] < SETTLED_KINETIC_ENERGY
 
 
@@ -68,7 +68,7 @@ def test_float32_bed_at_rest_stays_at_rest_along_1181_d():
     long_scene = scene.replace(length=1181.0)
     state = tile(long_scene, numerics, small, copies)
     sol = js.simulate(long_scene, state, 2000 * js.simulate(long_scene, state, 0.0, numerics).dt,
-                      numerics)
+                      numerics, average=0)
     assert sol.n_steps == 2000
     p = sol.state.particles
     x, speed2 = np.asarray(p.x), np.asarray(p.vx) ** 2 + np.asarray(p.vz) ** 2

@@ -21,7 +21,7 @@ def run_corner(dry_bed, s, Ga, e, dtype, duration):
     bed = cast(dry_bed, numerics)
     state = with_fluid(scene, numerics, bed, bed_surface(bed, BED_LENGTH), relax=True)
     state = kick(state, fraction=0.05, speed=3.0, seed=1)  # start saltation where it needs it
-    sol = js.simulate(scene, state, duration, numerics, save_every=1.0, throw=False)
+    sol = js.simulate(scene, state, duration, numerics, save_every=1.0, throw=False, average=0)
     where = f"t = {float(sol.state.error_time):.4g}, particle {int(sol.state.error_particle)}"
     assert sol.status == 0, f"{describe_error(sol.status)} ({where})"
     assert float(sol.state.t) == pytest.approx(duration, abs=2 * sol.dt)

@@ -25,7 +25,7 @@ def test_a_sphere_settles_at_the_terminal_velocity(Ga, W):
     duration = 15.0 * response
     scene = js.Scene(s=s, Ga=Ga, theta=0.0, length=10.0)
     state = js.init_particles(scene, x=[5.0], z=[w_s * duration + 5.0])
-    sol = js.simulate(scene, state, duration)
+    sol = js.simulate(scene, state, duration, average=0)
     assert -float(sol.state.particles.vz[0]) / np.sqrt(s) == pytest.approx(W, rel=5e-3)
 
 
@@ -38,7 +38,7 @@ def test_added_mass_sets_the_early_acceleration(s, added_mass):
     state = js.init_particles(scene, x=[5.0], z=[20.0])
     expected = 1.0 / (1.0 + 0.5 / s) if added_mass else 1.0
     assert -float(state.particles.az[0]) == pytest.approx(expected, rel=1e-6)
-    sol = js.simulate(scene, state, 0.01)
+    sol = js.simulate(scene, state, 0.01, average=0)
     t = float(sol.state.t)
     assert -float(sol.state.particles.vz[0]) / t == pytest.approx(expected, rel=0.01)
     assert 20.0 - float(sol.state.particles.z[0]) == pytest.approx(0.5 * expected * t**2,
@@ -52,7 +52,7 @@ def test_pure_column_relaxes_to_the_laminar_profile():
     numerics = js.Numerics(fluid_height=20.0, fluid_dz=0.1)
     state = js.init_particles(scene, numerics)
     assert state.fluid.grid.top == pytest.approx(20.0, abs=2.0)
-    sol = js.simulate(scene, state, 400.0, numerics)
+    sol = js.simulate(scene, state, 400.0, numerics, average=0)
     z, u = js.fluid_profile(sol.state)
     laminar = 0.2 * z / (scene.rho_f * scene.nu)
     near = z < 5.0
@@ -68,7 +68,7 @@ def test_the_fluid_grid_grows_when_a_grain_reaches_its_top():
     state = js.init_particles(scene, numerics, x=[5.0], z=[1.0], vz=[12.0], fluid_surface=0.0)
     old = state.fluid.grid
     z_old, u_old = js.fluid_profile(state)
-    sol = js.simulate(scene, state, 1.0, numerics, save_every=0.5)
+    sol = js.simulate(scene, state, 1.0, numerics, save_every=0.5, average=0)
     assert sol.status == 0
     new = sol.state.fluid.grid
     assert new.n_cells > old.n_cells and new.top > float(sol.state.particles.z[0]) + 9.0
@@ -88,7 +88,7 @@ def static_bed(dry_bed):
     """Turbulent flow over a bed below threshold (s = 2.65, Ga = 100, Θ = 0.02; Re* = 14)."""
     scene = js.Scene(s=2.65, Ga=100.0, theta=0.02, length=BED_LENGTH)
     numerics = js.Numerics(fluid_height=800.0)  # the fit reaches z⁺ = 1e4, 700 d
-    return scene, js.simulate(scene, dressed(dry_bed, scene, numerics), 5.0, numerics)
+    return scene, js.simulate(scene, dressed(dry_bed, scene, numerics), 5.0, numerics, average=0)
 
 
 def test_static_bed_stays_put_and_the_profile_is_logarithmic(static_bed):
@@ -142,7 +142,7 @@ def test_momentum_of_grains_and_fluid_balances_the_stress_on_the_bottom(dry_bed)
     The issue asks for 1 %: not reached; the suspected remainder is the model's own
     ∫ φ ρ_f ∂_t u dz (docs/model-notes.md Sec. 9)."""
     scene = js.Scene(s=2.65, Ga=20.0, theta=0.1, length=BED_LENGTH)
-    state = js.simulate(scene, dressed(dry_bed, scene), 5.0).state  # spin-up
+    state = js.simulate(scene, dressed(dry_bed, scene), 5.0, average=0).state  # spin-up
 
     def momentum(state):
         p = state.particles
@@ -151,7 +151,7 @@ def test_momentum_of_grains_and_fluid_balances_the_stress_on_the_bottom(dry_bed)
         fluid = np.sum(np.asarray(state.fluid.u) * np.diff(state.fluid.grid.faces)) / scene.s
         return grains + fluid * scene.length
 
-    end = js.simulate(scene, state, 20.0).state
+    end = js.simulate(scene, state, 20.0, average=0).state
     elapsed = float(end.t - state.t)
     driving = 0.1 * scene.length * elapsed
     transmitted = float(end.bottom_impulse - state.bottom_impulse)

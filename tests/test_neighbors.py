@@ -113,7 +113,7 @@ def test_overflow_is_grown_and_rerun_gives_the_never_overflowed_result(caplog):
     c = state.contacts
     ample = eqx.tree_at(lambda s: s.contacts, state, new_contacts(
         state.particles, c.cell_height, c.skin, 1.0, previous=c, at_least=(16, 12)))
-    reference = js.simulate(scene, ample, 3.0, numerics, save_every=0.5)
+    reference = js.simulate(scene, ample, 3.0, numerics, save_every=0.5, average=0)
     assert reference.state.contacts.capacity == 12  # ample from the start: never grown
     packed = int(np.max(np.sum(np.asarray(reference.state.contacts.nbr) < state.particles.count,
                                axis=0)))
@@ -121,7 +121,7 @@ def test_overflow_is_grown_and_rerun_gives_the_never_overflowed_result(caplog):
     assert packed > loose
     small = _shrunk(state, state.contacts.window, max(loose, 1))
     with caplog.at_level("INFO", logger="jaxsed"):
-        grown = js.simulate(scene, small, 3.0, numerics, save_every=0.5)
+        grown = js.simulate(scene, small, 3.0, numerics, save_every=0.5, average=0)
     assert "grown" in caplog.text
     assert grown.state.contacts.capacity >= packed
     for field in ("x", "z", "vx", "vz", "omega"):
@@ -131,7 +131,7 @@ def test_overflow_is_grown_and_rerun_gives_the_never_overflowed_result(caplog):
 
 def test_window_overflow_is_grown():
     scene, numerics, state = _raining()
-    sol = js.simulate(scene, _shrunk(state, 1, state.contacts.capacity), 3.0, numerics)
+    sol = js.simulate(scene, _shrunk(state, 1, state.contacts.capacity), 3.0, numerics, average=0)
     assert sol.status == 0 and sol.state.contacts.window > 1
 
 
@@ -152,6 +152,6 @@ def _springs(state):
 
 def test_settled_bed_does_not_need_rebuilds():
     scene, numerics, bed = _bed()
-    sol = js.simulate(scene, bed, 5.0, numerics)
+    sol = js.simulate(scene, bed, 5.0, numerics, average=0)
     assert not bool(needs_rebuild(sol.state.contacts))
     assert int(sol.samples["n_rebuilds"][-1]) == int(bed.contacts.n_rebuilds)

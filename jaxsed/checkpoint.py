@@ -24,11 +24,11 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from .scene import Numerics, Scene
+from .scene import Numerics, PhysicalScales, Scene
 from .state import SimState
 
 __all__ = ["Checkpoint", "save_checkpoint", "load_checkpoint", "read_checkpoint", "Manager",
-           "CheckpointMismatch"]
+           "CheckpointMismatch", "field_values"]
 
 FORMAT = 1
 
@@ -48,7 +48,7 @@ class Checkpoint:
     """JSON-able run bookkeeping saved with it (e.g. the CLI's schedule)."""
 
 
-def _fields(module) -> dict:
+def field_values(module) -> dict:
     """JSON-able field values of a Scene / Numerics (arrays as floats, dataclasses as dicts)."""
     def plain(value):
         if isinstance(value, (jax.Array, np.ndarray)):
@@ -73,7 +73,7 @@ def _storable(tree):
 def _items(state: SimState, scene: Scene, numerics: Numerics, sums, extra):
     tree = {"state": state, "sums": sums}
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
-    meta = dict(format=FORMAT, scene=_fields(scene), numerics=_fields(numerics),
+    meta = dict(format=FORMAT, scene=field_values(scene), numerics=field_values(numerics),
                 t=float(state.t), particles=int(state.particles.count), extra=extra or {},
                 skeleton=base64.b64encode(pickle.dumps(abstract)).decode("ascii"))
     return ocp.args.Composite(arrays=ocp.args.StandardSave(_storable(tree)),
@@ -87,7 +87,10 @@ def _restore(meta: dict, read_arrays) -> Checkpoint:
     arrays = read_arrays(_storable(abstract))
     tree = jax.tree.map(lambda target, x: jax.random.wrap_key_data(x) if jnp.issubdtype(
         target.dtype, jax.dtypes.prng_key) else x, abstract, arrays)
-    return Checkpoint(state=tree["state"], scene=Scene(**meta["scene"]),
+    scene = dict(meta["scene"])
+    if scene.get("scales") is not None:
+        scene["scales"] = PhysicalScales(**scene["scales"])
+    return Checkpoint(state=tree["state"], scene=Scene(**scene),
                       numerics=Numerics(**meta["numerics"]), sums=tree["sums"],
                       extra=meta.get("extra", {}))
 
@@ -97,7 +100,7 @@ def _check(ckpt: Checkpoint, scene: Scene | None, numerics: Numerics | None, whe
                                                                 ckpt.numerics)):
         if given is None:
             continue
-        theirs, ours = _fields(saved), _fields(given)
+        theirs, ours = field_values(saved), field_values(given)
         for name in ours:
             if theirs.get(name) != ours[name]:
                 raise CheckpointMismatch(

@@ -136,9 +136,9 @@ def _scene(args):
 
 
 def _json_fields(module) -> dict:
-    from jaxsed.checkpoint import _fields
+    from jaxsed.checkpoint import field_values
 
-    return _fields(module)
+    return field_values(module)
 
 
 def _versions() -> dict:

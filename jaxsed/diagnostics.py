@@ -32,6 +32,7 @@ import numpy as np
 
 from .contacts import pair_forces
 from .coupling import _interpolate, _segments
+from .fields import bed_surface
 from .fluid import FluidGrid
 from .scene import Numerics, Scene
 from .state import SimState
@@ -83,8 +84,6 @@ def new_sums(scene: Scene, numerics: Numerics, state: SimState,
              bins: FluidGrid | None = None) -> ProfileSums:
     """Empty sums on `bins`, by default the bin grid of `numerics` for this state (the bed
     surface is found on the host)."""
-    from .fields import bed_surface
-
     zeros = lambda names, b: jnp.zeros((len(names), b.n_cells), jnp.float64)
     if bins is not None:
         return ProfileSums(n_samples=jnp.zeros((), jnp.float64),

@@ -175,7 +175,8 @@ class Scene(eqx.Module):
             raise ValueError(f"Scene.tangential = {self.tangential!r} is invalid: allowed values "
                              f"are {TANGENTIAL_LAWS}")
         if self.scales is not None and not isinstance(self.scales, PhysicalScales):
-            object.__setattr__(self, "scales", PhysicalScales(**self.scales))  # from JSON
+            raise ValueError(f"Scene.scales = {self.scales!r} is invalid: allowed is None or a "
+                             "PhysicalScales (build it with Scene.from_physical)")
         for name in ("fluid", "turbulence", "added_mass", "gravity", "rotation", "clamp_normal",
                      "duran_constant_damping"):
             if not isinstance(getattr(self, name), bool):

@@ -65,3 +65,12 @@ def test_manager_keeps_the_last_k_and_loads_the_latest(run, tmp_path):
     assert not [p for p in (tmp_path / "m").rglob("*tmp*")]  # no half-written folder left
     with pytest.raises(ValueError, match="keep"):
         Manager(tmp_path / "n", keep=0)
+
+
+def test_physical_scales_survive_a_checkpoint(tmp_path):
+    scene = js.Scene.from_physical(d=2e-4, rho_p=2650.0, rho_f=1000.0, nu=1e-6, u_star=0.02,
+                                   length=10.0, bed_layers=2)
+    numerics = js.Numerics()
+    state = js.init_particles(scene, numerics, x=[1.0, 4.0], z=[1.0, 1.0], fluid_surface=0.5)
+    js.save_checkpoint(tmp_path / "c", state, scene, numerics)
+    assert read_checkpoint(tmp_path / "c", scene, numerics).scene.scales == scene.scales

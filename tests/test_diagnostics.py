@@ -158,7 +158,7 @@ def test_interface_height_does_not_depend_on_the_bin_size(transport):
     assert max(z_r) - min(z_r) < 0.1, z_r
 
 
-def test_vmap_over_a_batch_equals_a_loop(transport, dry_bed):
+def test_vmap_over_a_batch_equals_a_loop(transport):
     scene, sol = transport
     other = eqx.tree_at(lambda s: s.particle, sol.sums, sol.sums.particle * 1.1)
     batch = jax.tree.map(lambda a, b: jnp.stack([a, b]), sol.sums, other)

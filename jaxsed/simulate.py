@@ -239,8 +239,10 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
         raise SimulationError.from_state(state)
     prof = None
     if sums is not None and float(sums.n_samples) > 0:
-        dz = 0.05 if abs(0.05 / sums.bins.dz - round(0.05 / sums.bins.dz)) < 1e-6 else None
-        prof = profiles(sums, scene_arr, dz)
+        try:  # MODEL.md 7.1's 0.05 d when the base bins divide it, else the base bins
+            prof = profiles(sums, scene_arr, 0.05)
+        except ValueError:
+            prof = profiles(sums, scene_arr, None)
     return Solution(state=state, samples=stacked, status=code, n_steps=done, dt=dt,
                     wall_time=wall, particle_steps_per_second=p.count * done / max(wall, 1e-12),
                     profiles=prof, sums=sums)

@@ -18,6 +18,8 @@ from .diagnostics import BagnoldInterface, Profiles, ProfileSums, bagnold, profi
 from .scene import Numerics, Scene  # noqa: E402
 from .simulate import SimulationError, Solution, simulate  # noqa: E402
 from .state import Contacts, ErrorCode, Particles, SimState  # noqa: E402
+from .batch import SweepResult, sweep  # noqa: E402
+from .threshold import ThresholdFit, threshold  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -35,4 +37,4 @@ def __getattr__(name):
 __all__ = ["Scene", "Numerics", "presets", "plot", "init", "init_particles", "simulate", "Solution",
            "SimulationError", "SimState", "fluid_profile", "profiles", "bagnold", "Profiles",
            "ProfileSums", "BagnoldInterface", "save_checkpoint", "load_checkpoint", "Particles",
-           "Contacts", "ErrorCode"]
+           "Contacts", "ErrorCode", "sweep", "SweepResult", "threshold", "ThresholdFit"]

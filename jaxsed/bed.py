@@ -24,7 +24,8 @@ from .scene import Numerics, Scene
 from .state import Particles, SimState
 from .step import _update_fluid, accelerations, make_constants, scene_arrays, time_step
 
-__all__ = ["init_particles", "init", "settle", "tile", "glued_row", "with_fluid", "kick", "cast",
+__all__ = ["init_particles", "init", "settled_bed", "fluid_grid_for", "settle", "tile",
+           "glued_row", "with_fluid", "kick", "cast",
            "SETTLED_KINETIC_ENERGY"]
 
 log = logging.getLogger("jaxsed")
@@ -55,13 +56,16 @@ def _as_1d(name: str, value, n: int | None, default: float | None = None) -> np.
 
 def init_particles(scene: Scene, numerics: Numerics | None = None, x=None, z=None, vx=None,
                    vz=None, omega=None, diameter=None, fixed=None, seed: int = 0,
-                   fluid_surface: float | None = None) -> SimState:
+                   fluid_surface: float | None = None,
+                   grid_diameter: float | None = None) -> SimState:
     """A `SimState` from explicit particles (any count, zero included; no bed is built).
 
     Arrays are 1-D of equal length (in d, sqrt(g̃ d), sqrt(g̃/d)); velocities and ω default to 0,
     diameters to 1, `fixed` (glued) to False. x is wrapped into [0, length).
     With `scene.fluid` the column starts at rest, or, given `fluid_surface`, with u = 0 below it
     and the particle-free profile of τ = Θ over a smooth wall at that height above it.
+    The neighbour grid is sized for the largest diameter, or for `grid_diameter` when given (a
+    batch of beds shares one grid: `sweep`).
     """
     numerics = Numerics() if numerics is None else numerics
     x = _as_1d("x", [] if x is None else x, None)
@@ -82,6 +86,11 @@ def init_particles(scene: Scene, numerics: Numerics | None = None, x=None, z=Non
         omega = np.zeros(n)
 
     max_d = float(diameter.max()) if n else 1.0 + scene.polydispersity
+    if grid_diameter is not None:
+        if n and grid_diameter < max_d:
+            raise ValueError(f"init_particles: grid_diameter = {grid_diameter!r} is below the "
+                             f"largest diameter {max_d!r}")
+        max_d = grid_diameter
     grid = Grid(scene.length, max_d, numerics.skin)
     x = np.mod(x, scene.length)
     cell = np.minimum(np.floor(x / grid.cell_width).astype(np.int32), grid.n_cells - 1)
@@ -106,18 +115,16 @@ def init_particles(scene: Scene, numerics: Numerics | None = None, x=None, z=Non
 
 
 def with_fluid(scene: Scene, numerics: Numerics, state: SimState, surface: float | None,
-               relax: bool = False) -> SimState:
+               relax: bool = False, grid: FluidGrid | None = None) -> SimState:
     """`state` with a new fluid column (MODEL.md 2.2, 5.4): uniform cells of Numerics.fluid_dz up
     to `fluid_uniform` above `surface` (or above the highest grain), stretched up to
     `fluid_height` above the highest grain; u = 0 below `surface` and the particle-free profile
     above it (at rest if `surface` is None). One fluid update makes τ_f consistent at once; with
     `relax`, RELAX_UPDATES implicit steps of Δt_f = RELAX_DT bring the fluid to its steady state
-    over the frozen grains first."""
+    over the frozen grains first. A given `grid` replaces the one this bed would get (a batch of
+    beds shares one: `fluid_grid_for`)."""
     p = state.particles
-    top = float(jnp.max(p.z + 0.5 * p.diameter)) if p.count else 0.0
-    base = top if surface is None else surface
-    grid = FluidGrid.covering(numerics.fluid_dz, base + numerics.fluid_uniform,
-                              max(top, base) + numerics.fluid_height, numerics.fluid_stretch)
+    grid = fluid_grid_for(numerics, [state], [surface]) if grid is None else grid
     max_d = float(jnp.max(p.diameter)) if p.count else 1.0
     column = new_column(grid, jnp.dtype(numerics.dtype), max_d, scene.theta, scene.nu,
                         scene.rho_f, surface, scene.turbulence)
@@ -130,6 +137,20 @@ def with_fluid(scene: Scene, numerics: Numerics, state: SimState, surface: float
     dt = time_step(scene, numerics, float(jnp.min(p.diameter)) if p.count else 1.0)
     state = _fluid_updates(scene_arr, numerics, state, jnp.asarray(dt, numerics.dtype), 1)
     return with_accelerations(scene, numerics, state)
+
+
+def fluid_grid_for(numerics: Numerics, states, surfaces) -> FluidGrid:
+    """The fluid grid of MODEL.md 5.4 covering every bed of `states`: uniform cells up to
+    `fluid_uniform` above the highest of the `surfaces` (None: the bed's top), stretched up to
+    `fluid_height` above the highest grain."""
+    bases, tops = [], []
+    for state, surface in zip(states, surfaces):
+        p = state.particles
+        top = float(jnp.max(p.z + 0.5 * p.diameter)) if p.count else 0.0
+        bases.append(top if surface is None else surface)
+        tops.append(max(top, bases[-1]))
+    return FluidGrid.covering(numerics.fluid_dz, max(bases) + numerics.fluid_uniform,
+                              max(tops) + numerics.fluid_height, numerics.fluid_stretch)
 
 
 RELAX_DT = 1e3
@@ -221,6 +242,17 @@ def init(scene: Scene, numerics: Numerics | None = None, seed: int = 0,
     scene's friction stops the slow creep and the bed comes to rest.
     """
     numerics = Numerics() if numerics is None else numerics
+    state = settled_bed(scene, numerics, seed, max_settle_time, settle_friction)
+    if scene.fluid:
+        state = with_fluid(scene, numerics, state, bed_surface(state, scene.length),
+                           relax=relax_fluid)
+    return state
+
+
+def settled_bed(scene: Scene, numerics: Numerics, seed: int = 0, max_settle_time: float = 400.0,
+                settle_friction: float = 0.0, grid_diameter: float | None = None) -> SimState:
+    """The settled bed of `init` without its fluid (it depends on the seed, the geometry, e and
+    μ_c of `scene`, not on Θ); `grid_diameter` as in `init_particles`."""
     rng = np.random.default_rng(seed)
     xg, dg = glued_row(scene.length, scene.polydispersity, rng)
     n_total = int(round(scene.bed_layers * scene.length))
@@ -232,7 +264,8 @@ def init(scene: Scene, numerics: Numerics | None = None, seed: int = 0,
         scene.replace(fluid=False), numerics, x=np.concatenate([xg, xm]),
         z=np.concatenate([0.5 * dg, zm]),
         diameter=np.concatenate([dg, dm]),
-        fixed=np.concatenate([np.ones(xg.size, bool), np.zeros(n_mobile, bool)]), seed=seed)
+        fixed=np.concatenate([np.ones(xg.size, bool), np.zeros(n_mobile, bool)]), seed=seed,
+        grid_diameter=grid_diameter)
     # the loose lattice has few neighbours: size the table for the packing it becomes instead of
     # growing it (and recompiling) on the way
     c = state.contacts
@@ -242,11 +275,7 @@ def init(scene: Scene, numerics: Numerics | None = None, seed: int = 0,
     # frictionless grains pack densely but then creep like a liquid; friction stops the creep
     state = settle(scene, numerics, state, max_settle_time, friction=settle_friction,
                    until=DENSE_KINETIC_ENERGY)
-    state = settle(scene, numerics, state, max_settle_time)
-    if scene.fluid:
-        state = with_fluid(scene, numerics, state, bed_surface(state, scene.length),
-                           relax=relax_fluid)
-    return state
+    return settle(scene, numerics, state, max_settle_time)
 
 
 def settle(scene: Scene, numerics: Numerics, state: SimState, max_time: float = 400.0,

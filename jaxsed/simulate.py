@@ -29,7 +29,7 @@ from .scene import Numerics, Scene
 from .state import ErrorCode, SimState, describe_error
 from .step import kinetic_energy, make_constants, run_steps, scene_arrays, time_step
 
-__all__ = ["simulate", "Solution", "SimulationError", "run_chunk"]
+__all__ = ["simulate", "Solution", "SimulationError", "run_chunk", "chunk"]
 
 log = logging.getLogger("jaxsed")
 
@@ -77,10 +77,8 @@ class Solution:
     them to `simulate(…, sums=)` to extend the average)."""
 
 
-@eqx.filter_jit
-@eqx.debug.assert_max_traces(max_traces=None)
-def run_chunk(scene: Scene, numerics: Numerics, state: SimState, n_steps, dt,
-              damping: float | None = None, sums: ProfileSums | None = None, sampling=True):
+def chunk(scene: Scene, numerics: Numerics, state: SimState, n_steps, dt,
+          damping: float | None = None, sums: ProfileSums | None = None, sampling=True):
     """Run `n_steps` steps and return (state, sample, sums). `scene` holds arrays (see
     scene_arrays). With `sums` and `sampling` (a traced bool: one program serves the averaged
     and the unaveraged chunks of a run), the profiles are sampled every
@@ -101,6 +99,10 @@ def run_chunk(scene: Scene, numerics: Numerics, state: SimState, n_steps, dt,
             lambda carry: (carry[2] < n_steps) & (carry[0].error == 0), sampled,
             (state, sums, jnp.zeros((), jnp.int32)))
     return state, _sample(k, scene, state), sums
+
+
+run_chunk = eqx.filter_jit(eqx.debug.assert_max_traces(chunk, max_traces=None))
+"""`chunk`, compiled (one program per shape, scene switches and numerics)."""
 
 
 def _sample(k, scene: Scene, state: SimState) -> dict:

@@ -1,0 +1,125 @@
+"""js.sweep: the vmapped batch equals a loop of single runs, member for member; members fail
+alone; the batch grows its buffers for all; sharded over two devices equals one device."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsed as js
+from jaxsed.batch import batch_states, member
+
+SCENE = js.presets.get("turbulent-bedload", length=10.0)
+NUMERICS = js.Numerics(dtype="float64")
+THETAS, SEEDS = (0.1, 0.3), (0, 1)
+
+
+@pytest.fixture(scope="module")
+def initial():
+    scenes = [SCENE.replace(theta=t) for t in THETAS for _ in SEEDS]
+    return batch_states(scenes, NUMERICS, [s for _ in THETAS for s in SEEDS])
+
+
+@pytest.fixture(scope="module")
+def swept(initial):
+    return js.sweep(SCENE, NUMERICS, theta=THETAS, seeds=SEEDS, duration=1.0, average=0.5,
+                    save_every=0.25, progress=False, initial=initial)
+
+
+def test_members_are_the_product_seed_fastest(swept):
+    assert swept.size == 4
+    np.testing.assert_array_equal(swept.params["theta"], [0.1, 0.1, 0.3, 0.3])
+    np.testing.assert_array_equal(swept.params["seed"], [0, 1, 0, 1])
+    assert swept.bagnold.M.shape == (4,) and swept.samples["Q"].shape == (4, 4)
+    assert np.all(swept.status == 0)
+
+
+def test_vmapped_sweep_equals_a_loop_of_single_runs(swept, initial):
+    for i in range(swept.size):
+        scene = SCENE.replace(theta=float(swept.params["theta"][i]))
+        sol = js.simulate(scene, member(initial, i), 1.0, swept.numerics, save_every=0.25,
+                          average=0.5, progress=False)
+        np.testing.assert_allclose(swept.samples["Q"][i], sol.samples["Q"], rtol=1e-9,
+                                   atol=1e-12)
+        bag = js.bagnold(sol.profiles, scene)
+        for field in ("z_r", "mu_b", "Q", "M", "phi_r"):
+            np.testing.assert_allclose(getattr(swept.bagnold, field)[i], getattr(bag, field),
+                                       rtol=1e-7, err_msg=f"member {i} {field}")
+        mine, theirs = member(swept.state, i).particles, sol.state.particles
+        np.testing.assert_allclose(mine.z, theirs.z, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(mine.vx, theirs.vx, rtol=0, atol=1e-6)
+
+
+def test_an_unstable_member_is_reported_and_the_others_finish(initial):
+    # member 1 starts with a non-finite velocity, members 2 and 3 in still fluid under no stress
+    bad = initial.particles.vx.at[1, -1].set(jnp.nan)
+    still = initial.fluid.u.at[2:].set(0.0)
+    state = eqx.tree_at(lambda s: (s.particles.vx, s.fluid.u), initial, (bad, still))
+    res = js.sweep(SCENE, NUMERICS, theta=(0.3, 0.0), seeds=SEEDS, duration=0.5,
+                   save_every=0.25, progress=False, initial=state)
+    assert res.status[1] & js.ErrorCode.NON_FINITE
+    assert res.status[0] == 0 and res.status[2] == 0 and res.status[3] == 0
+    assert np.isnan(res.bagnold.M[1]) and np.isfinite(res.bagnold.M[0])
+    assert not res.alive[1]
+    assert not res.alive[2] and not res.alive[3], "Θ = 0 moves nothing: transport is dead"
+    assert res.alive[0]
+    assert any("member 1" in line and "non-finite" in line for line in res.problems())
+
+
+def test_an_overflow_grows_the_buffers_of_all_members(initial):
+    # three neighbour slots are too few for any packed bed: the first rebuild overflows
+    trimmed = jax.tree.map(lambda a: a[:, :3] if a.ndim == 3 else a, initial.contacts)
+    state = eqx.tree_at(lambda s: s.contacts, initial, trimmed)
+    res = js.sweep(SCENE, NUMERICS, theta=THETAS, seeds=SEEDS, duration=0.5, save_every=0.25,
+                   progress=False, initial=state)
+    assert np.all(res.status == 0)
+    assert member(res.state, 0).contacts.capacity > 3
+    assert int(np.max(res.samples["n_rebuilds"])) > 0
+
+
+def test_invalid_sweep_arguments_name_the_parameter():
+    with pytest.raises(ValueError, match="theta"):
+        js.sweep(SCENE, NUMERICS, theta=[], duration=1.0)
+    with pytest.raises(ValueError, match="duration"):
+        js.sweep(SCENE, NUMERICS, theta=[0.1], duration=-1.0)
+    with pytest.raises(ValueError, match="seeds"):
+        js.sweep(SCENE, NUMERICS, theta=[0.1], seeds=[], duration=1.0)
+
+
+SHARDED = textwrap.dedent("""
+    import json, sys
+    import jax, numpy as np
+    import jaxsed as js
+    assert len(jax.devices()) == 2, jax.devices()
+    scene = js.presets.get("turbulent-bedload", length=10.0)
+    kw = dict(theta=[0.1, 0.2, 0.3], duration=0.5, save_every=0.25, progress=False)
+    two = js.sweep(scene, js.Numerics(), **kw)
+    one = js.sweep(scene, js.Numerics(), devices=jax.devices()[:1], **kw)
+    out = dict(devices=[two.devices, one.devices], size=[two.size, one.size],
+               Q=[two.samples["Q"].tolist(), one.samples["Q"].tolist()],
+               M=[two.bagnold.M.tolist(), one.bagnold.M.tolist()],
+               z=[np.asarray(two.state.particles.z).tolist(),
+                  np.asarray(one.state.particles.z).tolist()])
+    json.dump(out, sys.stdout)
+""")
+
+
+def test_sharded_over_two_devices_equals_one_device():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", SHARDED], capture_output=True, text=True,
+                          env=env, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    import json
+
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["devices"] == [2, 1] and out["size"] == [3, 3]  # padded to 4 on two devices
+    np.testing.assert_allclose(*out["Q"], rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(*out["M"], rtol=1e-12)
+    np.testing.assert_allclose(*out["z"], rtol=0, atol=1e-12)

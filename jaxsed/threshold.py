@@ -6,6 +6,12 @@ M(Θ) meets M = 0 at Θ_t and its slope is ≈ 1/μ_b. With several seeds per Θ
 weighted least-squares fit with the seeds' standard error of the mean as the error of each
 point, and the uncertainties follow from the fit's covariance (Θ_t by first-order propagation);
 with one seed per Θ the errors come from the scatter about the line (≥ 3 distinct Θ needed).
+
+With seeds, every member is one point of the fit and the error of a point is the seed-to-seed
+scatter pooled over all Θ (a variance estimated from 3 seeds at each Θ alone made 2σ intervals
+hold the truth only 75 % of the time on synthetic data; pooled: tests/test_threshold.py). The
+pooling assumes that scatter does not change much with Θ; `chi2_reduced` says whether the line
+fits the means within it.
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ class ThresholdFit:
     M: np.ndarray
     """Mean M at each Θ over its seeds."""
     M_err: np.ndarray
-    """Standard error of each mean (NaN with one seed)."""
+    """Standard error of each mean from the pooled seed scatter (NaN with one seed)."""
     used: np.ndarray
     """Indices of the members that entered the fit."""
     rejected: dict[int, str]
@@ -41,6 +47,10 @@ class ThresholdFit:
     finite)."""
     errors_from: str
     """"seeds" or "residuals": where the uncertainties come from."""
+    chi2_reduced: float
+    """Scatter of the means about the line over the seeds' scatter, per degree of freedom:
+    ≈ 1 when the line describes M(Θ), ≫ 1 when M bends (Θ too close to Θ_t or too large).
+    1 by construction when the errors come from the residuals."""
 
     @property
     def mu_b_estimate(self) -> float:
@@ -83,26 +93,31 @@ def threshold(res=None, *, theta=None, M=None, alive=None, status=None,
             rejected[i] = f"theta > theta_max = {theta_max:g}"
     used = np.asarray([i for i in range(theta.size) if i not in rejected], int)
     levels = np.unique(theta[used])
-    means = np.asarray([M[used][theta[used] == t].mean() for t in levels])
-    counts = np.asarray([np.sum(theta[used] == t) for t in levels])
-    errs = np.asarray([M[used][theta[used] == t].std(ddof=1) / np.sqrt(n) if n > 1 else np.nan
-                       for t, n in zip(levels, counts)])
-    seeds = bool(np.all(counts > 1) and np.all(errs > 0))
+    groups = [M[used][theta[used] == t] for t in levels]
+    means = np.asarray([g.mean() for g in groups])
+    counts = np.asarray([g.size for g in groups])
+    dof = int(np.sum(counts - 1))
+    seeds = dof >= 2
     if levels.size < (2 if seeds else 3):
         raise ValueError(f"threshold: {levels.size} usable Θ value(s) "
                          f"({len(rejected)} member(s) rejected: {sorted(set(rejected.values()))});"
                          " need >= 3 (>= 2 with several seeds per Θ)")
     design = np.stack([np.ones_like(levels), levels], axis=1)
-    weights = 1.0 / errs**2 if seeds else np.ones_like(levels)
-    normal = design.T @ (weights[:, None] * design)
+    normal = design.T @ (counts[:, None] * design)  # each seed is one point
     cov = np.linalg.inv(normal)
-    intercept, slope = cov @ (design.T @ (weights * means))
-    if not seeds:  # scale by the residual variance
-        resid = means - (intercept + slope * levels)
-        cov = cov * float(resid @ resid) / (levels.size - 2)
+    intercept, slope = cov @ (design.T @ (counts * means))
+    resid = means - (intercept + slope * levels)
+    misfit = float(np.sum(counts * resid**2))
+    if seeds:  # the seed-to-seed variance, pooled over the Θ values
+        variance = sum(float(np.sum((g - g.mean()) ** 2)) for g in groups) / dof
+    else:
+        variance = misfit / (levels.size - 2)
+    cov = cov * variance
+    errs = np.sqrt(variance / counts) if seeds else np.full(levels.size, np.nan)
+    chi2 = misfit / variance / max(levels.size - 2, 1) if variance > 0 else np.nan
     theta_t = -intercept / slope
     grad = np.asarray([-1.0 / slope, intercept / slope**2])
     return ThresholdFit(theta_t=float(theta_t), theta_t_err=float(np.sqrt(grad @ cov @ grad)),
                         slope=float(slope), slope_err=float(np.sqrt(cov[1, 1])), theta=levels,
                         M=means, M_err=errs, used=used, rejected=rejected,
-                        errors_from="seeds" if seeds else "residuals")
+                        errors_from="seeds" if seeds else "residuals", chi2_reduced=float(chi2))

@@ -20,6 +20,7 @@ from .simulate import SimulationError, Solution, simulate  # noqa: E402
 from .state import Contacts, ErrorCode, Particles, SimState  # noqa: E402
 from .batch import SweepResult, sweep  # noqa: E402
 from .threshold import ThresholdFit, threshold  # noqa: E402
+from .sensitivity import Sensitivity, sensitivity  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -37,4 +38,5 @@ def __getattr__(name):
 __all__ = ["Scene", "Numerics", "presets", "plot", "init", "init_particles", "simulate", "Solution",
            "SimulationError", "SimState", "fluid_profile", "profiles", "bagnold", "Profiles",
            "ProfileSums", "BagnoldInterface", "save_checkpoint", "load_checkpoint", "Particles",
-           "Contacts", "ErrorCode", "sweep", "SweepResult", "threshold", "ThresholdFit"]
+           "Contacts", "ErrorCode", "sweep", "SweepResult", "threshold", "ThresholdFit",
+           "sensitivity", "Sensitivity"]

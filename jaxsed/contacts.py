@@ -110,7 +110,8 @@ def _slot(cp: ContactParams, p: Particles, c: Contacts, k: int, spin, sqrt_k, dt
     j = c.nbr[k]  # an empty slot (index N) gathers a clamped neighbour but has reach 0
     dx, dz = branch(p.cell, p.x_local, p.z, p.cell[j], p.x_local[j], p.z[j], p.cell_width,
                     p.n_cells)
-    dist = jnp.sqrt(dx * dx + dz * dz)
+    dist2 = dx * dx + dz * dz  # 0 for an empty slot of particle N − 1 (its clamped self):
+    dist = jnp.where(dist2 > 0.0, jnp.sqrt(jnp.where(dist2 > 0.0, dist2, 1.0)), 0.0)  # finite grad
     delta = c.reach[k] - dist
     touching = delta > 0.0
     inv_dist = 1.0 / jnp.where(touching, dist, 1.0)

@@ -2,13 +2,16 @@
 
     jaxsed presets
     jaxsed run [--preset NAME] [--s S --Ga GA --theta TH --e E --length L] [--spinup T]
-               [--duration T --average T] [--dtype float32|float64] [--out DIR]
+               [--duration T --average T] [--dtype float32|float64] [--out DIR] [--resume]
+    jaxsed sweep --preset NAME --theta 0.05,0.1,0.2 [--e 0.9,0.5] [--seeds N] --out DIR
 
 `run` builds and settles the bed of the scene, relaxes the fluid column over it, switches Θ on
 (kicking a few surface grains for saltation, --kick), spins the transport up with a light fluid
 (--spinup) and follows it, time-averaging the profiles, writing DIR/summary.json (with every
-BagnoldInterface field), DIR/samples.npz, DIR/bed.png, DIR/profiles.npz and DIR/profiles.png.
-Checkpoints and resuming are issue 5.
+BagnoldInterface field), DIR/samples.npz, DIR/bed.png, DIR/profiles.npz and DIR/profiles.png,
+with checkpoints in DIR/checkpoints (--resume). `sweep` runs every (Θ, e, seed) as one vmapped
+program (`js.sweep`), fits the threshold (`js.threshold`) and writes DIR/sweep.json (one entry
+per run plus the fit) and DIR/sweep.png (the seed paper's Fig. 4 layout).
 """
 
 from __future__ import annotations
@@ -66,7 +69,44 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--out", default=None, help="output folder (default runs/<time stamp>)")
     run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _sweep_parser(sub)
     return parser
+
+
+def _numbers(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of numbers")
+    if not values:
+        raise argparse.ArgumentTypeError("an empty list")
+    return values
+
+
+def _sweep_parser(sub) -> None:
+    sweep = sub.add_parser("sweep", help="run a batch of (theta, e, seed) as one program and fit "
+                                         "the threshold; writes sweep.json and sweep.png")
+    sweep.add_argument("--preset", default="turbulent-bedload", help="base scene")
+    sweep.add_argument("--theta", type=_numbers, required=True,
+                       help="Shields numbers, comma-separated (e.g. 0.05,0.1,0.2)")
+    sweep.add_argument("--e", type=_numbers, default=None,
+                       help="restitution coefficients, comma-separated (default: the preset's)")
+    sweep.add_argument("--seeds", type=int, default=1, help="seeds per (theta, e): 0 … N-1")
+    for name, text in (("s", "density ratio"), ("Ga", "Galileo number"),
+                       ("mu-c", "contact friction"), ("length", "periodic length in d "
+                                                                "(default 40)"),
+                       ("bed-layers", "particles per unit length")):
+        sweep.add_argument(f"--{name}", type=float, default=None, help=text)
+    _field_options(sweep)
+    sweep.add_argument("--spinup", type=float, default=10.0,
+                       help="spin-up with the fluid inertia x 0.01, not averaged")
+    sweep.add_argument("--duration", type=float, default=20.0, help="simulated time after it")
+    sweep.add_argument("--average", type=float, default=None,
+                       help="average over the last T time units (default: all of --duration)")
+    sweep.add_argument("--save-every", type=float, default=1.0, help="sampling interval")
+    sweep.add_argument("--dtype", default=None, help="float32 or float64 (default float64)")
+    sweep.add_argument("--out", default=None, help="output folder (default sweeps/<time>)")
+    sweep.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 PHYSICAL = ("d", "rho_p", "rho_f", "nu", "g", "u_star", "tau")
@@ -342,6 +382,61 @@ def _run(args) -> int:
     return 0
 
 
+def _sweep(args) -> int:
+    import jaxsed as js
+
+    if args.seeds < 1:
+        raise ValueError(f"--seeds {args.seeds}: allowed is an integer >= 1")
+    overrides = {"s": args.s, "Ga": args.Ga, "mu_c": args.mu_c,
+                 "length": 40.0 if args.length is None else args.length,
+                 "bed_layers": args.bed_layers}
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    overrides.update(_given(args, "scene"))
+    scene = js.presets.get(args.preset, **overrides)
+    numerics = js.Numerics(dtype=args.dtype or "float64", **_given(args, "numerics"))
+    out = Path(args.out or Path("sweeps") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"jaxsed sweep: preset {args.preset}: s={scene.s:g} Ga={scene.Ga:g} "
+          f"L={scene.length:g} d, theta {args.theta}, e {args.e or [float(scene.e)]}, "
+          f"{args.seeds} seed(s), {numerics.dtype}")
+    res = js.sweep(scene, numerics, theta=args.theta, e=args.e, seeds=range(args.seeds),
+                   spinup=args.spinup, duration=args.duration, average=args.average,
+                   save_every=args.save_every, progress=False if args.no_progress else None)
+    fields = list(js.BagnoldInterface.__dataclass_fields__)
+    runs = [dict(theta=float(res.params["theta"][i]), e=float(res.params["e"][i]),
+                 seed=int(res.params["seed"][i]), status=int(res.status[i]),
+                 alive=bool(res.alive[i]),
+                 bagnold={f: float(np.asarray(getattr(res.bagnold, f))[i]) for f in fields})
+            for i in range(res.size)]
+    try:
+        fit = js.threshold(res)
+        threshold = fit.to_dict()
+    except ValueError as error:
+        fit, threshold = None, {"error": str(error)}
+    summary = dict(scene=_json_fields(scene), numerics=_json_fields(res.numerics),
+                   schedule=dict(spinup=args.spinup, duration=args.duration,
+                                 average=args.average, save_every=args.save_every),
+                   versions=_versions(), devices=res.devices, wall_time_s=res.wall_time,
+                   particle_steps_per_second=res.particle_steps_per_second,
+                   runs=runs, threshold=threshold, problems=res.problems())
+    (out / "sweep.json").write_text(json.dumps(summary, indent=2, default=float))
+    _save(js.plot.sweep(res, fit), out / "sweep.png")
+    for run in runs:
+        b = run["bagnold"]
+        print(f"theta {run['theta']:g} e {run['e']:g} seed {run['seed']}: M = {b['M']:.4g}, "
+              f"mu_b = {b['mu_b']:.3f}, Q_r/Q = {b['Q_r_over_Q']:.3f}, status {run['status']}"
+              f"{'' if run['alive'] else ' (transport died)'}")
+    if fit is not None:
+        print(f"threshold: theta_t = {fit.theta_t:.4g} +- {fit.theta_t_err:.2g}, slope "
+              f"{fit.slope:.3g} +- {fit.slope_err:.2g} (errors from {fit.errors_from})")
+    else:
+        print(f"threshold: not fitted: {threshold['error']}")
+    print(f"{res.size} runs in {res.wall_time:.1f} s ({res.particle_steps_per_second:.3g} "
+          f"particle-steps/s on {res.devices} device(s)); wrote {out / 'sweep.json'}, "
+          f"{out / 'sweep.png'}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "presets":
@@ -354,7 +449,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"jaxsed: error: --dtype {args.dtype!r}: choose float32 or float64", file=sys.stderr)
         return 2
     try:
-        return _run(args)
+        return _sweep(args) if args.command == "sweep" else _run(args)
     except ValueError as error:
         print(f"jaxsed: error: {error}", file=sys.stderr)
         return 2

@@ -10,7 +10,7 @@ from matplotlib.collections import EllipseCollection
 from .diagnostics import window_integral
 from .fields import volume_fraction
 
-__all__ = ["bed", "profiles"]
+__all__ = ["bed", "profiles", "sweep"]
 
 
 def bed(state, length: float, samples: dict | None = None, window: float = 40.0):
@@ -125,4 +125,52 @@ def profiles(prof, bag, below: float = 4.0, above: float | None = None):
     axes[1, 2].legend(fontsize=8)
     fig.suptitle(rf"time-averaged profiles ({int(prof.n_samples)} samples); $z_r$ = {z_r:.2f} d, "
                  rf"Q = {Q:.4g}, $Q_r/Q$ = {float(bag.Q_r_over_Q):.3f}, M = {float(bag.M):.4g}")
+    return fig
+
+
+def sweep(res, fit=None):
+    """The seed paper's Fig. 4 layout against Θ/Θ_t — μ_b, Q_r/Q and −(τ − τ_t)/P_zx(z_r) —
+    plus M(Θ) with the threshold line. One marker per member (hollow: rejected by the fit),
+    the seeds' mean ± standard error per Θ as a line. Without `fit`, Θ is not rescaled."""
+    theta = np.asarray(res.params["theta"], np.float64)
+    bag = res.bagnold
+    theta_t = fit.theta_t if fit is not None else None
+    x = theta / theta_t if theta_t else theta
+    xlabel = r"$\Theta/\Theta_t$" if theta_t else r"$\Theta$"
+    used = np.zeros(theta.size, bool)
+    if fit is not None:
+        used[fit.used] = True
+    else:
+        used = (np.asarray(res.status) == 0) & np.asarray(res.alive)
+    P_zx = np.asarray(bag.tau_f_r) - theta  # τ_f(z_r) = τ + P_zx(z_r)
+    tau_t = theta_t if theta_t else 0.0
+    series = [(np.asarray(bag.mu_b), r"$\mu_b$", "Bagnold friction", (0.5, 0.9)),
+              (np.asarray(bag.Q_r_over_Q), r"$Q_r/Q$", "transport above $z_r$", (0.8, 1.0)),
+              (-(theta - tau_t) / np.where(P_zx != 0, P_zx, np.nan),
+               r"$-(\tau-\tau_t)/P_{zx}(z_r)$", "Bagnold's relation", (1.0, 1.0)),
+              (np.asarray(bag.M), r"$M/(\rho_p d)$", "transported mass", None)]
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.8), constrained_layout=True)
+    for ax, (values, ylabel, title, band) in zip(axes, series):
+        ax.scatter(x[used], values[used], s=18, color="C0", label="member")
+        if (~used).any():
+            ax.scatter(x[~used], values[~used], s=18, facecolors="none", edgecolors="C3",
+                       label="rejected")
+        levels = np.unique(x[used])
+        means = [np.nanmean(values[used][x[used] == v]) for v in levels]
+        ax.plot(levels, means, color="C0", lw=1)
+        if band is not None:
+            ax.axhspan(band[0] - 0.005, band[1] + 0.005, color="0.85", zorder=0,
+                       label="paper range")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
+    if fit is not None:
+        line = np.linspace(min(fit.theta_t, theta.min()), theta.max(), 50)
+        axes[3].plot(line / fit.theta_t, fit.slope * (line - fit.theta_t), "k--", lw=1,
+                     label=rf"fit: $\Theta_t$ = {fit.theta_t:.4f} ± {fit.theta_t_err:.4f}")
+        axes[3].axhline(0, color="0.6", lw=0.5)
+    axes[0].legend(fontsize=7, loc="best")
+    axes[3].legend(fontsize=7, loc="best")
+    fig.suptitle(f"sweep: s={float(res.scene.s):g}, Ga={float(res.scene.Ga):g}, "
+                 f"L={res.scene.length:g} d, {res.size} members")
     return fig

@@ -49,6 +49,9 @@ from .neighbors import needs_rebuild
 
 __all__ = ["sensitivity", "Sensitivity", "diagnostic_and_gradient", "rollout"]
 
+MIN_SAMPLES = 20
+"""Profile samples over a horizon at least (Numerics.profile_every is lowered to get them)."""
+
 PARAMETERS = ("theta", "e", "s", "Ga", "mu_c")
 """Scene fields a gradient may be taken with respect to."""
 
@@ -151,6 +154,9 @@ def _evaluate(scene, numerics, states, horizon, wrt, of, gradient, deltas=None):
     p0 = states[0].particles
     dt = time_step(scene, numerics, float(jnp.min(p0.diameter)))
     n_steps = max(1, int(round(horizon / dt)))
+    # at least MIN_SAMPLES profile samples over the horizon
+    numerics = numerics.replace(profile_every=max(1, min(numerics.profile_every,
+                                                         n_steps // MIN_SAMPLES)))
     scene_arr = scene_arrays(scene, numerics.dtype)
     shift = {} if deltas is None else deltas
     params = {n: jnp.asarray(getattr(scene_arr, n)) + shift.get(n, 0.0) for n in wrt}

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+import jaxsed as js
 from jaxsed.cli import main
 
 
@@ -127,3 +128,33 @@ def test_every_scene_and_numerics_field_is_an_option(capsys):
     assert main(["run", "--stiffness", "-1"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "Numerics.stiffness" in err
+
+
+def test_tiny_sweep_writes_json_with_every_run_and_the_fit(tmp_path):
+    out = tmp_path / "sweep"
+    assert main(["sweep", "--theta", "0.2,0.3,0.4", "--length", "10", "--bed-layers", "3",
+                 "--spinup", "0.1", "--duration", "0.3", "--save-every", "0.1", "--out",
+                 str(out), "--no-progress"]) == 0
+    summary = json.loads((out / "sweep.json").read_text())
+    assert [r["theta"] for r in summary["runs"]] == [0.2, 0.3, 0.4]
+    for run in summary["runs"]:
+        assert set(run["bagnold"]) == set(js.BagnoldInterface.__dataclass_fields__)
+        assert run["status"] == 0 and np.isfinite(run["bagnold"]["M"])
+    assert "theta_t" in summary["threshold"] or "error" in summary["threshold"]
+    assert summary["particle_steps_per_second"] > 0 and summary["devices"] >= 1
+    assert (out / "sweep.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["sweep", "--theta", "abc"], "--theta"),
+    (["sweep", "--theta", "0.1", "--seeds", "0"], "--seeds"),
+    (["sweep", "--theta", "0.1", "--stiffness", "-1"], "stiffness"),
+])
+def test_invalid_sweep_options_exit_nonzero_naming_the_option(argv, option, capsys, tmp_path):
+    try:
+        code = main(argv + ["--out", str(tmp_path / "x")])
+    except SystemExit as exit_:  # argparse's own type errors
+        code = exit_.code
+    assert code != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err and option in err[-1]

@@ -12,6 +12,14 @@ member grows the buffers of all members and re-runs the chunk; any other error f
 member only (the stepping loop stops per member) and is reported in `SweepResult.status`. A
 member whose transport dies (mean Q of its last samples below `dead_below`) is flagged in
 `SweepResult.alive`.
+
+Across machines, run one process per host under `jax.distributed` (`jax.distributed.initialize`
+before the sweep, the same call on every host): each process takes a contiguous block of the
+members and runs it on its local devices; the processes agree on the shared shapes and the
+time step first (`agree_max`), so a member's result does not depend on which process ran it,
+and the results are gathered on every process at the end (tests/test_sweep.py runs two local
+processes on CPU with gloo collectives). A capacity overflow during the run is repaired per
+process, which may then give its members larger (equivalent) buffers than the others.
 """
 
 from __future__ import annotations
@@ -127,6 +135,17 @@ def _equal_shapes(states: list[SimState], numerics: Numerics,
     return out
 
 
+def agree_max(values) -> np.ndarray:
+    """Element-wise maxima of `values` over the processes of a `jax.distributed` run (the
+    values themselves in a single process): the shapes every process must share."""
+    values = np.asarray(values, np.float64)
+    if jax.process_count() == 1:
+        return values
+    from jax.experimental import multihost_utils
+
+    return np.max(np.asarray(multihost_utils.process_allgather(values)), axis=0)
+
+
 def batch_states(scenes: Sequence[Scene], numerics: Numerics, seeds: Sequence[int],
                  kick_speed: float | None = None) -> SimState:
     """The batched initial state of `js.init` for each (scene, seed), on shared shapes.
@@ -145,23 +164,25 @@ def batch_states(scenes: Sequence[Scene], numerics: Numerics, seeds: Sequence[in
     states = [beds[k] for k in keys]
     if scenes[0].fluid:
         surfaces = [bed_surface(s, scenes[0].length) for s in states]
-        grid = fluid_grid_for(numerics, states, surfaces)
+        grid = fluid_grid_for(numerics, states, surfaces, agree=agree_max)
         states = [with_fluid(sc, numerics, s, surface, relax=True, grid=grid)
                   for sc, s, surface in zip(scenes, states, surfaces)]
     out = []
     for scene, seed, s in zip(scenes, seeds, states):
         speed = (3.0 if float(scene.s) > 100 else 0.0) if kick_speed is None else kick_speed
         out.append(kick(s, fraction=0.05, speed=speed, seed=int(seed)) if speed > 0 else s)
-    return _stack(_equal_shapes(out, numerics))
+    needed = agree_max([max(s.contacts.window for s in out), max(s.contacts.capacity
+                                                                 for s in out)])
+    return _stack(_equal_shapes(out, numerics, (int(needed[0]), int(needed[1]))))
 
 
 def _common_bins(scene: Scene, numerics: Numerics, state: SimState) -> ProfileSums:
     """Empty batched sums on the bins that cover every member's bed."""
     grids = [new_sums(scene, numerics, member(state, i)).bins
              for i in range(state.t.shape[0])]
-    uniform = max(g.n_uniform for g in grids)
-    top = max(g.top for g in grids)
-    bins = FluidGrid.covering(numerics.profile_dz, uniform * numerics.profile_dz, top)
+    uniform, top = agree_max([max(g.n_uniform for g in grids), max(g.top for g in grids)])
+    bins = FluidGrid.covering(numerics.profile_dz, int(uniform) * numerics.profile_dz,
+                              float(top))
     one = new_sums(scene, numerics, member(state, 0), bins)
     return jax.tree.map(lambda a: jnp.broadcast_to(a, (state.t.shape[0],) + a.shape), one)
 
@@ -261,7 +282,17 @@ def sweep(scene: Scene, numerics: Numerics | None = None, theta=None, e=None,
         raise ValueError(f"sweep: duration = {duration!r} is invalid: allowed is > 0")
     if average is not None and not (math.isfinite(average) and 0 < average):
         raise ValueError(f"sweep: average = {average!r} is invalid: allowed is None or > 0")
-    combos = list(itertools.product(thetas, es, seeds))
+    everything = list(itertools.product(thetas, es, seeds))
+    n_proc, rank = jax.process_count(), jax.process_index()
+    if n_proc > 1:  # jax.distributed: this process runs its block on its own devices
+        if initial is not None:
+            raise ValueError("sweep: initial= is not supported across several processes")
+        per = math.ceil(len(everything) / n_proc)
+        combos = everything[rank * per:(rank + 1) * per] or everything[-1:]
+        combos += [combos[-1]] * (per - len(combos))
+        devices = jax.local_devices() if devices is None else devices
+    else:
+        combos = everything
     scenes = [scene.replace(theta=float(t), e=float(ee)) for t, ee, _ in combos]
     member_seeds = [sd for *_, sd in combos]
     sharding, n_dev = _sharding(devices, len(combos))
@@ -279,7 +310,8 @@ def sweep(scene: Scene, numerics: Numerics | None = None, theta=None, e=None,
         state = _stack([member(initial, i) for i in range(len(combos))]
                        + [member(initial, len(combos) - 1)] * pad)
     p0 = member(state, 0).particles
-    dt = min(time_step(sc, numerics, float(jnp.min(p0.diameter))) for sc in scenes_run)
+    dt = -float(agree_max(-min(time_step(sc, numerics, float(jnp.min(p0.diameter)))
+                               for sc in scenes_run)))
     numerics = numerics.replace(dt=dt)
     scene_b = _stack([scene_arrays(sc, numerics.dtype) for sc in scenes_run])
     scene_b = _shard(scene_b, sharding)
@@ -338,9 +370,30 @@ def sweep(scene: Scene, numerics: Numerics | None = None, theta=None, e=None,
         n_steps=n_spin + n_main, wall_time=wall,
         particle_steps_per_second=keep * p0.count * (n_spin + n_main) / max(wall, 1e-12),
         devices=n_dev)
+    if n_proc > 1:
+        result = _gathered(result, len(everything))
     for line in result.problems():
         log.warning("jaxsed sweep: %s", line)
     return result
+
+
+def _gathered(local: SweepResult, size: int) -> SweepResult:
+    """The results of every process of a `jax.distributed` sweep, in member order (the state
+    and the sums stay those of this process's members: they are large and per device)."""
+    from jax.experimental import multihost_utils
+
+    def gather(tree):
+        def one(a):
+            a = np.asarray(multihost_utils.process_allgather(np.asarray(a)))
+            return a.reshape((-1,) + a.shape[2:])[:size]
+        return jax.tree.map(one, tree)
+
+    return dataclasses.replace(
+        local, params=gather(local.params), bagnold=gather(local.bagnold),
+        profiles=gather(local.profiles), samples=gather(local.samples),
+        status=gather(local.status), alive=gather(local.alive),
+        particle_steps_per_second=float(np.sum(gather(
+            np.asarray([local.particle_steps_per_second])))))
 
 
 def member_slice(tree, stop: int):

@@ -139,18 +139,20 @@ def with_fluid(scene: Scene, numerics: Numerics, state: SimState, surface: float
     return with_accelerations(scene, numerics, state)
 
 
-def fluid_grid_for(numerics: Numerics, states, surfaces) -> FluidGrid:
+def fluid_grid_for(numerics: Numerics, states, surfaces, agree=None) -> FluidGrid:
     """The fluid grid of MODEL.md 5.4 covering every bed of `states`: uniform cells up to
     `fluid_uniform` above the highest of the `surfaces` (None: the bed's top), stretched up to
-    `fluid_height` above the highest grain."""
+    `fluid_height` above the highest grain. `agree` maps the (base, top) found here to the
+    element-wise maxima over all processes of a distributed run."""
     bases, tops = [], []
     for state, surface in zip(states, surfaces):
         p = state.particles
         top = float(jnp.max(p.z + 0.5 * p.diameter)) if p.count else 0.0
         bases.append(top if surface is None else surface)
         tops.append(max(top, bases[-1]))
-    return FluidGrid.covering(numerics.fluid_dz, max(bases) + numerics.fluid_uniform,
-                              max(tops) + numerics.fluid_height, numerics.fluid_stretch)
+    base, top = (max(bases), max(tops)) if agree is None else agree([max(bases), max(tops)])
+    return FluidGrid.covering(numerics.fluid_dz, float(base) + numerics.fluid_uniform,
+                              float(top) + numerics.fluid_height, numerics.fluid_stretch)
 
 
 RELAX_DT = 1e3

@@ -123,3 +123,44 @@ def test_sharded_over_two_devices_equals_one_device():
     np.testing.assert_allclose(*out["Q"], rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(*out["M"], rtol=1e-12)
     np.testing.assert_allclose(*out["z"], rtol=0, atol=1e-12)
+
+
+DISTRIBUTED = textwrap.dedent("""
+    import json, sys
+    import jax
+    rank, port = int(sys.argv[1]), sys.argv[2]
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=2,
+                               process_id=rank)
+    import jaxsed as js
+    scene = js.presets.get("turbulent-bedload", length=10.0)
+    res = js.sweep(scene, js.Numerics(), theta=[0.1, 0.2, 0.3], duration=0.5,
+                   save_every=0.25, progress=False)
+    if rank == 0:
+        json.dump(dict(Q=res.samples["Q"].tolist(), M=res.bagnold.M.tolist(),
+                       theta=res.params["theta"].tolist(), processes=jax.process_count()),
+                  sys.stdout)
+""")
+
+
+@pytest.mark.slow  # ≈ 60 s: two processes that each build and compile
+def test_two_processes_under_jax_distributed_equal_one_process():
+    import json
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = str(sock.getsockname()[1])
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    procs = [subprocess.Popen([sys.executable, "-c", DISTRIBUTED, str(rank), port],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+             for rank in (0, 1)]
+    outputs = [p.communicate(timeout=900) for p in procs]
+    for p, (_, err) in zip(procs, outputs):
+        assert p.returncode == 0, err[-3000:]
+    out = json.loads(outputs[0][0].strip().splitlines()[-1])
+    assert out["processes"] == 2 and out["theta"] == [0.1, 0.2, 0.3]
+    single = js.sweep(js.presets.get("turbulent-bedload", length=10.0), js.Numerics(),
+                      theta=[0.1, 0.2, 0.3], duration=0.5, save_every=0.25, progress=False)
+    np.testing.assert_allclose(out["Q"], single.samples["Q"], rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(out["M"], single.bagnold.M, rtol=1e-12)

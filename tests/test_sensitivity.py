@@ -40,3 +40,26 @@ def test_bad_arguments_are_named():
         js.sensitivity(SCENE, NUMERICS, of="nonsense", states=[None])
     with pytest.raises(ValueError, match="horizons"):
         js.sensitivity(SCENE, NUMERICS, horizons=[-1.0], states=[None])
+
+
+def test_the_differentiable_rollout_is_the_trajectory_simulate_computes(moving_bed):
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from jaxsed.diagnostics import new_sums
+    from jaxsed.sensitivity import rollout
+    from jaxsed.simulate import run_chunk
+    from jaxsed.step import scene_arrays, time_step
+
+    arr = scene_arrays(SCENE, NUMERICS.dtype)
+    dt = jnp.asarray(time_step(SCENE, NUMERICS, float(jnp.min(moving_bed.particles.diameter))))
+    n = 300  # fluid updates and neighbour rebuilds fall inside
+    sums = new_sums(SCENE, NUMERICS, moving_bed)
+    scanned, *_ = eqx.filter_jit(rollout)(arr, NUMERICS, moving_bed, dt, n, sums, 1.2)
+    looped, *_ = run_chunk(arr, NUMERICS, moving_bed, jnp.asarray(n, jnp.int32), dt)
+    assert int(looped.contacts.n_rebuilds) > int(moving_bed.contacts.n_rebuilds)
+    for a, b in zip(jax.tree.leaves(scanned.particles), jax.tree.leaves(looped.particles)):
+        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=0,
+                                   atol=1e-12)
+    np.testing.assert_allclose(scanned.fluid.u, looped.fluid.u, rtol=0, atol=1e-12)

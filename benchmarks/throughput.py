@@ -2,6 +2,7 @@
 
     python benchmarks/throughput.py                    # both sizes, float32 and float64, dry + coupled
     python benchmarks/throughput.py --sizes large --dtypes float32 --cases coupled --steps 4000
+    python benchmarks/throughput.py --cases batch --members 8     # js.sweep's program vs a loop
 
 The large bed is the paper's: L = 1181 d, 12.7 particles per unit length (≈ 15 000 particles),
 built by settling an 1181/11 d bed and tiling it 11 times (jaxsed.bed.tile). The small one has
@@ -153,6 +154,66 @@ def measure_coupled(size: str, dtype: str, steps: int, repeats: int) -> dict:
                 peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 
 
+def measure_batch(members: int, length: float, copies: int, dtype: str, steps: int,
+                  repeats: int) -> dict:
+    """A batch of `members` coupled beds as one vmapped chunk (js.sweep's program) against the
+    same members run one after the other. Members differ in Θ and in a velocity jitter, so
+    their neighbour rebuilds fall at different steps (the batched while loop waits for the
+    slowest member: the honest case)."""
+    from jaxsed.batch import _batch_chunk, _stack
+
+    numerics = js.Numerics(dtype=dtype, fluid_every=10)
+    _, bed = settled_bed(length, copies, numerics)
+    thetas = np.linspace(0.08, 0.15, members)
+    states, scenes = [], []
+    for i, theta in enumerate(thetas):
+        scene = js.presets.get("turbulent-bedload", theta=float(theta), length=length)
+        state = with_fluid(scene, numerics, bed, bed_surface(bed, length), relax=True)
+        rng = np.random.default_rng(i)
+        mobile = ~np.asarray(state.particles.fixed)
+        jitter = np.where(mobile, rng.normal(0.0, 0.05, state.particles.count), 0.0)
+        state = eqx.tree_at(lambda s: s.particles.vx, state,
+                            state.particles.vx + jnp.asarray(jitter, state.particles.vx.dtype))
+        states.append(state)
+        scenes.append(scene_arrays(scene, dtype))
+    dt = jnp.asarray(min(time_step(sc, numerics, float(jnp.min(bed.particles.diameter)))
+                         for sc in scenes), dtype)
+    n = jnp.asarray(steps, jnp.int32)
+    batch_state, batch_scene = _stack(states), _stack(scenes)
+
+    def batched():
+        out, *_ = _batch_chunk(batch_scene, numerics, batch_state, n, dt, None, None, False)
+        return jax.block_until_ready(out)
+
+    def sequential():
+        return [jax.block_until_ready(run_chunk(sc, numerics, st, n, dt)[0])
+                for sc, st in zip(scenes, states)]
+
+    timings = {}
+    for name, run in (("batched", batched), ("sequential", sequential)):
+        tic = time.perf_counter()
+        run()
+        first = time.perf_counter() - tic
+        walls = []
+        for _ in range(repeats):
+            tic = time.perf_counter()
+            out = run()
+            walls.append(time.perf_counter() - tic)
+        timings[name] = (statistics.median(walls), first - statistics.median(walls))
+        errors = [np.asarray(o.error) for o in (out if isinstance(out, list) else [out])]
+        assert not any(np.any(e) for e in errors), (name, errors)
+    work = members * bed.particles.count * steps
+    return dict(case="batch", dtype=dtype, members=members, particles=bed.particles.count,
+                length=length, steps=steps, dt=float(dt),
+                particle_steps_per_second=work / timings["batched"][0],
+                sequential_particle_steps_per_second=work / timings["sequential"][0],
+                speedup=timings["sequential"][0] / timings["batched"][0],
+                compile_seconds=timings["batched"][1],
+                sequential_compile_seconds=timings["sequential"][1],
+                rebuilds_per_run=[], neighbour_slots=bed.contacts.capacity,
+                peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+
+
 def machine() -> dict:
     return dict(platform=platform.platform(), processor=platform.processor(),
                 cpus=os.cpu_count(), python=platform.python_version(), jax=jax.__version__,
@@ -168,10 +229,23 @@ def main():
     parser.add_argument("--cases", default="dry,coupled")
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--members", type=int, default=8, help="batch case: members")
+    parser.add_argument("--batch-length", type=float, default=157.5,
+                        help="batch case: bed length per member (157.5 d ≈ 2 000 grains)")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results"))
     args = parser.parse_args()
     results = []
-    for case in args.cases.split(","):
+    if "batch" in args.cases.split(","):
+        for dtype in args.dtypes.split(","):
+            r = measure_batch(args.members, args.batch_length, 4, dtype, args.steps,
+                              args.repeats)
+            results.append(r)
+            print(f"batch   {args.members} x N={r['particles']} {dtype:8s} "
+                  f"{r['particle_steps_per_second']:.3g} particle-steps/s batched, "
+                  f"{r['sequential_particle_steps_per_second']:.3g} sequential "
+                  f"(x{r['speedup']:.2f}); compile {r['compile_seconds']:.1f} s batched, "
+                  f"{r['sequential_compile_seconds']:.1f} s single", flush=True)
+    for case in [c for c in args.cases.split(",") if c != "batch"]:
         for size in args.sizes.split(","):
             for dtype in args.dtypes.split(","):
                 run = measure if case == "dry" else measure_coupled

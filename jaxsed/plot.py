@@ -130,8 +130,9 @@ def profiles(prof, bag, below: float = 4.0, above: float | None = None):
 
 def sweep(res, fit=None):
     """The seed paper's Fig. 4 layout against Θ/Θ_t — μ_b, Q_r/Q and −(τ − τ_t)/P_zx(z_r) —
-    plus M(Θ) with the threshold line. One marker per member (hollow: rejected by the fit),
-    the seeds' mean ± standard error per Θ as a line. Without `fit`, Θ is not rescaled."""
+    plus M(Θ) with the threshold line. One marker per member (hollow: rejected by the fit; the
+    axes are scaled to the members used, so a rejected member far off is not drawn), the seeds'
+    mean per Θ as a line. Without `fit`, Θ is not rescaled."""
     theta = np.asarray(res.params["theta"], np.float64)
     bag = res.bagnold
     theta_t = fit.theta_t if fit is not None else None
@@ -161,6 +162,13 @@ def sweep(res, fit=None):
         if band is not None:
             ax.axhspan(band[0] - 0.005, band[1] + 0.005, color="0.85", zorder=0,
                        label="paper range")
+        shown = values[used][np.isfinite(values[used])]
+        if shown.size:  # scaled to the members used: a rejected member's value may be anything
+            lo, hi = float(shown.min()), float(shown.max())
+            if band is not None:
+                lo, hi = min(lo, band[0]), max(hi, band[1])
+            pad = 0.1 * (hi - lo) if hi > lo else 0.1 * max(abs(hi), 1e-3)
+            ax.set_ylim(lo - pad, hi + pad)
         ax.set_xlabel(xlabel)
         ax.set_ylabel(ylabel)
         ax.set_title(title)

@@ -16,7 +16,7 @@
 # Physics constants are the model's (MODEL.md); nothing is tuned to the ranges.
 #
 # `SMOKE=1` shrinks it to a test of the plumbing (CI); the full size (L = 100 d, ≈ 1 270 grains
-# per run) takes ≈ 40 min on a 2-core laptop and writes docs/figures/bagnold_*.
+# per run) takes ≈ 30 min on a 2-core laptop and writes docs/figures/bagnold_*.
 
 # %%
 import json
@@ -40,7 +40,7 @@ if SMOKE:
     REGIMES = {k: v for k, v in list(REGIMES.items())[:1]}
     OUT = Path(tempfile.mkdtemp())
 else:
-    GEOMETRY, SPINUP, DURATION, AVERAGE = dict(length=100.0), 20.0, 60.0, 40.0
+    GEOMETRY, SPINUP, DURATION, AVERAGE = dict(length=100.0), 10.0, 40.0, 30.0
     OUT = Path(__file__).resolve().parent.parent / "docs" / "figures"
 OUT.mkdir(parents=True, exist_ok=True)
 numerics = js.Numerics()

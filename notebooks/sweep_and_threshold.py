@@ -12,7 +12,7 @@
 # differentiates Q and M through the simulation and measures, horizon by horizon, whether the
 # seeds' mean gradient still agrees with a finite difference of the seeds' mean. `SMOKE=1`
 # shrinks everything (CI runs it so); the full size writes its figures and numbers to
-# docs/figures/ (≈ 30 min on a 2-core laptop).
+# docs/figures/ (≈ 30 min on a 2-core laptop; L = 60 d, 762 grains per run).
 
 # %%
 import json
@@ -32,8 +32,8 @@ if SMOKE:
     HORIZONS, GRAD_SEEDS = None, [0]
     OUT = Path(tempfile.mkdtemp())
 else:
-    LENGTH, LAYERS, THETAS, SEEDS = 40.0, 12.7, [0.06, 0.08, 0.1, 0.13, 0.16], [0, 1]
-    SPINUP, DURATION, AVERAGE = 10.0, 20.0, 15.0
+    LENGTH, LAYERS, THETAS, SEEDS = 60.0, 12.7, [0.07, 0.09, 0.12, 0.15, 0.2], [0, 1]
+    SPINUP, DURATION, AVERAGE = 10.0, 30.0, 20.0
     HORIZONS, GRAD_SEEDS = [0.05, 0.2, 0.5, 1.0, 2.0], [0, 1, 2, 3]
     OUT = Path(__file__).resolve().parent.parent / "docs" / "figures"
 OUT.mkdir(parents=True, exist_ok=True)
@@ -80,7 +80,8 @@ fig.savefig(OUT / "sweep_turbulent_bedload.png", dpi=120)
 # mean diagnostic; `horizon` is the longest one up to which they agree.
 
 # %%
-grad_scene = scene.replace(theta=THETAS[len(THETAS) // 2])
+grad_scene = scene.replace(theta=THETAS[len(THETAS) // 2],
+                           **({} if SMOKE else {"length": 20.0}))  # gradients: a 20 d bed
 reports = {}
 for of in ("Q",) if SMOKE else ("Q", "M"):
     sens = js.sensitivity(grad_scene, numerics, wrt=("theta",), of=of, horizon=0.02,

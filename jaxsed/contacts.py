@@ -104,14 +104,30 @@ class PairForces(eqx.Module):
     wall_fz: jax.Array
 
 
+@jax.custom_jvp
+def _distance(squared):
+    """sqrt(squared) with a zero derivative at 0: the empty slots of particle N − 1 gather the
+    particle itself (distance 0), where sqrt's derivative is infinite and reverse mode would
+    carry NaN into every gradient. A custom JVP leaves the forward program as it was (a
+    `where` around the square root changed XLA's fusion and the trajectories by 1e-10 d)."""
+    return jnp.sqrt(squared)
+
+
+@_distance.defjvp
+def _distance_jvp(primals, tangents):
+    (squared,), (tangent,) = primals, tangents
+    root = jnp.sqrt(squared)
+    positive = squared > 0.0
+    return root, jnp.where(positive, 0.5 / jnp.where(positive, root, 1.0), 0.0) * tangent
+
+
 def _slot(cp: ContactParams, p: Particles, c: Contacts, k: int, spin, sqrt_k, dt):
     """Slot `k` of every particle: (f_n, f_t, n_x, n_z, updated ξ, overlap, touching, dx, dz);
     the force on the particle is −f_n n + f_t t with t = (n_z, −n_x)."""
     j = c.nbr[k]  # an empty slot (index N) gathers a clamped neighbour but has reach 0
     dx, dz = branch(p.cell, p.x_local, p.z, p.cell[j], p.x_local[j], p.z[j], p.cell_width,
                     p.n_cells)
-    dist2 = dx * dx + dz * dz  # 0 for an empty slot of particle N − 1 (its clamped self):
-    dist = jnp.where(dist2 > 0.0, jnp.sqrt(jnp.where(dist2 > 0.0, dist2, 1.0)), 0.0)  # finite grad
+    dist = _distance(dx * dx + dz * dz)
     delta = c.reach[k] - dist
     touching = delta > 0.0
     inv_dist = 1.0 / jnp.where(touching, dist, 1.0)

@@ -35,12 +35,12 @@ REGIMES = {  # name: (preset, Θ of the two stages, kick speed for saltation)
     "turbulent saltation": ("turbulent-saltation", (0.02, 0.04)),
 }
 PAPER = dict(mu_b=(0.5, 0.9), Q_r_over_Q=(0.8, 1.0), phi_r_bedload=0.45, phi_r_saltation=0.14)
-if SMOKE:
-    GEOMETRY, SPINUP, DURATION, AVERAGE = dict(length=10.0, bed_layers=3), 0.2, 0.4, 0.2
-    REGIMES = {k: v for k, v in list(REGIMES.items())[:1]}
+if SMOKE:  # the shapes of tests/test_cli.py's tiny sweep: the suite compiles them once
+    GEOMETRY, SPINUP, DURATION, AVERAGE, SAVE = dict(length=10.0, bed_layers=3), 0.1, 0.3, None, 0.1
+    REGIMES = {"turbulent bedload": ("turbulent-bedload", (0.2, 0.3, 0.4))}
     OUT = Path(tempfile.mkdtemp())
 else:
-    GEOMETRY, SPINUP, DURATION, AVERAGE = dict(length=100.0), 10.0, 40.0, 30.0
+    GEOMETRY, SPINUP, DURATION, AVERAGE, SAVE = dict(length=100.0), 10.0, 40.0, 30.0, 1.0
     OUT = Path(__file__).resolve().parent.parent / "docs" / "figures"
 OUT.mkdir(parents=True, exist_ok=True)
 numerics = js.Numerics()
@@ -56,7 +56,7 @@ results = {}
 for label, (preset, stages) in REGIMES.items():
     scene = js.presets.get(preset, **GEOMETRY)
     res = js.sweep(scene, numerics, theta=stages, seeds=[0], spinup=SPINUP, duration=DURATION,
-                   average=AVERAGE, save_every=1.0)
+                   average=AVERAGE, save_every=SAVE)
     results[label] = res
     print(f"{label}: s={float(scene.s):g}, Ga={float(scene.Ga):g}, {res.size} runs in "
           f"{res.wall_time:.0f} s; " + ("; ".join(res.problems()) or "no problems"))
@@ -102,6 +102,7 @@ table = "\n".join(lines)
 print(table)
 (OUT / "bagnold_interface.md").write_text(
     f"Measured by notebooks/bagnold_interface.py (L = {GEOMETRY['length']:g} d, spin-up "
-    f"{SPINUP:g}, run {DURATION:g}, averaged over the last {AVERAGE:g} time units, one seed). "
+    f"{SPINUP:g}, run {DURATION:g}, averaged over the last {AVERAGE or DURATION:g} time units, "
+    "one seed). "
     "✗: outside the paper's range.\n\n" + table + "\n")
 (OUT / "bagnold_interface.json").write_text(json.dumps(rows, indent=1))

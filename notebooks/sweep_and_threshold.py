@@ -27,9 +27,9 @@ import jaxsed as js
 
 SMOKE = os.environ.get("SMOKE", "0") == "1"
 if SMOKE:
-    LENGTH, LAYERS, THETAS, SEEDS = 10.0, 3, [0.2, 0.3, 0.4, 0.5], [0]
-    SPINUP, DURATION, AVERAGE = 0.2, 0.5, 0.3
-    HORIZONS, GRAD_SEEDS = None, [0]
+    # the shapes of tests/test_cli.py's tiny sweep: the suite compiles the batch program once
+    LENGTH, LAYERS, THETAS, SEEDS = 10.0, 3, [0.2, 0.3, 0.4], [0]
+    SPINUP, DURATION, AVERAGE = 0.1, 0.3, None
     OUT = Path(tempfile.mkdtemp())
 else:
     LENGTH, LAYERS, THETAS, SEEDS = 60.0, 12.7, [0.07, 0.09, 0.12, 0.15, 0.2], [0, 1]
@@ -49,7 +49,7 @@ numerics = js.Numerics()
 
 # %%
 res = js.sweep(scene, numerics, theta=THETAS, seeds=SEEDS, spinup=SPINUP, duration=DURATION,
-               average=AVERAGE, save_every=1.0 if not SMOKE else 0.25)
+               average=AVERAGE, save_every=1.0 if not SMOKE else 0.1)
 print(f"{res.size} members, {res.wall_time:.0f} s, "
       f"{res.particle_steps_per_second:.3g} particle-steps/s")
 for i in range(res.size):
@@ -79,21 +79,26 @@ fig.savefig(OUT / "sweep_turbulent_bedload.png", dpi=120)
 # horizon the seeds' mean gradient is compared with a central difference (±2 %) of the seeds'
 # mean diagnostic; `horizon` is the longest one up to which they agree.
 
-# %%
-grad_scene = scene.replace(theta=THETAS[len(THETAS) // 2],
-                           **({} if SMOKE else {"length": 20.0}))  # gradients: a 20 d bed
-reports = {}
-for of in ("Q",) if SMOKE else ("Q", "M"):
-    sens = js.sensitivity(grad_scene, numerics, wrt=("theta",), of=of, horizon=0.02,
-                          horizons=HORIZONS, seeds=GRAD_SEEDS, spinup=SPINUP)
-    reports[of] = sens
-    print(f"d{of}/dΘ = {sens.gradient['theta']:.4g} ± {sens.gradient_err['theta']:.2g} "
-          f"trusted up to horizon {sens.horizon:g} ({sens.trusted})")
-    for row in sens.table:
-        print("   ", {k: (round(v, 5) if isinstance(v, float) else v) for k, v in row.items()})
+# %% (the smoke run stops before this cell: a gradient program takes ≈ 30 s to compile)
+def gradient_horizons():
+    grad_scene = scene.replace(theta=THETAS[len(THETAS) // 2], length=20.0)  # a 20 d bed
+    reports = {}
+    for of in ("Q", "M"):
+        sens = js.sensitivity(grad_scene, numerics, wrt=("theta",), of=of, horizon=0.02,
+                              horizons=HORIZONS, seeds=GRAD_SEEDS, spinup=SPINUP)
+        reports[of] = sens
+        print(f"d{of}/dΘ = {sens.gradient['theta']:.4g} ± {sens.gradient_err['theta']:.2g} "
+              f"trusted up to horizon {sens.horizon:g} ({sens.trusted})")
+        for row in sens.table:
+            print("   ", {k: (round(v, 5) if isinstance(v, float) else v)
+                         for k, v in row.items()})
+    return reports
+
+
+reports = {} if SMOKE else gradient_horizons()
 
 # %%
-if HORIZONS is not None:
+def plot_horizons(reports):
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
     for ax, (of, sens) in zip(axes, reports.items()):
         h = np.asarray([r["horizon"] for r in sens.table])
@@ -110,6 +115,10 @@ if HORIZONS is not None:
         ax.set_ylabel(rf"d{of}/dΘ")
         ax.legend(fontsize=7)
     fig.savefig(OUT / "gradient_horizon.png", dpi=120)
+
+
+if reports:
+    plot_horizons(reports)
     summary = dict(threshold=fit.to_dict(),
                    sensitivity={of: dict(gradient=s.gradient, horizon=s.horizon,
                                          trusted=s.trusted, table=s.table)

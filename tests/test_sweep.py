@@ -98,7 +98,10 @@ SHARDED = textwrap.dedent("""
     import jaxsed as js
     assert len(jax.devices()) == 2, jax.devices()
     scene = js.presets.get("turbulent-bedload", length=10.0)
-    kw = dict(theta=[0.1, 0.2, 0.3], duration=0.5, save_every=0.25, progress=False)
+    from jaxsed.batch import batch_states
+    thetas = [0.1, 0.2, 0.3]
+    initial = batch_states([scene.replace(theta=t) for t in thetas], js.Numerics(), [0, 0, 0])
+    kw = dict(theta=thetas, duration=0.5, save_every=0.25, progress=False, initial=initial)
     two = js.sweep(scene, js.Numerics(), **kw)
     one = js.sweep(scene, js.Numerics(), devices=jax.devices()[:1], **kw)
     out = dict(devices=[two.devices, one.devices], size=[two.size, one.size],

@@ -2,10 +2,12 @@
 
 Every member has the same particle count and the same static shapes: one neighbour-table size,
 one fluid grid and one set of profile bins for the whole batch (the largest any member needs),
-and one time step (the smallest any member needs: Δt depends on e). The batch runs as
-`vmap(simulate.chunk)` — one compiled program — and, when several devices are given, that
-program is split over them along the batch axis with `jax.sharding` (the batch is padded to a
-multiple of the device count with copies of its last member, which are dropped afterwards).
+and one time step (the smallest any member needs: Δt depends on e). On an accelerator, or
+over several devices, the batch runs as `vmap(simulate.chunk)` — one compiled program — split
+over the devices along the batch axis with `jax.sharding` (the batch is padded to a multiple of
+the device count with copies of its last member, which are dropped afterwards). On one CPU the
+members' chunks run one after the other through the same single-run program (`vectorize`):
+there the vmapped program was 2–3× slower (benchmarks/RESULTS.md).
 
 Between two chunks the driver reads the members' error codes once. A capacity overflow in any
 member grows the buffers of all members and re-runs the chunk; any other error freezes that
@@ -45,7 +47,7 @@ from .fields import bed_surface
 from .fluid import FluidGrid
 from .neighbors import new_contacts, required_capacity
 from .scene import Numerics, Scene
-from .simulate import SAMPLE_FIELDS, chunk
+from .simulate import SAMPLE_FIELDS, chunk, run_chunk
 from .state import ErrorCode, SimState, describe_error
 from .step import scene_arrays, time_step
 
@@ -89,6 +91,8 @@ class SweepResult:
     """Σ over members of particles × steps, per second of wall time."""
     devices: int
     """Devices the batch was split over."""
+    vectorized: bool
+    """True: one vmapped program; False: the members' chunks one after the other."""
 
     @property
     def size(self) -> int:
@@ -223,11 +227,20 @@ def _shard(tree, sharding):
     return tree if sharding is None else jax.device_put(tree, sharding)
 
 
+def _member_chunks(scene_b, numerics, state, n, dt, damping, sums, sampling):
+    """The chunk of every member, one after the other (the same compiled single-run program)."""
+    outs = [run_chunk(member(scene_b, i), numerics, member(state, i), n, dt, damping,
+                      member(sums, i), sampling) for i in range(state.t.shape[0])]
+    return tuple(_stack(parts) for parts in zip(*outs))
+
+
 def run_batch(scene_b: Scene, numerics: Numerics, state: SimState, n: int, dt: float,
-              sums: ProfileSums, sampling: bool, sharding=None):
-    """One chunk of the batch with overflow repair: (state, sample, sums, codes [B])."""
+              sums: ProfileSums, sampling: bool, sharding=None, vectorize: bool = True):
+    """One chunk of the batch with overflow repair: (state, sample, sums, codes [B]).
+    `vectorize` False runs the members one after the other instead of as one vmapped program."""
+    run = _batch_chunk if vectorize else _member_chunks
     while True:
-        new_state, sample, new_sums_ = _batch_chunk(
+        new_state, sample, new_sums_ = run(
             scene_b, numerics, _shard(state, sharding), jnp.asarray(n, jnp.int32),
             jnp.asarray(dt, numerics.dtype), None, _shard(sums, sharding), jnp.asarray(sampling))
         codes = np.asarray(jax.device_get(new_state.error))
@@ -263,13 +276,18 @@ def sweep(scene: Scene, numerics: Numerics | None = None, theta=None, e=None,
           seeds: Sequence[int] = (0,), duration: float = 20.0, average: float | None = None,
           spinup: float = 0.0, save_every: float | None = 1.0, devices=None,
           kick_speed: float | None = None, dead_below: float = 1e-3,
-          progress: bool | None = None, initial: SimState | None = None) -> SweepResult:
+          progress: bool | None = None, initial: SimState | None = None,
+          vectorize: bool | None = None) -> SweepResult:
     """Run every member of theta × e × seeds (None: the scene's value) for `spinup` (light fluid,
     Numerics.fluid_inertia = 0.01, not averaged) then `duration`, averaging the profiles over
     its last `average` (None = all of it), as one vmapped program split over `devices` (None =
     all visible devices). Unstable members are reported in `status`, dead ones in `alive`
     (mean Q of the samples in the last 20 % of the run below `dead_below` ρ_p d sqrt(g̃ d)).
-    `initial` (from `batch_states`, one entry per member) replaces the beds it would build."""
+    `initial` (from `batch_states`, one entry per member) replaces the beds it would build.
+    `vectorize` (None: on an accelerator or over several devices) runs the batch as one vmapped
+    program; False runs the members' chunks one after the other with the same shapes — faster
+    on a CPU (benchmarks/RESULTS.md: 8 × 2 000 grains, the vmapped batch made 0.36× (float32)
+    and 0.46× (float64) the particle-steps per second of the loop on 2 cores)."""
     numerics = Numerics() if numerics is None else numerics
     thetas, es = _values("theta", theta, scene.theta), _values("e", e, scene.e)
     seeds = [int(s) for s in seeds]
@@ -296,6 +314,10 @@ def sweep(scene: Scene, numerics: Numerics | None = None, theta=None, e=None,
     scenes = [scene.replace(theta=float(t), e=float(ee)) for t, ee, _ in combos]
     member_seeds = [sd for *_, sd in combos]
     sharding, n_dev = _sharding(devices, len(combos))
+    if vectorize is None:
+        vectorize = n_dev > 1 or jax.default_backend() != "cpu"
+    if n_dev > 1 and not vectorize:
+        raise ValueError("sweep: vectorize=False runs on one device; give devices= one device")
     pad = (-len(combos)) % n_dev
     scenes_run = scenes + [scenes[-1]] * pad
     seeds_run = member_seeds + [member_seeds[-1]] * pad
@@ -339,7 +361,7 @@ def sweep(scene: Scene, numerics: Numerics | None = None, theta=None, e=None,
                 n = min(per_chunk, steps - done)
                 t_chunk = time.perf_counter()
                 state, sample, sums, codes = run_batch(scene_b, num, state, n, dt, sums,
-                                                       bool(sampling), sharding)
+                                                       bool(sampling), sharding, vectorize)
                 if sampling is not None:
                     samples.append(jax.device_get(sample))
                 done += n
@@ -369,7 +391,7 @@ def sweep(scene: Scene, numerics: Numerics | None = None, theta=None, e=None,
         alive=alive & ~failed, scene=scene, numerics=numerics, state=state, sums=sums, dt=dt,
         n_steps=n_spin + n_main, wall_time=wall,
         particle_steps_per_second=keep * p0.count * (n_spin + n_main) / max(wall, 1e-12),
-        devices=n_dev)
+        devices=n_dev, vectorized=vectorize)
     if n_proc > 1:
         result = _gathered(result, len(everything))
     for line in result.problems():

@@ -219,6 +219,16 @@ def _rebuild(state: SimState) -> SimState:
     return eqx.tree_at(lambda s: (s.contacts, s.error), state, (contacts, state.error | error))
 
 
+def _when(pred, f, state):
+    """`f(state)` if `pred` else `state`, as a while loop of at most one pass. Alone it is a
+    `cond`; under `vmap` (js.sweep) a `cond` with a batched predicate becomes a select that
+    computes `f` for every member at every call, while the loop runs `f` only when some member
+    needs it (measured: rebuilds and fluid updates of all 8 members at every fluid update made
+    the batch 2–3× slower than the members one after the other)."""
+    return jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros_like(c[0]), f(c[1])),
+                              (pred, state))[1]
+
+
 def run_steps(k: StepConstants, state: SimState, n_steps) -> SimState:
     """Run `n_steps` steps (a traced integer), rebuilding the neighbour table when due.
 
@@ -242,9 +252,9 @@ def run_steps(k: StepConstants, state: SimState, n_steps) -> SimState:
 
     def outer(carry):
         s, i = carry
-        s = jax.lax.cond(needs_rebuild(s.contacts), _rebuild, lambda q: q, s)
+        s = _when(needs_rebuild(s.contacts), _rebuild, s)
         if fluid:
-            s = jax.lax.cond(_fluid_due(k, s), lambda q: _update_fluid(k, q), lambda q: q, s)
+            s = _when(_fluid_due(k, s), lambda q: _update_fluid(k, q), s)
         return jax.lax.while_loop(stepping, inner, (s, i))
 
     state, _ = jax.lax.while_loop(lambda cr: healthy(*cr), outer, (state, jnp.zeros((), jnp.int32)))

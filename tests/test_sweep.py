@@ -29,7 +29,7 @@ def initial():
 @pytest.fixture(scope="module")
 def swept(initial):
     return js.sweep(SCENE, NUMERICS, theta=THETAS, seeds=SEEDS, duration=1.0, average=0.5,
-                    save_every=0.25, progress=False, initial=initial)
+                    save_every=0.25, progress=False, initial=initial, vectorize=True)
 
 
 def test_members_are_the_product_seed_fastest(swept):
@@ -41,12 +41,17 @@ def test_members_are_the_product_seed_fastest(swept):
 
 
 def test_vmapped_sweep_equals_a_loop_of_single_runs(swept, initial):
+    looped = js.sweep(SCENE, NUMERICS, theta=THETAS, seeds=SEEDS, duration=1.0, average=0.5,
+                      save_every=0.25, progress=False, initial=initial, vectorize=False)
+    assert swept.vectorized and not looped.vectorized
     for i in range(swept.size):
         scene = SCENE.replace(theta=float(swept.params["theta"][i]))
         sol = js.simulate(scene, member(initial, i), 1.0, swept.numerics, save_every=0.25,
                           average=0.5, progress=False)
         np.testing.assert_allclose(swept.samples["Q"][i], sol.samples["Q"], rtol=1e-9,
                                    atol=1e-12)
+        # the unvectorized sweep runs the single-run program itself: equal to the last bit
+        np.testing.assert_array_equal(looped.samples["Q"][i], sol.samples["Q"])
         bag = js.bagnold(sol.profiles, scene)
         for field in ("z_r", "mu_b", "Q", "M", "phi_r"):
             np.testing.assert_allclose(getattr(swept.bagnold, field)[i], getattr(bag, field),
@@ -103,7 +108,7 @@ SHARDED = textwrap.dedent("""
     initial = batch_states([scene.replace(theta=t) for t in thetas], js.Numerics(), [0, 0, 0])
     kw = dict(theta=thetas, duration=0.5, save_every=0.25, progress=False, initial=initial)
     two = js.sweep(scene, js.Numerics(), **kw)
-    one = js.sweep(scene, js.Numerics(), devices=jax.devices()[:1], **kw)
+    one = js.sweep(scene, js.Numerics(), devices=jax.devices()[:1], vectorize=True, **kw)
     out = dict(devices=[two.devices, one.devices], size=[two.size, one.size],
                Q=[two.samples["Q"].tolist(), one.samples["Q"].tolist()],
                M=[two.bagnold.M.tolist(), one.bagnold.M.tolist()],

@@ -55,10 +55,6 @@ __all__ = ["sweep", "SweepResult", "batch_states", "member", "run_batch"]
 
 log = logging.getLogger("jaxsed")
 
-SWEPT = ("theta", "e")
-"""Scene fields a sweep may vary (float leaves: they change no shape)."""
-
-
 @dataclasses.dataclass
 class SweepResult:
     """What `sweep` returns: every array has a leading batch axis of one entry per member."""

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from .bed import fluid_grid_for, kick, settled_bed, with_fluid
+from .bed import default_kick_speed, fluid_grid_for, kick, settled_bed, with_fluid
 from .coupling import extend_column
 from .diagnostics import BagnoldInterface, Profiles, ProfileSums, bagnold, new_sums, profiles
 from .fields import bed_surface
@@ -169,7 +169,7 @@ def batch_states(scenes: Sequence[Scene], numerics: Numerics, seeds: Sequence[in
                   for sc, s, surface in zip(scenes, states, surfaces)]
     out = []
     for scene, seed, s in zip(scenes, seeds, states):
-        speed = (3.0 if float(scene.s) > 100 else 0.0) if kick_speed is None else kick_speed
+        speed = default_kick_speed(scene) if kick_speed is None else kick_speed
         out.append(kick(s, fraction=0.05, speed=speed, seed=int(seed)) if speed > 0 else s)
     needed = agree_max([max(s.contacts.window for s in out), max(s.contacts.capacity
                                                                  for s in out)])

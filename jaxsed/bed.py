@@ -25,7 +25,7 @@ from .state import Particles, SimState
 from .step import _update_fluid, accelerations, make_constants, scene_arrays, time_step
 
 __all__ = ["init_particles", "init", "settled_bed", "fluid_grid_for", "settle", "tile",
-           "glued_row", "with_fluid", "kick", "cast",
+           "glued_row", "with_fluid", "kick", "default_kick_speed", "cast",
            "SETTLED_KINETIC_ENERGY"]
 
 log = logging.getLogger("jaxsed")
@@ -159,7 +159,8 @@ RELAX_DT = 1e3
 """Δt_f of the fluid relaxation over a frozen bed (implicit, so any step is stable: each update
 is then one Picard sweep of the steady problem)."""
 RELAX_UPDATES = 300
-"""Fluid updates of the relaxation (the slowest mode decays by ≈ 3 % per update: 300 leave ≈ 1e-5)."""
+"""Fluid updates of the relaxation (the slowest mode decays by ≈ 3 % per update: 300 leave
+≈ 1e-5)."""
 
 
 @eqx.filter_jit
@@ -329,8 +330,8 @@ def tile(scene: Scene, numerics: Numerics, state: SimState, copies: int) -> SimS
     x = np.asarray(p.cell, np.float64) * p.cell_width + np.asarray(p.x_local, np.float64)
     shifts = np.repeat(np.arange(copies) * tile_length, n)
     rep = lambda a: np.tile(np.asarray(a, np.float64), copies)  # noqa: E731
-    tiled = init_particles(scene.replace(fluid=False), numerics, x=rep(x) + shifts, z=rep(p.z), vx=rep(p.vx),
-                           vz=rep(p.vz), omega=rep(p.omega), diameter=rep(p.diameter),
+    tiled = init_particles(scene.replace(fluid=False), numerics, x=rep(x) + shifts, z=rep(p.z),
+                           vx=rep(p.vx), vz=rep(p.vz), omega=rep(p.omega), diameter=rep(p.diameter),
                            fixed=np.tile(np.asarray(p.fixed), copies))
     # the partner of slot (i, k) in copy m lies in copy m + (−1, 0 or +1 if the pair wraps)
     nbr = np.asarray(c.nbr).T  # [N, K]
@@ -350,6 +351,12 @@ def tile(scene: Scene, numerics: Numerics, state: SimState, copies: int) -> SimS
     tiled = eqx.tree_at(lambda s: (s.contacts, s.fluid), tiled, (contacts, state.fluid),
                         is_leaf=lambda x: x is None)
     return with_accelerations(scene, numerics, tiled)
+
+
+def default_kick_speed(scene: Scene) -> float:
+    """Upward kick that starts a run: 3 sqrt(g̃ d) for saltation scenes (s > 100), whose
+    transport does not start from rest (MODEL.md 2.2 item 4), else 0 (no kick)."""
+    return 3.0 if float(scene.s) > 100 else 0.0
 
 
 def kick(state: SimState, fraction: float = 0.01, speed: float = 3.0, seed: int = 0,

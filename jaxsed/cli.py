@@ -209,7 +209,7 @@ def _start(args, js):
     """A new run: (scene, numerics, state, schedule) with the bed built and kicked."""
     import jax.numpy as jnp
 
-    from jaxsed.bed import kick
+    from jaxsed.bed import default_kick_speed, kick
 
     scene = _scene(args)
     numerics = js.Numerics(dtype=args.dtype or "float64", **_given(args, "numerics"))
@@ -231,7 +231,7 @@ def _start(args, js):
     print(f"bed: {p.count} grains ({int(jnp.sum(p.fixed))} glued) settled, fluid relaxed "
           f"({state.fluid.grid.n_cells} cells up to z = {state.fluid.grid.top:.0f} d) in "
           f"{build:.1f} s")
-    speed = (3.0 if float(scene.s) > 100 else 0.0) if args.kick is None else args.kick
+    speed = default_kick_speed(scene) if args.kick is None else args.kick
     if speed > 0:
         state = kick(state, fraction=0.05, speed=speed, seed=args.seed)
     schedule = dict(spinup=args.spinup, duration=args.duration,

@@ -1,0 +1,51 @@
+"""How far a gradient through the simulation can be trusted (a measurement, not a test).
+
+    python benchmarks/gradient_horizon.py [--length 10] [--seeds 3] [--of Q,M]
+
+For each horizon, the seeds' mean of dQ/dΘ (and dM/dΘ) by reverse mode against a central
+difference (±2 %) of the seeds' mean diagnostic (js.sensitivity with horizons); writes
+docs/figures/gradient_horizon.json. notebooks/sweep_and_threshold.py makes the same measurement
+on a larger bed with a plot.
+"""
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jaxsed as js
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--length", type=float, default=10.0)
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--of", default="Q,M")
+    parser.add_argument("--horizons", default="0.05,0.2,0.5,1.0")
+    parser.add_argument("--theta", type=float, default=0.3)
+    args = parser.parse_args()
+    scene = js.presets.get("turbulent-bedload", length=args.length, theta=args.theta)
+    numerics = js.Numerics()
+    horizons = [float(h) for h in args.horizons.split(",")]
+    out = {}
+    for of in args.of.split(","):
+        tic = time.perf_counter()
+        sens = js.sensitivity(scene, numerics, wrt=("theta",), of=of, horizons=horizons,
+                              seeds=range(args.seeds), spinup=5.0)
+        out[of] = dict(gradient=sens.gradient, gradient_err=sens.gradient_err,
+                       horizon=sens.horizon, trusted=sens.trusted, table=sens.table,
+                       seconds=time.perf_counter() - tic)
+        print(f"d{of}/dΘ = {sens.gradient['theta']:.4g} ± {sens.gradient_err['theta']:.2g}, "
+              f"trusted up to horizon {sens.horizon:g} ({sens.trusted})", flush=True)
+        for row in sens.table:
+            print("   ", {k: (round(v, 5) if isinstance(v, float) else v)
+                         for k, v in row.items()}, flush=True)
+    path = Path(__file__).resolve().parent.parent / "docs" / "figures" / "gradient_horizon.json"
+    path.write_text(json.dumps(dict(scene=dict(length=args.length, theta=args.theta,
+                                               preset="turbulent-bedload"),
+                                    seeds=args.seeds, results=out), indent=1, default=float))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

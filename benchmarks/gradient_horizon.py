@@ -1,11 +1,15 @@
 """How far a gradient through the simulation can be trusted (a measurement, not a test).
 
-    python benchmarks/gradient_horizon.py [--length 10] [--seeds 3] [--of Q,M]
+    python benchmarks/gradient_horizon.py [--length 10] [--seeds 3] [--of Q]   # then --of M
+
+(one diagnostic per process: a process that had compiled the gradient programs of four Q
+horizons could not map memory for the M ones — LLVM "Cannot allocate memory" with 20 GB free,
+vm.max_map_count = 65 530)
 
 For each horizon, the seeds' mean of dQ/dΘ (and dM/dΘ) by reverse mode against a central
 difference (±2 %) of the seeds' mean diagnostic (js.sensitivity with horizons); writes
-docs/figures/gradient_horizon.json. notebooks/sweep_and_threshold.py makes the same measurement
-on a larger bed with a plot.
+docs/figures/gradient_horizon_<of>.json. notebooks/sweep_and_threshold.py makes the same
+measurement on a larger bed with a plot.
 """
 
 import argparse
@@ -20,7 +24,7 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--length", type=float, default=10.0)
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--of", default="Q,M")
+    parser.add_argument("--of", default="Q")
     parser.add_argument("--horizons", default="0.05,0.2,0.5,1.0")
     parser.add_argument("--theta", type=float, default=0.3)
     args = parser.parse_args()
@@ -40,7 +44,8 @@ def main():
         for row in sens.table:
             print("   ", {k: (round(v, 5) if isinstance(v, float) else v)
                          for k, v in row.items()}, flush=True)
-    path = Path(__file__).resolve().parent.parent / "docs" / "figures" / "gradient_horizon.json"
+    path = (Path(__file__).resolve().parent.parent / "docs" / "figures"
+            / f"gradient_horizon_{args.of.replace(',', '_')}.json")
     path.write_text(json.dumps(dict(scene=dict(length=args.length, theta=args.theta,
                                                preset="turbulent-bedload"),
                                     seeds=args.seeds, results=out), indent=1, default=float))

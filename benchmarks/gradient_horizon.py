@@ -2,9 +2,9 @@
 
     python benchmarks/gradient_horizon.py [--length 10] [--seeds 3] [--of Q]   # then --of M
 
-(one diagnostic per process: a process that had compiled the gradient programs of four Q
-horizons could not map memory for the M ones — LLVM "Cannot allocate memory" with 20 GB free,
-vm.max_map_count = 65 530)
+(--of M fails on this machine: compiling the M gradient programs of the longer horizons ends
+in LLVM "Cannot allocate memory" / allocateMappedMemory with 20 GB free and vm.max_map_count =
+65 530, in a fresh process too; M over 0.03–0.2 units works, tests/test_sensitivity.py)
 
 For each horizon, the seeds' mean of dQ/dΘ (and dM/dΘ) by reverse mode against a central
 difference (±2 %) of the seeds' mean diagnostic (js.sensitivity with horizons); writes

@@ -249,7 +249,7 @@ def run_batch(scene_b: Scene, numerics: Numerics, state: SimState, n: int, dt: f
         return new_state, sample, new_sums_, codes
 
 
-def _sharding(devices, size: int):
+def _sharding(devices):
     """A batch-axis sharding over `devices` (None for one device)."""
     if devices is None:
         devices = jax.devices()
@@ -309,7 +309,7 @@ def sweep(scene: Scene, numerics: Numerics | None = None, theta=None, e=None,
         combos = everything
     scenes = [scene.replace(theta=float(t), e=float(ee)) for t, ee, _ in combos]
     member_seeds = [sd for *_, sd in combos]
-    sharding, n_dev = _sharding(devices, len(combos))
+    sharding, n_dev = _sharding(devices)
     if vectorize is None:
         vectorize = n_dev > 1 or jax.default_backend() != "cpu"
     if n_dev > 1 and not vectorize:

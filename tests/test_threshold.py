@@ -16,8 +16,8 @@ def synthetic(rng, seeds=4, noise=NOISE):
 
 
 def test_threshold_recovers_the_line_within_its_uncertainty():
-    fit = js.threshold(theta=synthetic(np.random.default_rng(0))[0],
-                       M=synthetic(np.random.default_rng(0))[1])
+    theta, M = synthetic(np.random.default_rng(0))
+    fit = js.threshold(theta=theta, M=M)
     assert fit.errors_from == "seeds"
     assert abs(fit.theta_t - THETA_T) < 3 * fit.theta_t_err
     assert abs(fit.slope - SLOPE) < 3 * fit.slope_err

@@ -3,14 +3,16 @@
     python benchmarks/throughput.py                    # both sizes, float32 and float64, dry + coupled
     python benchmarks/throughput.py --sizes large --dtypes float32 --cases coupled --steps 4000
     python benchmarks/throughput.py --cases batch --members 8     # js.sweep's program vs a loop
+    python benchmarks/throughput.py --sizes 1k,4k,large,60k --repeats 2   # cost against N
 
 The large bed is the paper's: L = 1181 d, 12.7 particles per unit length (≈ 15 000 particles),
 built by settling an 1181/11 d bed and tiling it 11 times (jaxsed.bed.tile). The small one has
-L = 100 d. Each bed is "shaken": every mobile grain gets a random kick (v_x ~ N(0, 0.5),
-v_z ~ U(0, 1)) so that contacts open and close and the neighbour table is rebuilt, then runs under
-gravity. Reported: compile time (first call minus a timed chunk), particle-steps/s after warm-up
-(median of repeats), rebuilds, peak resident memory. Results go to
-benchmarks/results/throughput-<date>.json with machine and versions.
+L = 100 d; SIZES lists the others (1 000 to 60 000 grains, for the growth of cost with N).
+Each bed is "shaken": every mobile grain gets a random kick (v_x ~ N(0, 0.5), v_z ~ U(0, 1)) so
+that contacts open and close and the neighbour table is rebuilt, then runs under gravity.
+Reported: compile time (first call minus a timed chunk), particle-steps/s after warm-up (median
+of repeats), rebuilds, the compiled chunk's memory (XLA) and the peak resident memory.
+Results go to benchmarks/results/throughput-<date>.json with machine and versions.
 
 The coupled case (issue 3) is turbulent bedload, s = 2.65, Ga = 20, Θ = 0.1, on the same beds with
 the fluid relaxed over them and 2 time units of spin-up, fluid updated every 10 steps. The fluid
@@ -44,7 +46,10 @@ from jaxsed.fields import bed_surface
 from jaxsed.simulate import run_chunk
 from jaxsed.step import scene_arrays, time_step
 
-SIZES = {"small": (100.0, 1), "large": (1181.0, 11)}
+SIZES = {"1k": (79.0, 1), "small": (100.0, 1), "4k": (315.0, 3), "large": (1181.0, 11),
+         "60k": (4724.0, 44)}
+"""name: (bed length in d, copies of a settled length/copies bed tiled along x); ≈ 12.7 grains
+per unit length: 1 000, 1 270, 4 000, 15 000, 60 000 grains."""
 
 
 def settled_bed(length: float, copies: int, numerics: js.Numerics, seed: int = 0):
@@ -94,11 +99,21 @@ def measure(size: str, dtype: str, steps: int, repeats: int) -> dict:
         rebuilds.append(int(out.contacts.n_rebuilds) - before)
     compile_time = first_call - state.particles.count * steps / statistics.median(rates)
     return dict(size=size, dtype=dtype, particles=state.particles.count, length=length,
+                program_memory_mib=program_memory_mib(arr, numerics, state, n, dt),
                 steps=steps, dt=float(dt), particle_steps_per_second=statistics.median(rates),
                 all_rates=rates, rebuilds_per_run=rebuilds, compile_seconds=compile_time,
                 bed_build_seconds=build, neighbour_slots=state.contacts.capacity,
                 window=state.contacts.window,
                 peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+
+
+def program_memory_mib(arr, numerics, state, n, dt, sums=None) -> float:
+    """Device memory of the compiled chunk (XLA's arguments + outputs + temporaries, donated or
+    aliased buffers counted once): the per-program peak, unlike the process's resident set."""
+    compiled = run_chunk.lower(arr, numerics, state, n, dt, None, sums).compile().compiled
+    m = compiled.memory_analysis()
+    return (m.argument_size_in_bytes + m.output_size_in_bytes - m.alias_size_in_bytes
+            + m.temp_size_in_bytes) / 2**20
 
 
 def _timed(arr, numerics, state, n, dt, repeats, sums=None):
@@ -140,6 +155,8 @@ def measure_coupled(size: str, dtype: str, steps: int, repeats: int) -> dict:
                                  new_sums(scene, numerics, state))
     step, step_frozen, step_dry = 1 / rate, 1 / rate_frozen, 1 / rate_dry
     return dict(size=size, dtype=dtype, case="coupled", particles=state.particles.count,
+                program_memory_mib=program_memory_mib(scene_arrays(scene, dtype), numerics,
+                                                      state, n, dt),
                 length=length, steps=steps, dt=float(dt), fluid_every=10,
                 fluid_cells=state.fluid.grid.n_cells, particle_steps_per_second=rate,
                 frozen_fluid_particle_steps_per_second=rate_frozen,
@@ -259,7 +276,8 @@ def main():
                 print(f"{case:7s} {size:6s} {dtype:8s} N={r['particles']:6d}  "
                       f"{r['particle_steps_per_second']:.3g} particle-steps/s  "
                       f"compile {r['compile_seconds']:.1f} s  rebuilds/run "
-                      f"{r['rebuilds_per_run']}  slots {r['neighbour_slots']}  peak RSS "
+                      f"{r['rebuilds_per_run']}  slots {r['neighbour_slots']}  program "
+                      f"{r['program_memory_mib']:.0f} MiB, peak RSS "
                       f"{r['peak_rss_mib']:.0f} MiB{extra}", flush=True)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")

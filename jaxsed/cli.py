@@ -59,7 +59,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--kick", type=float, default=None,
                      help="upward kick (sqrt(g̃ d)) of 5 %% of the surface grains at t = 0 "
                           "(default 3 for saltation presets, s > 100, else 0)")
-    run.add_argument("--dtype", default=None, help="float32 or float64 (default float64)")
+    run.add_argument("--dtype", default=None, help="float32 or float64 (default: the numerics preset's, float64 but for fast)")
     run.add_argument("--checkpoint-every", type=float, default=5.0,
                      help="simulated time between checkpoints (DIR/checkpoints, atomic)")
     run.add_argument("--keep", type=int, default=3, help="checkpoints kept (the latest K)")
@@ -104,7 +104,7 @@ def _sweep_parser(sub) -> None:
     sweep.add_argument("--average", type=float, default=None,
                        help="average over the last T time units (default: all of --duration)")
     sweep.add_argument("--save-every", type=float, default=1.0, help="sampling interval")
-    sweep.add_argument("--dtype", default=None, help="float32 or float64 (default float64)")
+    sweep.add_argument("--dtype", default=None, help="float32 or float64 (default: the numerics preset's, float64 but for fast)")
     sweep.add_argument("--out", default=None, help="output folder (default sweeps/<time>)")
     sweep.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
@@ -129,6 +129,13 @@ def _field_options(run) -> None:
 
     from jaxsed.scene import Numerics, Scene
 
+    from jaxsed.scene import NUMERICS_PRESETS
+
+    run.add_argument("--numerics-preset", choices=list(NUMERICS_PRESETS), default="default",
+                     dest="preset_of_numerics",
+                     help="speed/accuracy trade (Numerics.preset; cost and error of each in "
+                          "benchmarks/RESULTS.md); --dtype and the Numerics options below "
+                          "override its fields")
     for cls, prefix in ((Scene, "scene"), (Numerics, "numerics")):
         for field in dataclasses.fields(cls):
             if field.name in SCENE_OPTIONS + ("scales", "dtype"):
@@ -139,6 +146,12 @@ def _field_options(run) -> None:
             run.add_argument(f"--{field.name.replace('_', '-')}", type=kind, default=None,
                              dest=f"{prefix}_{field.name}",
                              help=f"{cls.__name__}.{field.name} (default {default!r})")
+
+
+def _numerics(args, js):
+    """The Numerics of --numerics-preset with --dtype and the Numerics options applied."""
+    dtype = {} if args.dtype is None else {"dtype": args.dtype}
+    return js.Numerics.preset(args.preset_of_numerics, **dtype, **_given(args, "numerics"))
 
 
 def _given(args, prefix: str) -> dict:
@@ -212,7 +225,7 @@ def _start(args, js):
     from jaxsed.bed import default_kick_speed, kick
 
     scene = _scene(args)
-    numerics = js.Numerics(dtype=args.dtype or "float64", **_given(args, "numerics"))
+    numerics = _numerics(args, js)
     for option in ("spinup", "duration", "average", "checkpoint_every"):
         value = getattr(args, option)
         if value is not None and not value >= 0:
@@ -393,7 +406,7 @@ def _sweep(args) -> int:
     overrides = {k: v for k, v in overrides.items() if v is not None}
     overrides.update(_given(args, "scene"))
     scene = js.presets.get(args.preset, **overrides)
-    numerics = js.Numerics(dtype=args.dtype or "float64", **_given(args, "numerics"))
+    numerics = _numerics(args, js)
     out = Path(args.out or Path("sweeps") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     out.mkdir(parents=True, exist_ok=True)
     print(f"jaxsed sweep: preset {args.preset}: s={scene.s:g} Ga={scene.Ga:g} "

@@ -14,10 +14,18 @@ from typing import Any
 import equinox as eqx
 import jax
 
-__all__ = ["Scene", "Numerics", "PhysicalScales"]
+__all__ = ["Scene", "Numerics", "PhysicalScales", "NUMERICS_PRESETS"]
 
 TANGENTIAL_LAWS = ("spring", "viscous")
 DTYPES = ("float32", "float64")
+
+NUMERICS_PRESETS: dict[str, dict] = {
+    "fast": dict(dtype="float32", dt_fraction=20.0, fluid_every=50),
+    "default": dict(),
+    "accurate": dict(dt_fraction=100.0, fluid_every=1),
+}
+"""Named speed/accuracy trades of `Numerics.preset`: the fields each sets (benchmarks/RESULTS.md,
+"Speed and accuracy", gives the cost and error measured for each)."""
 
 
 def _concrete(value: Any) -> bool:
@@ -292,6 +300,15 @@ class Numerics(eqx.Module):
                         or (name in ("fluid_every", "profile_every") and value != int(value)))
             if not (math.isfinite(value) and value >= lo) or too_high:
                 raise ValueError(f"Numerics.{name} = {value!r} is invalid: allowed is {allowed}")
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "Numerics":
+        """The Numerics of a named speed/accuracy trade ("fast", "default", "accurate"), with
+        any field overridden; benchmarks/RESULTS.md gives the cost and the error each carries."""
+        if name not in NUMERICS_PRESETS:
+            raise ValueError(f"Numerics.preset: unknown name {name!r}: allowed are "
+                             f"{list(NUMERICS_PRESETS)}")
+        return cls(**{**NUMERICS_PRESETS[name], **overrides})
 
     def replace(self, **changes) -> "Numerics":
         """A copy with the given fields changed (validated like the constructor)."""

@@ -130,6 +130,19 @@ def test_every_scene_and_numerics_field_is_an_option(capsys):
     assert len(err.splitlines()) == 1 and "Numerics.stiffness" in err
 
 
+def test_numerics_preset_option_with_overrides():
+    import jaxsed as js
+    from jaxsed.cli import _numerics, _parser
+
+    for command in (["run"], ["sweep", "--theta", "0.1"]):
+        fast = _numerics(_parser().parse_args(command + ["--numerics-preset", "fast"]), js)
+        assert fast == js.Numerics.preset("fast")
+        mixed = _numerics(_parser().parse_args(command + ["--numerics-preset", "fast", "--dtype",
+                                                          "float64", "--skin", "0.2"]), js)
+        assert mixed == js.Numerics.preset("fast", dtype="float64", skin=0.2)
+        assert _numerics(_parser().parse_args(command), js) == js.Numerics()
+
+
 def test_tiny_sweep_writes_json_with_every_run_and_the_fit(tmp_path):
     out = tmp_path / "sweep"
     assert main(["sweep", "--theta", "0.2,0.3,0.4", "--length", "10", "--bed-layers", "3",

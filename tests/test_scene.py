@@ -81,3 +81,18 @@ def test_from_physical_rejects_bad_input_by_name():
         js.Scene.from_physical(d=2e-4, rho_p=2650.0, rho_f=1000.0, nu=1e-6)
     with pytest.raises(ValueError, match="must exceed rho_f"):
         js.Scene.from_physical(d=2e-4, rho_p=900.0, rho_f=1000.0, nu=1e-6, tau=0.1)
+
+
+def test_numerics_presets_are_named_trades_with_overrides():
+    from jaxsed.scene import NUMERICS_PRESETS
+
+    assert list(NUMERICS_PRESETS) == ["fast", "default", "accurate"]
+    assert js.Numerics.preset("default") == js.Numerics()
+    fast, accurate = js.Numerics.preset("fast"), js.Numerics.preset("accurate")
+    # the fast preset takes fewer steps per contact time than the default, the accurate more
+    assert fast.dt_fraction < js.Numerics().dt_fraction < accurate.dt_fraction
+    assert js.Numerics.preset("fast", dtype="float64").dtype == "float64"
+    with pytest.raises(ValueError, match="unknown name 'quick'"):
+        js.Numerics.preset("quick")
+    with pytest.raises(ValueError, match="Numerics.dt_fraction"):
+        js.Numerics.preset("fast", dt_fraction=1.0)

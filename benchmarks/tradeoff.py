@@ -1,0 +1,329 @@
+"""What each Numerics knob and physics switch costs and what error it brings (issue 7; a
+benchmark, not a test).
+
+    python benchmarks/tradeoff.py                         # both regimes, every knob (≈ 1 h, 2 cores)
+    python benchmarks/tradeoff.py --regimes turbulent-bedload --knobs dt,stiffness
+    python benchmarks/tradeoff.py --knobs presets --reference-from results/tradeoff-….json
+    python benchmarks/tradeoff.py --quick                 # tiny sizes: checks that the script runs
+    python benchmarks/tradeoff.py --plot results/tradeoff-….json
+
+Protocol, per regime (turbulent bedload s = 2.65, Ga = 20, Θ = 0.15 ≈ 3 Θ_t; turbulent saltation
+s = 2000, Ga = 5, Θ = 0.04), per seed (3 by default):
+1. spin-up: the bed of `js.sweep` (settled, fluid relaxed at Θ, saltation kicked), `--spinup`
+   time units with a light fluid then 1 unit with the model's inertia, in the default Numerics;
+2. the reference continues from that state in float64 with Δt = t_c/100, k_n = 4 × 5000 and the
+   fluid updated every step: `--settle` units to forget the change, then `--average` units
+   averaged (in segments of `--segment`, for the averaging-time knob);
+3. every variant changes one knob of the reference and runs the same settle + average from the
+   same spun-up state. Its error is the mean over seeds of (variant − reference) for μ_b, Q, M
+   (relative) and z_r (in d), with the standard error of those paired differences — the seeds
+   share their start, so the pairing cancels most of the common noise; a difference within
+   2 standard errors is not a measured bias.
+   The domain-length knob compares L = 50…400 d runs of the default Numerics (each spun up on
+   its own bed) with the longest one, unpaired; the averaging-time knob gives the scatter of
+   the reference's window means for windows of 1, 2, 4… segments.
+Cost: particle-steps/s and wall seconds per simulated time unit of one warm run of 1 unit
+(profile sampling on, compilation excluded), after the variant's runs, on the same machine.
+
+Writes benchmarks/results/tradeoff-<regime>-<date>.json and docs/figures/tradeoff_<regime>.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import jaxsed as js
+from jaxsed.batch import _batch_bagnold, _batch_profiles, _stack, member
+from jaxsed.bed import cast
+from jaxsed.scene import NUMERICS_PRESETS
+
+ROOT = Path(__file__).resolve().parent
+METRICS = ("mu_b", "Q", "M", "z_r")
+ABSOLUTE = {"z_r"}  # errors in d; the others relative to the reference
+REGIMES = {
+    "turbulent-bedload": dict(theta=0.15, length=100.0),
+    "turbulent-saltation": dict(theta=0.04, length=100.0),
+}
+BASE = js.Numerics()  # the defaults the presets are measured against
+REFERENCE = dict(dtype="float64", dt_fraction=100.0, stiffness=4 * BASE.stiffness, fluid_every=1)
+# knob: [(label, Numerics changes, Scene changes)], each one knob away from the reference
+KNOBS = {
+    "dt": [("Δt = t_c/20", dict(dt_fraction=20.0), {}),
+           ("Δt = t_c/50", dict(dt_fraction=50.0), {})],
+    "stiffness": [("k_n × 1", dict(stiffness=BASE.stiffness), {}),
+                  ("k_n × 16", dict(stiffness=16 * BASE.stiffness), {})],
+    "fluid_every": [("fluid every 10", dict(fluid_every=10), {}),
+                    ("fluid every 50", dict(fluid_every=50), {})],
+    "precision": [("float32", dict(dtype="float32"), {})],
+    "rotation": [("rotation off", {}, dict(rotation=False))],
+    "added_mass": [("added mass off", {}, dict(added_mass=False))],
+}
+LENGTHS = (50.0, 100.0, 200.0, 400.0)
+
+
+def spun_up(scene, seeds, args):
+    """Batched states after the spin-up (default Numerics): `js.sweep`'s beds, light fluid for
+    `args.spinup`, then one unit with the model's inertia."""
+    res = js.sweep(scene, BASE, seeds=seeds, spinup=args.spinup, duration=1.0,
+                   save_every=1.0, progress=False)
+    if res.problems():
+        raise RuntimeError(f"spin-up of {scene}: {res.problems()}")
+    return res.state
+
+
+def metrics(bag, i) -> dict:
+    return {name: float(np.asarray(getattr(bag, name))[i]) for name in METRICS}
+
+
+def run_variant(scene, numerics, initial, seeds, args, segments=1):
+    """Settle, then average in `segments` equal windows; per-window sums and the whole average.
+    Returns ({metric: [per seed]} over all windows, [per window {metric: [per seed]}], seconds,
+    last batched state)."""
+    state = cast(initial, numerics)
+    res = js.sweep(scene, numerics, seeds=seeds, duration=args.settle, save_every=1.0,
+                   initial=state, progress=False)
+    seconds, state = res.wall_time, res.state
+    window = args.average / segments
+    windows, total = [], None
+    for _ in range(segments):
+        res = js.sweep(scene, numerics, seeds=seeds, duration=window, save_every=1.0,
+                       initial=state, progress=False)
+        seconds += res.wall_time
+        if res.problems():
+            raise RuntimeError(f"{numerics} {scene}: {res.problems()}")
+        state = res.state
+        windows.append(res.sums)
+        total = res.sums if total is None else jax.tree.map(np.add, total, res.sums)
+    scene_b = _stack([scene.replace(theta=float(scene.theta))] * len(seeds))
+    per_window = [_batch_bagnold(_batch_profiles(s, scene_b), scene_b) for s in windows]
+    whole = _batch_bagnold(_batch_profiles(total, scene_b), scene_b)
+    values = {m: [metrics(whole, i)[m] for i in range(len(seeds))] for m in METRICS}
+    windows = [{m: [metrics(b, i)[m] for i in range(len(seeds))] for m in METRICS}
+               for b in per_window]
+    return values, windows, seconds, state
+
+
+def cost(scene, numerics, state, probe) -> dict:
+    """Particle-steps/s and wall seconds per time unit of a warm run of `probe` units."""
+    start = cast(member(state, 0), numerics)
+    js.simulate(scene, start, 0.25 * probe, numerics, progress=False)  # compiles
+    sol = js.simulate(scene, start, probe, numerics, progress=False)
+    return dict(particle_steps_per_second=sol.particle_steps_per_second,
+                seconds_per_unit=sol.wall_time / probe, dt=sol.dt,
+                particles=start.particles.count)
+
+
+def paired_error(values, reference) -> dict:
+    """Mean over seeds of (variant − reference) with the standard error of the differences."""
+    out = {}
+    for m in METRICS:
+        v, r = np.asarray(values[m]), np.asarray(reference[m])
+        d = v - r
+        scale = 1.0 if m in ABSOLUTE else abs(np.mean(r))
+        se = np.std(d, ddof=1) / math.sqrt(d.size) if d.size > 1 else float("nan")
+        out[m] = dict(error=float(np.mean(d) / scale), error_se=float(se / scale),
+                      mean=float(np.mean(v)), seed_std=float(np.std(v, ddof=1) / scale)
+                      if v.size > 1 else float("nan"))
+    return out
+
+
+def unpaired_error(values, reference) -> dict:
+    out = {}
+    for m in METRICS:
+        v, r = np.asarray(values[m]), np.asarray(reference[m])
+        scale = 1.0 if m in ABSOLUTE else abs(np.mean(r))
+        se = math.sqrt(np.var(v, ddof=1) / v.size + np.var(r, ddof=1) / r.size)
+        out[m] = dict(error=float((np.mean(v) - np.mean(r)) / scale), error_se=float(se / scale),
+                      mean=float(np.mean(v)), seed_std=float(np.std(v, ddof=1) / scale))
+    return out
+
+
+def averaging_scatter(windows, reference) -> list[dict]:
+    """Scatter of window means (windows of 1, 2, 4… segments, every seed) around the mean of
+    the whole reference: the error one average of that length carries."""
+    rows, k = [], 1
+    while k <= len(windows):
+        groups = [windows[j:j + k] for j in range(0, len(windows) - k + 1, k)]
+        row = {}
+        for m in METRICS:
+            # a k-segment window's value ≈ the mean of its segments' values (equal sample counts)
+            means = np.concatenate([np.mean([g[m] for g in grp], axis=0) for grp in groups])
+            scale = 1.0 if m in ABSOLUTE else abs(np.mean(reference[m]))
+            row[m] = dict(error=0.0, error_se=float(np.std(means, ddof=1) / scale),
+                          windows=int(means.size))
+        rows.append(dict(k=k, metrics=row))
+        k *= 2
+    return rows
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--regimes", default=",".join(REGIMES))
+    parser.add_argument("--knobs", default=",".join(list(KNOBS) + ["length", "averaging"]))
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--spinup", type=float, default=10.0)
+    parser.add_argument("--settle", type=float, default=2.0)
+    parser.add_argument("--average", type=float, default=10.0)
+    parser.add_argument("--segment", type=float, default=2.5)
+    parser.add_argument("--probe", type=float, default=1.0)
+    parser.add_argument("--lengths", default=",".join(f"{x:g}" for x in LENGTHS))
+    parser.add_argument("--reference-from", default=None,
+                        help="JSON of an earlier run: reuse its reference (same seeds and sizes)")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, to check the script")
+    parser.add_argument("--plot", default=None, help="only redraw the figure of this JSON")
+    parser.add_argument("--out", default=str(ROOT / "results"))
+    args = parser.parse_args()
+    if args.plot:
+        plot(json.loads(Path(args.plot).read_text()), Path(args.plot).stem)
+        return
+    if args.quick:
+        args.spinup, args.settle, args.average, args.segment, args.probe = 0.2, 0.1, 0.2, 0.1, 0.1
+        args.lengths = "10,20"
+    seeds = list(range(args.seeds))
+    knobs = args.knobs.split(",")
+    for regime in args.regimes.split(","):
+        setup = dict(REGIMES[regime])
+        if args.quick:
+            setup.update(length=10.0, bed_layers=3)
+        scene = js.presets.get(regime, **setup)
+        reference_numerics = BASE.replace(**REFERENCE)
+        tic = time.perf_counter()
+        initial = spun_up(scene, seeds, args)
+        spin_seconds = time.perf_counter() - tic
+        segments = max(1, round(args.average / args.segment))
+        earlier = None
+        if args.reference_from:
+            earlier = json.loads(Path(args.reference_from).read_text())
+            ref_values, windows = earlier["reference"]["values"], None
+            ref_cost = earlier["reference"]["cost"]
+        else:
+            ref_values, windows, seconds, last = run_variant(scene, reference_numerics, initial,
+                                                             seeds, args, segments)
+            ref_cost = cost(scene, reference_numerics, last, args.probe)
+        print(f"{regime}: reference {ref_values} ({ref_cost['seconds_per_unit']:.2f} s/unit)",
+              flush=True)
+        out = dict(regime=regime, scene=setup, seeds=seeds, reference_numerics=REFERENCE,
+                   protocol=dict(spinup=args.spinup, settle=args.settle, average=args.average,
+                                 segment=args.segment, probe=args.probe),
+                   spinup_seconds=spin_seconds,
+                   reference=dict(values=ref_values, cost=ref_cost), variants=[],
+                   machine=machine())
+        for knob in knobs:
+            if knob in KNOBS:
+                for label, num_changes, scene_changes in KNOBS[knob]:
+                    if knob == "added_mass" and float(scene.s) < 100:
+                        continue  # the issue asks it at s = 2000 only
+                    run_knob(out, knob, label, scene.replace(**scene_changes),
+                             reference_numerics.replace(**num_changes), initial, seeds, args,
+                             ref_values)
+            elif knob == "presets":
+                for name in NUMERICS_PRESETS:
+                    run_knob(out, "presets", name, scene, js.Numerics.preset(name), initial,
+                             seeds, args, ref_values)
+            elif knob == "length":
+                run_lengths(out, scene, seeds, args)
+            elif knob == "averaging" and windows is not None:
+                for row in averaging_scatter(windows, ref_values):
+                    span = row["k"] * args.average / segments
+                    out["variants"].append(dict(
+                        knob="averaging", label=f"average {span:g}", metrics=row["metrics"],
+                        cost=dict(ref_cost, seconds=ref_cost["seconds_per_unit"] * span)))
+            elif knob != "averaging":
+                raise SystemExit(f"unknown knob {knob!r}")
+        if earlier is not None:  # keep the earlier variants that were not rerun
+            rerun = {(v["knob"], v["label"]) for v in out["variants"]}
+            out["variants"] = [v for v in earlier["variants"]
+                               if (v["knob"], v["label"]) not in rerun] + out["variants"]
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+        path = Path(args.out) / f"tradeoff-{regime}-{stamp}{'-quick' if args.quick else ''}.json"
+        path.write_text(json.dumps(out, indent=1))
+        print(f"wrote {path}", flush=True)
+        plot(out, path.stem if args.quick else f"tradeoff_{regime}")
+
+
+def run_knob(out, knob, label, scene, numerics, initial, seeds, args, ref_values):
+    values, _, seconds, last = run_variant(scene, numerics, initial, seeds, args)
+    row = dict(knob=knob, label=label, metrics=paired_error(values, ref_values),
+               values=values, run_seconds=seconds, cost=cost(scene, numerics, last, args.probe))
+    out["variants"].append(row)
+    report(row)
+
+
+def run_lengths(out, scene, seeds, args):
+    """Default Numerics at each L, each spun up on its own bed; errors against the longest."""
+    rows = []
+    for length in [float(x) for x in args.lengths.split(",")]:
+        sc = scene.replace(length=length)
+        initial = spun_up(sc, seeds, args)
+        values, _, seconds, last = run_variant(sc, BASE, initial, seeds, args)
+        rows.append(dict(knob="length", label=f"L = {length:g} d", values=values,
+                         run_seconds=seconds, cost=cost(sc, BASE, last, args.probe)))
+    for row in rows:
+        row["metrics"] = unpaired_error(row["values"], rows[-1]["values"])
+        out["variants"].append(row)
+        report(row)
+
+
+def report(row):
+    errs = ", ".join(f"{m} {100 * e['error']:+.1f}±{100 * e['error_se']:.1f} %"
+                     if m not in ABSOLUTE else f"{m} {e['error']:+.3f}±{e['error_se']:.3f} d"
+                     for m, e in row["metrics"].items())
+    print(f"  {row['knob']:11s} {row['label']:16s} {row['cost']['seconds_per_unit']:7.2f} s/unit "
+          f"{row['cost']['particle_steps_per_second']:.3g} p-s/s | {errs}", flush=True)
+
+
+def machine() -> dict:
+    import platform
+    return dict(platform=platform.platform(), cpus=__import__("os").cpu_count(),
+                python=platform.python_version(), jax=jax.__version__, jaxsed=js.__version__,
+                device=str(jax.devices()[0]))
+
+
+def plot(out: dict, stem: str):
+    """|error| against wall seconds per time unit, one panel per metric, one colour per knob;
+    error bars are 2 standard errors; the grey band is the reference's own seed scatter."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(METRICS), figsize=(4.2 * len(METRICS), 4.0),
+                             constrained_layout=True)
+    knobs = sorted({v["knob"] for v in out["variants"]})
+    colours = dict(zip(knobs, plt.cm.tab10.colors))
+    for ax, m in zip(axes, METRICS):
+        for v in out["variants"]:
+            e = v["metrics"][m]
+            x = v["cost"]["seconds_per_unit"] if v["knob"] != "averaging" else \
+                v["cost"]["seconds"]
+            y = abs(e["error"]) if v["knob"] != "averaging" else e["error_se"]
+            ax.errorbar(x, max(y, 1e-5), yerr=2 * e["error_se"] if v["knob"] != "averaging"
+                        else None, fmt="o", color=colours[v["knob"]], ms=5, capsize=2)
+            ax.annotate(v["label"], (x, max(y, 1e-5)), fontsize=6, xytext=(3, 3),
+                        textcoords="offset points")
+        ax.axvline(out["reference"]["cost"]["seconds_per_unit"], color="k", lw=0.8, ls=":")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("wall s per time unit (averaging: s per window)")
+        ax.set_ylabel(f"|error of {m}|" + (" (d)" if m in ABSOLUTE else " (relative)"))
+        ax.set_title(m)
+    handles = [plt.Line2D([], [], marker="o", ls="", color=colours[k]) for k in knobs]
+    fig.legend(handles, knobs, loc="outside right upper", fontsize=8)
+    fig.suptitle(f"{out['regime']}: error against cost (dotted: the reference's cost; "
+                 "bars: ±2 standard errors over seeds)", fontsize=9)
+    path = (ROOT.parent / "docs" / "figures" / f"{stem}.png") if not stem.endswith("quick") \
+        else Path(out.get("_dir", "/tmp")) / f"{stem}.png"
+    fig.savefig(path, dpi=120)
+    print(f"wrote {path}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

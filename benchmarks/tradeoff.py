@@ -74,7 +74,7 @@ def spun_up(scene, seeds, args):
     `args.spinup`, then one unit with the model's inertia."""
     res = js.sweep(scene, BASE, seeds=seeds, spinup=args.spinup, duration=1.0,
                    save_every=1.0, progress=False)
-    if res.problems():
+    if np.any(res.status):
         raise RuntimeError(f"spin-up of {scene}: {res.problems()}")
     return res.state
 
@@ -84,21 +84,20 @@ def metrics(bag, i) -> dict:
 
 
 def run_variant(scene, numerics, initial, seeds, args, segments=1):
-    """Settle, then average in `segments` equal windows; per-window sums and the whole average.
-    Returns ({metric: [per seed]} over all windows, [per window {metric: [per seed]}], seconds,
-    last batched state)."""
+    """Settle, then average in `segments` equal windows. Returns ({metric: [per seed]} over all
+    windows, [per window {metric: [per seed]}], seconds, last batched state, the problems
+    `js.sweep` reported: a member whose transport died or went unstable is kept as a result)."""
     state = cast(initial, numerics)
     res = js.sweep(scene, numerics, seeds=seeds, duration=args.settle, save_every=1.0,
                    initial=state, progress=False)
-    seconds, state = res.wall_time, res.state
+    seconds, state, problems = res.wall_time, res.state, list(res.problems())
     window = args.average / segments
     windows, total = [], None
     for _ in range(segments):
         res = js.sweep(scene, numerics, seeds=seeds, duration=window, save_every=1.0,
                        initial=state, progress=False)
         seconds += res.wall_time
-        if res.problems():
-            raise RuntimeError(f"{numerics} {scene}: {res.problems()}")
+        problems += [p for p in res.problems() if p not in problems]  # dead or unstable: a result
         state = res.state
         windows.append(res.sums)
         total = res.sums if total is None else jax.tree.map(np.add, total, res.sums)
@@ -108,7 +107,7 @@ def run_variant(scene, numerics, initial, seeds, args, segments=1):
     values = {m: [metrics(whole, i)[m] for i in range(len(seeds))] for m in METRICS}
     windows = [{m: [metrics(b, i)[m] for i in range(len(seeds))] for m in METRICS}
                for b in per_window]
-    return values, windows, seconds, state
+    return values, windows, seconds, state, problems
 
 
 def cost(scene, numerics, state, probe) -> dict:
@@ -175,8 +174,12 @@ def main():
     parser.add_argument("--segment", type=float, default=2.5)
     parser.add_argument("--probe", type=float, default=1.0)
     parser.add_argument("--lengths", default=",".join(f"{x:g}" for x in LENGTHS))
-    parser.add_argument("--reference-from", default=None,
-                        help="JSON of an earlier run: reuse its reference (same seeds and sizes)")
+    parser.add_argument("--resume", default=None,
+                        help="JSON of an earlier run of one regime: keep its reference and "
+                             "variants, run the knobs it lacks, write back to it")
+    parser.add_argument("--costs-only", action="store_true",
+                        help="with --resume: measure every variant's cost again (alone on the "
+                             "machine) without rerunning the errors")
     parser.add_argument("--quick", action="store_true", help="tiny sizes, to check the script")
     parser.add_argument("--plot", default=None, help="only redraw the figure of this JSON")
     parser.add_argument("--out", default=str(ROOT / "results"))
@@ -187,73 +190,133 @@ def main():
     if args.quick:
         args.spinup, args.settle, args.average, args.segment, args.probe = 0.2, 0.1, 0.2, 0.1, 0.1
         args.lengths = "10,20"
-    seeds = list(range(args.seeds))
-    knobs = args.knobs.split(",")
+    if args.resume:
+        earlier = json.loads(Path(args.resume).read_text())
+        args.regimes = earlier["regime"]
+        for name, value in earlier["protocol"].items():
+            setattr(args, name, value)
     for regime in args.regimes.split(","):
-        setup = dict(REGIMES[regime])
-        if args.quick:
-            setup.update(length=10.0, bed_layers=3)
-        scene = js.presets.get(regime, **setup)
-        reference_numerics = BASE.replace(**REFERENCE)
-        tic = time.perf_counter()
-        initial = spun_up(scene, seeds, args)
-        spin_seconds = time.perf_counter() - tic
-        segments = max(1, round(args.average / args.segment))
-        earlier = None
-        if args.reference_from:
-            earlier = json.loads(Path(args.reference_from).read_text())
-            ref_values, windows = earlier["reference"]["values"], None
-            ref_cost = earlier["reference"]["cost"]
+        if args.resume:
+            path, out = Path(args.resume), earlier
         else:
-            ref_values, windows, seconds, last = run_variant(scene, reference_numerics, initial,
-                                                             seeds, args, segments)
-            ref_cost = cost(scene, reference_numerics, last, args.probe)
-        print(f"{regime}: reference {ref_values} ({ref_cost['seconds_per_unit']:.2f} s/unit)",
-              flush=True)
+            stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+            path = Path(args.out) / (f"tradeoff-{regime}-{stamp}"
+                                     f"{'-quick' if args.quick else ''}.json")
+            out = None
+        if args.costs_only:
+            measure_costs(out, path, args)
+        else:
+            run_regime(regime, out, path, args)
+        plot(out if out is not None else json.loads(path.read_text()),
+             path.stem if args.quick else f"tradeoff_{regime}")
+
+
+def save(out: dict, path: Path):
+    """Write the results so far (after every variant: a crash keeps what was measured)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(out, indent=1))
+    tmp.replace(path)
+
+
+def regime_scene(regime: str, setup: dict):
+    return js.presets.get(regime, **setup)
+
+
+def run_regime(regime: str, out: dict | None, path: Path, args):
+    seeds = list(range(args.seeds)) if out is None else out["seeds"]
+    setup = dict(REGIMES[regime]) if out is None else out["scene"]
+    if args.quick:
+        setup.update(length=10.0, bed_layers=3)
+    scene = regime_scene(regime, setup)
+    reference_numerics = BASE.replace(**REFERENCE)
+    tic = time.perf_counter()
+    initial = spun_up(scene, seeds, args)
+    spin_seconds = time.perf_counter() - tic
+    segments = max(1, round(args.average / args.segment))
+    windows = None
+    if out is None:
+        ref_values, windows, seconds, last, problems = run_variant(
+            scene, reference_numerics, initial, seeds, args, segments)
+        ref_cost = cost(scene, reference_numerics, last, args.probe)
         out = dict(regime=regime, scene=setup, seeds=seeds, reference_numerics=REFERENCE,
                    protocol=dict(spinup=args.spinup, settle=args.settle, average=args.average,
                                  segment=args.segment, probe=args.probe),
                    spinup_seconds=spin_seconds,
-                   reference=dict(values=ref_values, cost=ref_cost), variants=[],
-                   machine=machine())
-        for knob in knobs:
-            if knob in KNOBS:
-                for label, num_changes, scene_changes in KNOBS[knob]:
-                    if knob == "added_mass" and float(scene.s) < 100:
-                        continue  # the issue asks it at s = 2000 only
-                    run_knob(out, knob, label, scene.replace(**scene_changes),
-                             reference_numerics.replace(**num_changes), initial, seeds, args,
-                             ref_values)
-            elif knob == "presets":
-                for name in NUMERICS_PRESETS:
-                    run_knob(out, "presets", name, scene, js.Numerics.preset(name), initial,
-                             seeds, args, ref_values)
-            elif knob == "length":
+                   reference=dict(values=ref_values, cost=ref_cost, problems=problems,
+                                  run_seconds=seconds), variants=[], machine=machine())
+        save(out, path)
+    ref_values, ref_cost = out["reference"]["values"], out["reference"]["cost"]
+    print(f"{regime}: reference {ref_values} ({ref_cost['seconds_per_unit']:.2f} s/unit) "
+          f"{out['reference'].get('problems') or ''}", flush=True)
+    done = {(v["knob"], v["label"]) for v in out["variants"]}
+    for knob in args.knobs.split(","):
+        if knob in KNOBS:
+            for label, num_changes, scene_changes in KNOBS[knob]:
+                if (knob == "added_mass" and float(scene.s) < 100) or (knob, label) in done:
+                    continue  # the issue asks for added mass off at s = 2000 only
+                run_knob(out, knob, label, scene.replace(**scene_changes),
+                         reference_numerics.replace(**num_changes), initial, seeds, args)
+                save(out, path)
+        elif knob == "presets":
+            for name in NUMERICS_PRESETS:
+                out["variants"] = [v for v in out["variants"]
+                                   if (v["knob"], v["label"]) != ("presets", name)]
+                run_knob(out, "presets", name, scene, js.Numerics.preset(name), initial,
+                         seeds, args)
+                save(out, path)
+        elif knob == "length":
+            if not any(v["knob"] == "length" for v in out["variants"]):
                 run_lengths(out, scene, seeds, args)
-            elif knob == "averaging" and windows is not None:
+                save(out, path)
+        elif knob == "averaging":
+            if windows is not None:
                 for row in averaging_scatter(windows, ref_values):
                     span = row["k"] * args.average / segments
                     out["variants"].append(dict(
                         knob="averaging", label=f"average {span:g}", metrics=row["metrics"],
                         cost=dict(ref_cost, seconds=ref_cost["seconds_per_unit"] * span)))
-            elif knob != "averaging":
-                raise SystemExit(f"unknown knob {knob!r}")
-        if earlier is not None:  # keep the earlier variants that were not rerun
-            rerun = {(v["knob"], v["label"]) for v in out["variants"]}
-            out["variants"] = [v for v in earlier["variants"]
-                               if (v["knob"], v["label"]) not in rerun] + out["variants"]
-        Path(args.out).mkdir(parents=True, exist_ok=True)
-        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-        path = Path(args.out) / f"tradeoff-{regime}-{stamp}{'-quick' if args.quick else ''}.json"
-        path.write_text(json.dumps(out, indent=1))
-        print(f"wrote {path}", flush=True)
-        plot(out, path.stem if args.quick else f"tradeoff_{regime}")
+                save(out, path)
+        else:
+            raise SystemExit(f"unknown knob {knob!r}")
+    print(f"wrote {path}", flush=True)
 
 
-def run_knob(out, knob, label, scene, numerics, initial, seeds, args, ref_values):
-    values, _, seconds, last = run_variant(scene, numerics, initial, seeds, args)
-    row = dict(knob=knob, label=label, metrics=paired_error(values, ref_values),
-               values=values, run_seconds=seconds, cost=cost(scene, numerics, last, args.probe))
+def measure_costs(out: dict, path: Path, args):
+    """Every variant's warm cost again, from one seed's spun-up state (errors unchanged)."""
+    scene = regime_scene(out["regime"], out["scene"])
+    reference_numerics = BASE.replace(**REFERENCE)
+    initial = spun_up(scene, [0], args)
+    out["reference"]["cost"] = cost(scene, reference_numerics, initial, args.probe)
+    options = {(k, label): (num, sc) for k, rows in KNOBS.items() for label, num, sc in rows}
+    states = {}
+    for v in out["variants"]:
+        key = (v["knob"], v["label"])
+        if key in options:
+            num, sc = options[key]
+            v["cost"] = cost(scene.replace(**sc), reference_numerics.replace(**num), initial,
+                             args.probe)
+        elif v["knob"] == "presets":
+            v["cost"] = cost(scene, js.Numerics.preset(v["label"]), initial, args.probe)
+        elif v["knob"] == "length":
+            length = float(v["label"].split("=")[1].split()[0])
+            sc = scene.replace(length=length)
+            states[length] = states.get(length) or spun_up(sc, [0], args)
+            v["cost"] = cost(sc, BASE, states[length], args.probe)
+        elif v["knob"] == "averaging":
+            span = v["cost"]["seconds"] / v["cost"]["seconds_per_unit"]
+            v["cost"] = dict(out["reference"]["cost"],
+                             seconds=out["reference"]["cost"]["seconds_per_unit"] * span)
+        v["cost"]["remeasured"] = True
+        report(v)
+        save(out, path)
+
+
+def run_knob(out, knob, label, scene, numerics, initial, seeds, args):
+    values, _, seconds, last, problems = run_variant(scene, numerics, initial, seeds, args)
+    row = dict(knob=knob, label=label, metrics=paired_error(values, out["reference"]["values"]),
+               values=values, run_seconds=seconds, problems=problems,
+               cost=cost(scene, numerics, last, args.probe))
     out["variants"].append(row)
     report(row)
 
@@ -264,9 +327,10 @@ def run_lengths(out, scene, seeds, args):
     for length in [float(x) for x in args.lengths.split(",")]:
         sc = scene.replace(length=length)
         initial = spun_up(sc, seeds, args)
-        values, _, seconds, last = run_variant(sc, BASE, initial, seeds, args)
+        values, _, seconds, last, problems = run_variant(sc, BASE, initial, seeds, args)
         rows.append(dict(knob="length", label=f"L = {length:g} d", values=values,
-                         run_seconds=seconds, cost=cost(sc, BASE, last, args.probe)))
+                         run_seconds=seconds, problems=problems,
+                         cost=cost(sc, BASE, last, args.probe)))
     for row in rows:
         row["metrics"] = unpaired_error(row["values"], rows[-1]["values"])
         out["variants"].append(row)
@@ -278,7 +342,8 @@ def report(row):
                      if m not in ABSOLUTE else f"{m} {e['error']:+.3f}±{e['error_se']:.3f} d"
                      for m, e in row["metrics"].items())
     print(f"  {row['knob']:11s} {row['label']:16s} {row['cost']['seconds_per_unit']:7.2f} s/unit "
-          f"{row['cost']['particle_steps_per_second']:.3g} p-s/s | {errs}", flush=True)
+          f"{row['cost']['particle_steps_per_second']:.3g} p-s/s | {errs} "
+          f"{'; '.join(row.get('problems') or [])}", flush=True)
 
 
 def machine() -> dict:

@@ -176,13 +176,17 @@ def batch_states(scenes: Sequence[Scene], numerics: Numerics, seeds: Sequence[in
     return _stack(_equal_shapes(out, numerics, (int(needed[0]), int(needed[1]))))
 
 
+def common_bins(scene: Scene, numerics: Numerics, states: Sequence[SimState]) -> FluidGrid:
+    """The profile bins that cover the bed of every state (and of every process's states)."""
+    grids = [new_sums(scene, numerics, s).bins for s in states]
+    uniform, top = agree_max([max(g.n_uniform for g in grids), max(g.top for g in grids)])
+    return FluidGrid.covering(numerics.profile_dz, int(uniform) * numerics.profile_dz,
+                              float(top))
+
+
 def _common_bins(scene: Scene, numerics: Numerics, state: SimState) -> ProfileSums:
     """Empty batched sums on the bins that cover every member's bed."""
-    grids = [new_sums(scene, numerics, member(state, i)).bins
-             for i in range(state.t.shape[0])]
-    uniform, top = agree_max([max(g.n_uniform for g in grids), max(g.top for g in grids)])
-    bins = FluidGrid.covering(numerics.profile_dz, int(uniform) * numerics.profile_dz,
-                              float(top))
+    bins = common_bins(scene, numerics, [member(state, i) for i in range(state.t.shape[0])])
     one = new_sums(scene, numerics, member(state, 0), bins)
     return jax.tree.map(lambda a: jnp.broadcast_to(a, (state.t.shape[0],) + a.shape), one)
 

@@ -151,6 +151,8 @@ def diagnostic_and_gradient(scene: Scene, numerics: Numerics, state: SimState, h
 
 def _evaluate(scene, numerics, states, horizon, wrt, of, gradient, deltas=None):
     """Value (and gradient) per state; `deltas` {name: Δ} shifts the parameters."""
+    from .batch import common_bins
+
     p0 = states[0].particles
     dt = time_step(scene, numerics, float(jnp.min(p0.diameter)))
     n_steps = max(1, int(round(horizon / dt)))
@@ -161,10 +163,13 @@ def _evaluate(scene, numerics, states, horizon, wrt, of, gradient, deltas=None):
     shift = {} if deltas is None else deltas
     params = {n: jnp.asarray(getattr(scene_arr, n)) + shift.get(n, 0.0) for n in wrt}
     values, grads = [], {n: [] for n in wrt}
+    # one program for every state of equal shapes: common bins and one sphere-window size
+    bins = common_bins(scene, numerics, states)
+    max_diameter = max(float(jnp.max(s.particles.diameter)) for s in states)
     for state in states:
-        sums = new_sums(scene, numerics, state)
+        sums = new_sums(scene, numerics, state, bins)
         args = (params, scene_arr, numerics, state, jnp.asarray(dt, numerics.dtype), n_steps,
-                sums, of, float(jnp.max(state.particles.diameter)))
+                sums, of, max_diameter)
         # one compiled program serves the gradients and the finite differences
         (value, error), g = _grad(*args)
         if gradient:
@@ -205,15 +210,15 @@ def sensitivity(scene: Scene, numerics: Numerics | None = None, wrt=("theta",), 
                 spinup: float = 5.0, fd_step: float = 0.02, tolerance: float = 0.1
                 ) -> Sensitivity:
     """d(of)/d(wrt) through the simulation over `horizon` (in sqrt(d/g̃)), averaged over
-    `seeds` (one transport state per seed: `js.init` then `spinup` of `js.simulate`, or the
-    given `states`).
+    `seeds` (one transport state per seed: the beds of `js.sweep` run for `spinup` with the
+    model's fluid inertia, or the given `states`). The states share their shapes (neighbour
+    table, fluid window, profile bins), so each horizon compiles one program for all of them.
 
     With `horizons` (increasing), each is measured against a central finite difference of the
     seeds' mean diagnostic with relative step `fd_step`; the result is the gradient at the
     longest horizon whose every shorter horizon agreed too (|AD − FD| ≤ tolerance·|FD| + 2 σ
     of the difference)."""
-    from .bed import init
-    from .simulate import simulate
+    from .batch import _equal_shapes, batch_states, member, sweep
 
     numerics = Numerics() if numerics is None else numerics
     wrt = _check_wrt(wrt)
@@ -221,10 +226,13 @@ def sensitivity(scene: Scene, numerics: Numerics | None = None, wrt=("theta",), 
     measured = sorted({float(h) for h in (horizons if horizons is not None else [horizon])})
     if not measured or measured[0] <= 0 or not all(map(math.isfinite, measured)):
         raise ValueError(f"sensitivity: horizons must be finite and > 0, got {measured!r}")
-    if states is None:
-        states = [simulate(scene, init(scene, numerics, seed=int(s)), spinup, numerics,
-                           average=0, progress=False).state for s in seeds]
-    states = list(states)
+    if states is None:  # js.sweep's beds: every seed on the same shapes, one compiled program
+        states = batch_states([scene] * len(seeds), numerics, [int(s) for s in seeds])
+        if spinup > 0:
+            states = sweep(scene, numerics, seeds=seeds, duration=spinup, save_every=None,
+                           progress=False, initial=states, vectorize=False).state
+        states = [member(states, i) for i in range(len(seeds))]
+    states = _equal_shapes(list(states), numerics)
     table = []
     for h in measured:
         values, grads, n_steps = _evaluate(scene, numerics, states, h, wrt, of, gradient=True)

@@ -33,6 +33,20 @@ def test_gradient_equals_central_differences(moving_bed, of):
         assert grad[name] == pytest.approx(fd, rel=0.01), (of, name, grad[name], fd)
 
 
+def test_seeds_share_one_program_and_the_horizon_is_checked():
+    """js.sensitivity end to end: the seeds' states share their shapes, so one gradient
+    program serves every seed and both finite differences; the short horizon agrees."""
+    from jaxsed.sensitivity import _grad
+
+    _grad._cached.clear_cache()
+    sens = js.sensitivity(SCENE, NUMERICS, wrt=("theta",), of="Q", horizons=[0.01],
+                          seeds=(0, 1), spinup=0.2)
+    assert _grad._cached._cache_size() == 1
+    assert sens.trusted and sens.horizon == 0.01 and len(sens.table) == 1
+    row = sens.table[0]
+    assert row["grad_theta"] == pytest.approx(row["fd_theta"], rel=0.02), row
+
+
 def test_bad_arguments_are_named():
     with pytest.raises(ValueError, match="wrt"):
         js.sensitivity(SCENE, NUMERICS, wrt=("nonsense",), states=[None])

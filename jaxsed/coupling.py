@@ -3,12 +3,12 @@
 Grains feel, at their centre height z_n, the frozen fluid of the last update:
 
     drag      F_d = c_n u_r,  u_r = u_x(z_n) x̂ − v_n,  c_n = (π/8) ρ_f d_n² (sqrt(C_∞|u_r|) + sqrt(R_d ν/d_n))²
-    F_A       = V_n ∂τ_f/∂z (z_n) x̂                                       (4.2)
+    F_A       = ∫_sphere ∂τ_f/∂z dV x̂   (4.2 over the grain's volume, not at its centre)
     added mass: (m_n + C_m ρ_f V_n) dv/dt = … + C_m ρ_f V_n ∂u_x/∂t (z_n) x̂   (4.4; the mass is in
               StepConstants.inv_mass)
 
 with u_x linearly interpolated between the wall (u = 0), the cell centres and the top face, and
-∂τ_f/∂z constant in each cell. Every `Numerics.fluid_every` steps the fluid is advanced by one
+τ_f linear in each cell. Every `Numerics.fluid_every` steps the fluid is advanced by one
 implicit step (5.5) of Δt_f = fluid_every · Δt with the drag density of the grains at that instant
 (glued grains included), implicit in the change of u:
 
@@ -96,13 +96,44 @@ def _slip_and_drag(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter):
     return cell, lower, weight, slip, c
 
 
+def stress_force(grid: FluidGrid, tau, z, radius):
+    """F_A of (4.2) taken over the grain's volume: ∫_sphere ∂τ_f/∂z dV = 2π ∫_{z−R}^{z+R}
+    (z' − z) τ_f(z') dz' (by parts; τ_f linear in each cell between its face values, so exactly
+    Σ_k V_nk ∂τ_f/∂z|_k). The fluid's momentum equation (5.1) sees the grains through φ by
+    sphere–slab overlap; with F_A at the centre instead, the mixture gained 1.6 % of τ L per
+    unit time (docs/model-notes.md Sec. 9). Prefix integrals of τ̃ = τ_f − τ_f(top) and z τ̃
+    at the faces, in float64 whatever the run's precision: the end-point values are ≈ z τ, and
+    their difference ≈ R³ ∂τ/∂z."""
+    f64 = jnp.float64
+    faces = jnp.asarray(grid.faces, f64)
+    t = tau.astype(f64) - tau[-1].astype(f64)
+    dz = jnp.asarray(np.diff(grid.faces), f64)
+    slope = jnp.diff(t) / dz
+    lo, t_lo = faces[:-1], t[:-1]
+    zero = jnp.zeros((1,), f64)
+    p0 = jnp.concatenate([zero, jnp.cumsum(t_lo * dz + 0.5 * slope * dz**2)])
+    p1 = jnp.concatenate([zero, jnp.cumsum(lo * t_lo * dz + 0.5 * (lo * slope + t_lo) * dz**2
+                                           + slope * dz**3 / 3.0)])
+
+    def moments(y):  # (∫_0^y τ̃, ∫_0^y z' τ̃)
+        k = grid.cell_of(y)
+        f, tk, gk, xi = faces[k], t[k], slope[k], y - faces[k]
+        return (p0[k] + tk * xi + 0.5 * gk * xi**2,
+                p1[k] + f * tk * xi + 0.5 * (f * gk + tk) * xi**2 + gk * xi**3 / 3.0)
+
+    z64, r64 = z.astype(f64), radius.astype(f64)
+    a0, a1 = moments(jnp.maximum(z64 - r64, 0.0))
+    b0, b1 = moments(z64 + r64)
+    return (2.0 * jnp.pi * ((b1 - a1) - z64 * (b0 - a0))).astype(z.dtype)
+
+
 def fluid_forces(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter, volume):
-    """(F_x, F_z) of the fluid on each grain at height z moving at (vx, vz): drag, F_A and the
-    fluid-acceleration part of the added-mass force."""
+    """(F_x, F_z) of the fluid on each grain at height z moving at (vx, vz): drag, F_A (over
+    the grain's volume, `stress_force`) and the fluid-acceleration part of the added-mass
+    force."""
     grid = column.grid
-    cell, lower, weight, slip, c = _slip_and_drag(ff, column, z, vx, vz, diameter)
-    dtau_dz = jnp.diff(column.tau) / jnp.asarray(np.diff(grid.faces), z.dtype)
-    fx = c * slip + volume * dtau_dz[cell]
+    _, lower, weight, slip, c = _slip_and_drag(ff, column, z, vx, vz, diameter)
+    fx = c * slip + stress_force(grid, column.tau, z, 0.5 * diameter)
     if ff.added_mass is not None:
         fx = fx + ff.added_mass * volume * _interpolate(grid, column.du_dt, lower, weight)
     return fx, -c * vz

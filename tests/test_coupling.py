@@ -1,6 +1,7 @@
 """Grains in the fluid column (MODEL.md 4, 5): settling, added mass, the log profile over a static
 bed, the pure column, and the grid that grows when a grain reaches its top."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -132,15 +133,53 @@ def test_init_builds_a_bed_under_a_relaxed_column():
     assert np.all(np.diff(u[z > surface]) > 0)
 
 
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_stress_force_is_the_volume_integral_of_the_stress_gradient(dtype):
+    """F_A = Σ_k V_nk ∂τ_f/∂z|_k (τ_f linear in each cell) for grains anywhere on a stretched
+    grid, polydisperse, in the uniform part and high in the stretched part; a linear τ_f gives
+    V ∂τ_f/∂z."""
+    import jax.numpy as jnp
+
+    from jaxsed.coupling import stress_force
+    from jaxsed.fields import grid_fields
+    from jaxsed.fluid import FluidGrid
+
+    grid = FluidGrid.covering(0.05, 15.0, 400.0)
+    faces = grid.faces
+    rng = np.random.default_rng(3)
+    tau = 0.1 * np.tanh((faces - 12.0) / 1.5) + 0.1 + 0.01 * rng.normal(size=faces.size)
+    z = np.concatenate([rng.uniform(0.6, 20.0, 30), rng.uniform(20.0, 380.0, 10)])
+    radius = rng.uniform(0.4, 0.6, z.size)
+    got = np.asarray(stress_force(grid, jnp.asarray(tau, dtype), jnp.asarray(z, dtype),
+                                  jnp.asarray(radius, dtype)), float)
+    volume = 4 / 3 * np.pi * radius**3
+    share = np.asarray(jax.vmap(lambda zz, rr, vv: grid_fields(  # V_nk / Δz_k per grain
+        jnp.asarray(faces), zz[None], rr[None], vv[None, None], 1.0, 400)[0])(
+        jnp.asarray(z), jnp.asarray(radius), jnp.asarray(volume)))
+    tau32 = np.asarray(jnp.asarray(tau, dtype), float)
+    expected = share @ (np.diff(tau32))  # Σ_k (V_nk/Δz_k) Δτ_k
+    scale = np.max(volume) * np.max(np.abs(np.diff(tau32) / np.diff(faces)))
+    tol = 1e-12 if dtype == "float64" else 1e-6
+    np.testing.assert_allclose(got, expected, rtol=0, atol=tol * scale)
+    # a linear τ_f (not zero above the grains, unlike a real column: the prefix integrals reach
+    # ≈ 1e2 and cancel to 1e-3, so the float64 rounding shows at 1e-8)
+    linear = 0.003 * faces
+    got = np.asarray(stress_force(grid, jnp.asarray(linear, dtype), jnp.asarray(z, dtype),
+                                  jnp.asarray(radius, dtype)), float)
+    np.testing.assert_allclose(got, volume * 0.003, rtol=1e-7 if dtype == "float64" else 1e-5)
+
+
 def test_momentum_of_grains_and_fluid_balances_the_stress_on_the_bottom(dry_bed):
     """Over a window of transport (turbulent bedload, Θ = 0.1), the horizontal momentum of the
     fluid (∫ ρ_f u dz · L) and of the grains (Σ m_eff v_x) changes at the rate τ L minus the force
-    on the glued grains and the wall (SimState.bottom_impulse), within 3 % of τ L Δt.
+    on the glued grains and the wall (SimState.bottom_impulse), within 1 % of τ L Δt.
 
-    Measured: 2.5 % (1.9–2.0 % with added mass off, the same in every 10-unit window: a bias,
-    not noise). Before the drag of the fluid was made exact at the grain centres it was 15–18 %.
-    The issue asks for 1 %: not reached; the suspected remainder is the model's own
-    ∫ φ ρ_f ∂_t u dz (docs/model-notes.md Sec. 9)."""
+    The model's own remainder is (1 + C_m) ρ_f L ∫ φ ∂u/∂t dz (the 1-D fluid has no vertical
+    flux, and the grains' added mass feels ∂u/∂t without the fluid paying for it): measured
+    +0.36 % of τ L Δt for the first term over this window, update by update (docs/model-notes.md
+    Sec. 9). With F_A at the grain centres (MODEL.md 4.2 read literally) the budget was off by
+    2.5 % (1.9 % with added mass off), 1.6 % of it the difference between the centre value and
+    the volume integral of ∂τ_f/∂z that the fluid's overlap φ implies."""
     scene = js.Scene(s=2.65, Ga=20.0, theta=0.1, length=BED_LENGTH)
     state = js.simulate(scene, dressed(dry_bed, scene), 5.0, average=0).state  # spin-up
 
@@ -159,4 +198,4 @@ def test_momentum_of_grains_and_fluid_balances_the_stress_on_the_bottom(dry_bed)
     print(f"momentum change {change:.4f}, τLΔt − bottom impulse {driving - transmitted:.4f}, "
           f"τLΔt {driving:.3f}")
     assert transmitted == pytest.approx(driving, rel=0.25)  # most of τ reaches the bottom
-    assert change == pytest.approx(driving - transmitted, abs=0.03 * driving)
+    assert change == pytest.approx(driving - transmitted, abs=0.01 * driving)

@@ -10,7 +10,8 @@ benchmark, not a test).
 Protocol, per regime (turbulent bedload s = 2.65, Ga = 20, Θ = 0.15 ≈ 3 Θ_t; turbulent saltation
 s = 2000, Ga = 5, Θ = 0.04), per seed (3 by default):
 1. spin-up: the bed of `js.sweep` (settled, fluid relaxed at Θ, saltation kicked), `--spinup`
-   time units with a light fluid then 1 unit with the model's inertia, in the default Numerics;
+   time units with a light fluid then 1 unit with the model's inertia, in the default Numerics
+   at the reference's contact stiffness (every stiffness is spun up at its own value: `spun_up`);
 2. the reference continues from that state in float64 with Δt = t_c/100, k_n = 4 × 5000 and the
    fluid updated every step: `--settle` units to forget the change, then `--average` units
    averaged (in segments of `--segment`, for the averaging-time knob);
@@ -18,7 +19,8 @@ s = 2000, Ga = 5, Θ = 0.04), per seed (3 by default):
    same spun-up state. Its error is the mean over seeds of (variant − reference) for μ_b, Q, M
    (relative) and z_r (in d), with the standard error of those paired differences — the seeds
    share their start, so the pairing cancels most of the common noise; a difference within
-   2 standard errors is not a measured bias.
+   2 standard errors is not a measured bias. A variant of another stiffness starts from its own
+   spin-up and is compared unpaired.
    The domain-length knob compares L = 50…400 d runs of the default Numerics (each spun up on
    its own bed) with the longest one, unpaired; the averaging-time knob gives the scatter of
    the reference's window means for windows of 1, 2, 4… segments.
@@ -69,11 +71,15 @@ KNOBS = {
 LENGTHS = (50.0, 100.0, 200.0, 400.0)
 
 
-def spun_up(scene, seeds, args):
-    """Batched states after the spin-up (default Numerics): `js.sweep`'s beds, light fluid for
-    `args.spinup`, then one unit with the model's inertia."""
-    res = js.sweep(scene, BASE, seeds=seeds, spinup=args.spinup, duration=1.0,
-                   save_every=1.0, progress=False)
+def spun_up(scene, seeds, args, stiffness: float):
+    """Batched states after the spin-up (default Numerics at contact `stiffness`): `js.sweep`'s
+    beds, light fluid for `args.spinup`, then one unit with the model's inertia. A bed spun up
+    at one stiffness and run at another starts with overlaps of the wrong size: from ×1 to ×16
+    the stored elastic energy (≈ 0.1 m̄ g̃ d per contact deep in the bed) is released at once
+    and dilates the bed — measured +29 % Q over the following 12 units, an artefact. Each
+    stiffness is therefore spun up at its own value."""
+    res = js.sweep(scene, BASE.replace(stiffness=stiffness), seeds=seeds, spinup=args.spinup,
+                   duration=1.0, save_every=1.0, progress=False)
     if np.any(res.status):
         raise RuntimeError(f"spin-up of {scene}: {res.problems()}")
     return res.state
@@ -231,7 +237,7 @@ def run_regime(regime: str, out: dict | None, path: Path, args):
     scene = regime_scene(regime, setup)
     reference_numerics = BASE.replace(**REFERENCE)
     tic = time.perf_counter()
-    initial = spun_up(scene, seeds, args)
+    initial = spun_up(scene, seeds, args, reference_numerics.stiffness)
     spin_seconds = time.perf_counter() - tic
     segments = max(1, round(args.average / args.segment))
     windows = None
@@ -286,23 +292,30 @@ def measure_costs(out: dict, path: Path, args):
     """Every variant's warm cost again, from one seed's spun-up state (errors unchanged)."""
     scene = regime_scene(out["regime"], out["scene"])
     reference_numerics = BASE.replace(**REFERENCE)
-    initial = spun_up(scene, [0], args)
-    out["reference"]["cost"] = cost(scene, reference_numerics, initial, args.probe)
-    options = {(k, label): (num, sc) for k, rows in KNOBS.items() for label, num, sc in rows}
     states = {}
+
+    def start(sc, stiffness):  # one seed's spun-up state per (length, stiffness)
+        key = (float(sc.length), float(stiffness))
+        if key not in states:
+            states[key] = spun_up(sc, [0], args, stiffness)
+        return states[key]
+
+    out["reference"]["cost"] = cost(scene, reference_numerics,
+                                    start(scene, reference_numerics.stiffness), args.probe)
+    options = {(k, label): (num, sc) for k, rows in KNOBS.items() for label, num, sc in rows}
     for v in out["variants"]:
         key = (v["knob"], v["label"])
         if key in options:
             num, sc = options[key]
-            v["cost"] = cost(scene.replace(**sc), reference_numerics.replace(**num), initial,
+            numerics = reference_numerics.replace(**num)
+            v["cost"] = cost(scene.replace(**sc), numerics, start(scene, numerics.stiffness),
                              args.probe)
         elif v["knob"] == "presets":
-            v["cost"] = cost(scene, js.Numerics.preset(v["label"]), initial, args.probe)
+            numerics = js.Numerics.preset(v["label"])
+            v["cost"] = cost(scene, numerics, start(scene, numerics.stiffness), args.probe)
         elif v["knob"] == "length":
-            length = float(v["label"].split("=")[1].split()[0])
-            sc = scene.replace(length=length)
-            states[length] = states.get(length) or spun_up(sc, [0], args)
-            v["cost"] = cost(sc, BASE, states[length], args.probe)
+            sc = scene.replace(length=float(v["label"].split("=")[1].split()[0]))
+            v["cost"] = cost(sc, BASE, start(sc, BASE.stiffness), args.probe)
         elif v["knob"] == "averaging":
             span = v["cost"]["seconds"] / v["cost"]["seconds_per_unit"]
             v["cost"] = dict(out["reference"]["cost"],
@@ -313,9 +326,15 @@ def measure_costs(out: dict, path: Path, args):
 
 
 def run_knob(out, knob, label, scene, numerics, initial, seeds, args):
+    """One variant from the reference's spun-up states (errors paired by seed), or from its own
+    spin-up when its contact stiffness differs (errors unpaired)."""
+    paired = numerics.stiffness == REFERENCE["stiffness"]
+    if not paired:
+        initial = spun_up(scene, seeds, args, numerics.stiffness)
     values, _, seconds, last, problems = run_variant(scene, numerics, initial, seeds, args)
-    row = dict(knob=knob, label=label, metrics=paired_error(values, out["reference"]["values"]),
-               values=values, run_seconds=seconds, problems=problems,
+    error = paired_error if paired else unpaired_error
+    row = dict(knob=knob, label=label, metrics=error(values, out["reference"]["values"]),
+               paired=paired, values=values, run_seconds=seconds, problems=problems,
                cost=cost(scene, numerics, last, args.probe))
     out["variants"].append(row)
     report(row)
@@ -326,7 +345,7 @@ def run_lengths(out, scene, seeds, args):
     rows = []
     for length in [float(x) for x in args.lengths.split(",")]:
         sc = scene.replace(length=length)
-        initial = spun_up(sc, seeds, args)
+        initial = spun_up(sc, seeds, args, BASE.stiffness)
         values, _, seconds, last, problems = run_variant(sc, BASE, initial, seeds, args)
         rows.append(dict(knob="length", label=f"L = {length:g} d", values=values,
                          run_seconds=seconds, problems=problems,

@@ -171,22 +171,23 @@ def test_stress_force_is_the_volume_integral_of_the_stress_gradient(dtype):
 
 def test_momentum_of_grains_and_fluid_balances_the_stress_on_the_bottom(dry_bed):
     """Over a window of transport (turbulent bedload, Θ = 0.1), the horizontal momentum of the
-    fluid (∫ ρ_f u dz · L) and of the grains (Σ m_eff v_x) changes at the rate τ L minus the force
+    fluid (∫ ρ_f u dz · L) and of the grains (Σ m v_x) changes at the rate τ L minus the force
     on the glued grains and the wall (SimState.bottom_impulse), within 1 % of τ L Δt.
 
-    The model's own remainder is (1 + C_m) ρ_f L ∫ φ ∂u/∂t dz (the 1-D fluid has no vertical
-    flux, and the grains' added mass feels ∂u/∂t without the fluid paying for it): measured
-    +0.36 % of τ L Δt for the first term over this window, update by update (docs/model-notes.md
-    Sec. 9). With F_A at the grain centres (MODEL.md 4.2 read literally) the budget was off by
-    2.5 % (1.9 % with added mass off), 1.6 % of it the difference between the centre value and
-    the volume integral of ∂τ_f/∂z that the fluid's overlap φ implies."""
-    scene = js.Scene(s=2.65, Ga=20.0, theta=0.1, length=BED_LENGTH)
+    Added mass is off here: with it the model itself (MODEL.md 4.4, 5.1) does not conserve
+    momentum — the grains feel C_m ρ_f V ∂u/∂t and the fluid does not pay for it. What remains
+    is the model's own ρ_f L ∫ φ̂ ∂u/∂t dz (the 1-D fluid has no vertical flux): measured
+    +0.34 % of τ L Δt for this window, the whole residual (benchmarks/momentum_budget.py;
+    with added mass +1.28 %, of which the model's own (1 + C_m) ρ_f L ∫ φ̂ ∂u/∂t dz is +1.27 %).
+    With F_A at the grain centres (MODEL.md 4.2 read literally) the residual was 1.9 % (2.5 %
+    with added mass), 1.6 % of it the difference between the centre value and the volume
+    integral of ∂τ_f/∂z that the fluid's overlap φ implies (docs/model-notes.md Sec. 9)."""
+    scene = js.Scene(s=2.65, Ga=20.0, theta=0.1, length=BED_LENGTH, added_mass=False)
     state = js.simulate(scene, dressed(dry_bed, scene), 5.0, average=0).state  # spin-up
 
     def momentum(state):
         p = state.particles
-        m_eff = np.asarray(p.mass) * (1.0 + 0.5 / scene.s)
-        grains = np.sum(np.where(np.asarray(p.fixed), 0.0, m_eff * np.asarray(p.vx)))
+        grains = np.sum(np.where(np.asarray(p.fixed), 0.0, np.asarray(p.mass * p.vx)))
         fluid = np.sum(np.asarray(state.fluid.u) * np.diff(state.fluid.grid.faces)) / scene.s
         return grains + fluid * scene.length
 

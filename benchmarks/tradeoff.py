@@ -374,38 +374,44 @@ def machine() -> dict:
 
 def plot(out: dict, stem: str):
     """|error| against wall seconds per time unit, one panel per metric, one colour per knob;
-    error bars are 2 standard errors; the grey band is the reference's own seed scatter."""
+    bars are ±2 standard errors; the grey band is 2 standard errors of the reference's own
+    seed mean (errors inside it are not resolved by this many seeds)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(METRICS), figsize=(4.2 * len(METRICS), 4.0),
-                             constrained_layout=True)
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8), constrained_layout=True)
     knobs = sorted({v["knob"] for v in out["variants"]})
     colours = dict(zip(knobs, plt.cm.tab10.colors))
-    for ax, m in zip(axes, METRICS):
+    ref = out["reference"]["values"]
+    for ax, m in zip(axes.flat, METRICS):
+        r = np.asarray(ref[m], float)
+        scale = 1.0 if m in ABSOLUTE else abs(np.mean(r))
+        floor = 2 * np.std(r, ddof=1) / math.sqrt(r.size) / scale
+        ax.axhspan(1e-4, floor, color="0.85", zorder=0)
         for v in out["variants"]:
             e = v["metrics"][m]
-            x = v["cost"]["seconds_per_unit"] if v["knob"] != "averaging" else \
-                v["cost"]["seconds"]
-            y = abs(e["error"]) if v["knob"] != "averaging" else e["error_se"]
-            ax.errorbar(x, max(y, 1e-5), yerr=2 * e["error_se"] if v["knob"] != "averaging"
-                        else None, fmt="o", color=colours[v["knob"]], ms=5, capsize=2)
-            ax.annotate(v["label"], (x, max(y, 1e-5)), fontsize=6, xytext=(3, 3),
+            averaging = v["knob"] == "averaging"
+            x = v["cost"]["seconds"] if averaging else v["cost"]["seconds_per_unit"]
+            y = max(e["error_se"] if averaging else abs(e["error"]), 1e-4)
+            ax.errorbar(x, y, yerr=None if averaging else 2 * e["error_se"], fmt="o",
+                        color=colours[v["knob"]], ms=5, capsize=2)
+            ax.annotate(v["label"], (x, y), fontsize=6, xytext=(3, 3),
                         textcoords="offset points")
         ax.axvline(out["reference"]["cost"]["seconds_per_unit"], color="k", lw=0.8, ls=":")
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_xlabel("wall s per time unit (averaging: s per window)")
+        ax.set_xlabel("wall s per simulated time unit (averaging: s per window)")
         ax.set_ylabel(f"|error of {m}|" + (" (d)" if m in ABSOLUTE else " (relative)"))
-        ax.set_title(m)
     handles = [plt.Line2D([], [], marker="o", ls="", color=colours[k]) for k in knobs]
     fig.legend(handles, knobs, loc="outside right upper", fontsize=8)
-    fig.suptitle(f"{out['regime']}: error against cost (dotted: the reference's cost; "
-                 "bars: ±2 standard errors over seeds)", fontsize=9)
+    fig.suptitle(f"{out['regime']} (L = {out['scene']['length']:g} d, Θ = "
+                 f"{out['scene']['theta']:g}, {len(out['seeds'])} seeds): error against cost\n"
+                 "dotted: the reference's cost; grey: its 2σ noise floor; averaging: the scatter "
+                 "of one window", fontsize=9)
     path = (ROOT.parent / "docs" / "figures" / f"{stem}.png") if not stem.endswith("quick") \
-        else Path(out.get("_dir", "/tmp")) / f"{stem}.png"
-    fig.savefig(path, dpi=120)
+        else Path("/tmp") / f"{stem}.png"
+    fig.savefig(path, dpi=110)
     print(f"wrote {path}", flush=True)
 
 

@@ -180,6 +180,9 @@ def main():
     parser.add_argument("--segment", type=float, default=2.5)
     parser.add_argument("--probe", type=float, default=1.0)
     parser.add_argument("--lengths", default=",".join(f"{x:g}" for x in LENGTHS))
+    parser.add_argument("--skip", default="", help="variant labels to leave out, comma-separated")
+    parser.add_argument("--presets", default=",".join(NUMERICS_PRESETS),
+                        help="the Numerics presets the presets knob runs")
     parser.add_argument("--resume", default=None,
                         help="JSON of an earlier run of one regime: keep its reference and "
                              "variants, run the knobs it lacks, write back to it")
@@ -188,10 +191,16 @@ def main():
                              "machine) without rerunning the errors")
     parser.add_argument("--quick", action="store_true", help="tiny sizes, to check the script")
     parser.add_argument("--plot", default=None, help="only redraw the figure of this JSON")
+    parser.add_argument("--table", default=None,
+                        help="only print the markdown table of these JSONs (comma-separated)")
     parser.add_argument("--out", default=str(ROOT / "results"))
     args = parser.parse_args()
     if args.plot:
         plot(json.loads(Path(args.plot).read_text()), Path(args.plot).stem)
+        return
+    if args.table:
+        for name in args.table.split(","):
+            print(table(json.loads(Path(name).read_text())))
         return
     if args.quick:
         args.spinup, args.settle, args.average, args.segment, args.probe = 0.2, 0.1, 0.2, 0.1, 0.1
@@ -236,19 +245,25 @@ def run_regime(regime: str, out: dict | None, path: Path, args):
         setup.update(length=10.0, bed_layers=3)
     scene = regime_scene(regime, setup)
     reference_numerics = BASE.replace(**REFERENCE)
-    tic = time.perf_counter()
-    initial = spun_up(scene, seeds, args, reference_numerics.stiffness)
-    spin_seconds = time.perf_counter() - tic
+    spin = {}
+
+    def initial():  # the reference's spun-up states, built when a paired run first needs them
+        if "states" not in spin:
+            tic = time.perf_counter()
+            spin["states"] = spun_up(scene, seeds, args, reference_numerics.stiffness)
+            spin["seconds"] = time.perf_counter() - tic
+        return spin["states"]
+
     segments = max(1, round(args.average / args.segment))
     windows = None
     if out is None:
         ref_values, windows, seconds, last, problems = run_variant(
-            scene, reference_numerics, initial, seeds, args, segments)
+            scene, reference_numerics, initial(), seeds, args, segments)
         ref_cost = cost(scene, reference_numerics, last, args.probe)
         out = dict(regime=regime, scene=setup, seeds=seeds, reference_numerics=REFERENCE,
                    protocol=dict(spinup=args.spinup, settle=args.settle, average=args.average,
                                  segment=args.segment, probe=args.probe),
-                   spinup_seconds=spin_seconds,
+                   spinup_seconds=spin["seconds"],
                    reference=dict(values=ref_values, cost=ref_cost, problems=problems,
                                   run_seconds=seconds), variants=[], machine=machine())
         save(out, path)
@@ -259,13 +274,14 @@ def run_regime(regime: str, out: dict | None, path: Path, args):
     for knob in args.knobs.split(","):
         if knob in KNOBS:
             for label, num_changes, scene_changes in KNOBS[knob]:
-                if (knob == "added_mass" and float(scene.s) < 100) or (knob, label) in done:
+                if ((knob == "added_mass" and float(scene.s) < 100) or (knob, label) in done
+                        or label in args.skip.split(",")):
                     continue  # the issue asks for added mass off at s = 2000 only
                 run_knob(out, knob, label, scene.replace(**scene_changes),
                          reference_numerics.replace(**num_changes), initial, seeds, args)
                 save(out, path)
         elif knob == "presets":
-            for name in NUMERICS_PRESETS:
+            for name in args.presets.split(","):
                 out["variants"] = [v for v in out["variants"]
                                    if (v["knob"], v["label"]) != ("presets", name)]
                 run_knob(out, "presets", name, scene, js.Numerics.preset(name), initial,
@@ -273,15 +289,12 @@ def run_regime(regime: str, out: dict | None, path: Path, args):
                 save(out, path)
         elif knob == "length":
             if not any(v["knob"] == "length" for v in out["variants"]):
-                run_lengths(out, scene, seeds, args)
+                windows = run_lengths(out, scene, seeds, args, segments)
+                add_averaging(out, windows, segments, args, "default Numerics")
                 save(out, path)
         elif knob == "averaging":
             if windows is not None:
-                for row in averaging_scatter(windows, ref_values):
-                    span = row["k"] * args.average / segments
-                    out["variants"].append(dict(
-                        knob="averaging", label=f"average {span:g}", metrics=row["metrics"],
-                        cost=dict(ref_cost, seconds=ref_cost["seconds_per_unit"] * span)))
+                add_averaging(out, windows, segments, args, "reference")
                 save(out, path)
         else:
             raise SystemExit(f"unknown knob {knob!r}")
@@ -325,12 +338,28 @@ def measure_costs(out: dict, path: Path, args):
         save(out, path)
 
 
+def add_averaging(out, windows, segments, args, numerics_name):
+    """The averaging-time rows from the windows of one run (the reference, or the default
+    Numerics run at the regime's L when the reference's windows are not at hand)."""
+    if windows is None or any(v["knob"] == "averaging" for v in out["variants"]):
+        return
+    base = next((v for v in out["variants"] if v["knob"] == "length"
+                 and v["label"] == f"L = {out['scene']['length']:g} d"), None)
+    cost_row = out["reference"]["cost"] if numerics_name == "reference" or base is None \
+        else base["cost"]
+    for row in averaging_scatter(windows, out["reference"]["values"]):
+        span = row["k"] * args.average / segments
+        out["variants"].append(dict(
+            knob="averaging", label=f"average {span:g}", metrics=row["metrics"],
+            numerics=numerics_name,
+            cost=dict(cost_row, seconds=cost_row["seconds_per_unit"] * span)))
+
+
 def run_knob(out, knob, label, scene, numerics, initial, seeds, args):
     """One variant from the reference's spun-up states (errors paired by seed), or from its own
     spin-up when its contact stiffness differs (errors unpaired)."""
     paired = numerics.stiffness == REFERENCE["stiffness"]
-    if not paired:
-        initial = spun_up(scene, seeds, args, numerics.stiffness)
+    initial = initial() if paired else spun_up(scene, seeds, args, numerics.stiffness)
     values, _, seconds, last, problems = run_variant(scene, numerics, initial, seeds, args)
     error = paired_error if paired else unpaired_error
     row = dict(knob=knob, label=label, metrics=error(values, out["reference"]["values"]),
@@ -340,13 +369,17 @@ def run_knob(out, knob, label, scene, numerics, initial, seeds, args):
     report(row)
 
 
-def run_lengths(out, scene, seeds, args):
-    """Default Numerics at each L, each spun up on its own bed; errors against the longest."""
-    rows = []
+def run_lengths(out, scene, seeds, args, segments):
+    """Default Numerics at each L, each spun up on its own bed; errors against the longest.
+    Returns the averaging windows of the run at the regime's own L."""
+    rows, windows = [], None
     for length in [float(x) for x in args.lengths.split(",")]:
         sc = scene.replace(length=length)
         initial = spun_up(sc, seeds, args, BASE.stiffness)
-        values, _, seconds, last, problems = run_variant(sc, BASE, initial, seeds, args)
+        own = length == float(scene.length)
+        values, parts, seconds, last, problems = run_variant(sc, BASE, initial, seeds, args,
+                                                             segments if own else 1)
+        windows = parts if own else windows
         rows.append(dict(knob="length", label=f"L = {length:g} d", values=values,
                          run_seconds=seconds, problems=problems,
                          cost=cost(sc, BASE, last, args.probe)))
@@ -354,6 +387,7 @@ def run_lengths(out, scene, seeds, args):
         row["metrics"] = unpaired_error(row["values"], rows[-1]["values"])
         out["variants"].append(row)
         report(row)
+    return windows
 
 
 def report(row):
@@ -363,6 +397,40 @@ def report(row):
     print(f"  {row['knob']:11s} {row['label']:16s} {row['cost']['seconds_per_unit']:7.2f} s/unit "
           f"{row['cost']['particle_steps_per_second']:.3g} p-s/s | {errs} "
           f"{'; '.join(row.get('problems') or [])}", flush=True)
+
+
+def table(out: dict) -> str:
+    """benchmarks/RESULTS.md rows: cost and error ± standard error of every variant."""
+    ref = out["reference"]
+    head = (f"**{out['regime']}** (L = {out['scene']['length']:g} d, Θ = "
+            f"{out['scene']['theta']:g}, {len(out['seeds'])} seeds; reference "
+            + ", ".join(f"{m} = {np.mean(ref['values'][m]):.4g}" for m in METRICS)
+            + f"; {ref['cost']['seconds_per_unit']:.2f} s per time unit)\n\n"
+            "| knob | variant | s per unit | particle-steps/s | μ_b | Q | M | z_r (d) | notes |\n"
+            "|---|---|---|---|---|---|---|---|---|")
+    rows = []
+    for v in out["variants"]:
+        cells = []
+        for m in METRICS:
+            e = v["metrics"][m]
+            if v["knob"] == "averaging":
+                cells.append(f"± {e['error_se']:.3f}" if m in ABSOLUTE
+                             else f"± {100 * e['error_se']:.1f} %")
+            elif m in ABSOLUTE:
+                cells.append(f"{e['error']:+.3f} ± {e['error_se']:.3f}")
+            else:
+                cells.append(f"{100 * e['error']:+.1f} ± {100 * e['error_se']:.1f} %")
+        c = v["cost"]
+        spent = (f"{c['seconds']:.1f} s per window" if v["knob"] == "averaging"
+                 else f"{c['seconds_per_unit']:.2f}")
+        notes = "; ".join(v.get("problems") or []) or ("unpaired" if v.get("paired") is False
+                                                       or v["knob"] == "length" else "")
+        if v["knob"] == "averaging":
+            notes = f"scatter of one window ({v.get('numerics', 'reference')})"
+        rows.append(f"| {v['knob']} | {v['label']} | {spent} | "
+                    f"{c['particle_steps_per_second']:.3g} | " + " | ".join(cells)
+                    + f" | {notes} |")
+    return head + "\n" + "\n".join(rows) + "\n"
 
 
 def machine() -> dict:

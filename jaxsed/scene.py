@@ -22,7 +22,7 @@ DTYPES = ("float32", "float64")
 NUMERICS_PRESETS: dict[str, dict] = {
     "fast": dict(dtype="float32", dt_fraction=20.0, fluid_every=50),
     "default": dict(),
-    "accurate": dict(dt_fraction=100.0, fluid_every=1),
+    "accurate": dict(dt_fraction=100.0, stiffness=20000.0, fluid_every=10),
 }
 """Named speed/accuracy trades of `Numerics.preset`: the fields each sets (benchmarks/RESULTS.md,
 "Speed and accuracy", gives the cost and error measured for each)."""

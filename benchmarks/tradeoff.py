@@ -186,6 +186,9 @@ def main():
     parser.add_argument("--resume", default=None,
                         help="JSON of an earlier run of one regime: keep its reference and "
                              "variants, run the knobs it lacks, write back to it")
+    parser.add_argument("--preset-costs", action="store_true",
+                        help="with --resume: measure the cost of the reference and of each "
+                             "Numerics preset alone on the machine (one seed)")
     parser.add_argument("--costs-only", action="store_true",
                         help="with --resume: measure every variant's cost again (alone on the "
                              "machine) without rerunning the errors")
@@ -218,7 +221,9 @@ def main():
             path = Path(args.out) / (f"tradeoff-{regime}-{stamp}"
                                      f"{'-quick' if args.quick else ''}.json")
             out = None
-        if args.costs_only:
+        if args.preset_costs:
+            measure_preset_costs(out, path, args)
+        elif args.costs_only:
             measure_costs(out, path, args)
         else:
             run_regime(regime, out, path, args)
@@ -299,6 +304,23 @@ def run_regime(regime: str, out: dict | None, path: Path, args):
         else:
             raise SystemExit(f"unknown knob {knob!r}")
     print(f"wrote {path}", flush=True)
+
+
+def measure_preset_costs(out: dict, path: Path, args):
+    """The warm cost of the reference and of every Numerics preset, one seed, nothing else
+    running: the figures of the preset table."""
+    scene = regime_scene(out["regime"], out["scene"])
+    rows, states = {}, {}
+    named = {"reference": BASE.replace(**REFERENCE)}
+    named.update({name: js.Numerics.preset(name) for name in NUMERICS_PRESETS})
+    for name, numerics in named.items():
+        if numerics.stiffness not in states:
+            states[numerics.stiffness] = spun_up(scene, [0], args, numerics.stiffness)
+        rows[name] = cost(scene, numerics, states[numerics.stiffness], args.probe)
+        print(f"  {name:10s} {rows[name]['seconds_per_unit']:.2f} s/unit "
+              f"{rows[name]['particle_steps_per_second']:.3g} particle-steps/s", flush=True)
+    out["preset_costs"] = dict(rows, machine=machine(), alone=True)
+    save(out, path)
 
 
 def measure_costs(out: dict, path: Path, args):

@@ -20,7 +20,7 @@ TANGENTIAL_LAWS = ("spring", "viscous")
 DTYPES = ("float32", "float64")
 
 NUMERICS_PRESETS: dict[str, dict] = {
-    "fast": dict(dtype="float32", dt_fraction=20.0, fluid_every=50),
+    "fast": dict(dtype="float32", dt_fraction=20.0),
     "default": dict(),
     "accurate": dict(dt_fraction=100.0, stiffness=20000.0, fluid_every=10),
 }

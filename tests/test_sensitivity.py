@@ -33,6 +33,7 @@ def test_gradient_equals_central_differences(moving_bed, of):
         assert grad[name] == pytest.approx(fd, rel=0.01), (of, name, grad[name], fd)
 
 
+@pytest.mark.slow  # ≈ 60 s: two spin-ups and a gradient program
 def test_seeds_share_one_program_and_the_horizon_is_checked():
     """js.sensitivity end to end: the seeds' states share their shapes, so one gradient
     program serves every seed and both finite differences; the short horizon agrees."""

@@ -24,8 +24,11 @@ NUMERICS_PRESETS: dict[str, dict] = {
     "default": dict(),
     "accurate": dict(dt_fraction=100.0, stiffness=20000.0, fluid_every=10),
 }
-"""Named speed/accuracy trades of `Numerics.preset`: the fields each sets (benchmarks/RESULTS.md,
-"Speed and accuracy", gives the cost and error measured for each)."""
+"""Named speed/accuracy trades of `Numerics.preset`: the fields each sets. Measured
+(benchmarks/RESULTS.md, "Speed and accuracy"; turbulent bedload, L = 100 d, 2 cores, against a
+float64 Δt = t_c/100, k_n = 2e4, fluid-every-step reference): "fast" 0.40 s per time unit,
+carries Δt = t_c/20's bias (Q +4 ± 3 %, M +14 ± 6 %); "default" 0.74 s (Q +7 ± 10 %, M +30 ±
+17 %, mostly k_n = 5000 against 2e4); "accurate" 4.5 s, within the noise of 3 seeds."""
 
 
 def _concrete(value: Any) -> bool:
@@ -229,7 +232,8 @@ class Numerics(eqx.Module):
     dt: float | None = eqx.field(static=True, default=None)
     """Time step in sqrt(d/g̃); None = t_c,min / dt_fraction (smallest pair's contact time)."""
     dt_fraction: float = eqx.field(static=True, default=50.0)
-    """Steps per contact time of the smallest pair when dt is None (20 = fast, 50 = default)."""
+    """Steps per contact time of the smallest pair when dt is None (20 = fast, 50 = default, 100
+    = accurate: bedload Q +4 % / +5 % at 20 / 50 against 100, benchmarks/RESULTS.md)."""
     stiffness: float = eqx.field(static=True, default=5000.0)
     """Normal contact stiffness k_n in m̄ g̃/d (m̄ = π/6; D12: 5000). Stiffer = smaller overlaps,
     smaller Δt (Δt ∝ k_n^(-1/2))."""

@@ -2,9 +2,12 @@
 
     python benchmarks/gradient_horizon.py [--length 10] [--seeds 3] [--of Q]   # then --of M
 
-(--of M fails on this machine: compiling the M gradient programs of the longer horizons ends
-in LLVM "Cannot allocate memory" / allocateMappedMemory with 20 GB free and vm.max_map_count =
-65 530, in a fresh process too; M over 0.03–0.2 units works, tests/test_sensitivity.py)
+(--of M failed in session 4 with LLVM "Cannot allocate memory": each compiled M gradient
+program holds ≈ 10 000 memory mappings and the seeds had one program each, 3 seeds × 4 horizons
+past vm.max_map_count = 65 530. Since the seeds share their shapes (one program per horizon)
+it runs: 26 600 mappings at the end, 2026-12-15, docs/figures/gradient_horizon_M.json. On this
+10 d bed the finite difference of M is dominated by jumps of the detected z_r — σ of the FD
+3.06 at 1 unit against |AD| 0.07 — so "agree" there is vacuous, not a trusted horizon.)
 
 For each horizon, the seeds' mean of dQ/dΘ (and dM/dΘ) by reverse mode against a central
 difference (±2 %) of the seeds' mean diagnostic (js.sensitivity with horizons); writes

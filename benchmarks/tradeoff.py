@@ -239,16 +239,12 @@ def save(out: dict, path: Path):
     tmp.replace(path)
 
 
-def regime_scene(regime: str, setup: dict):
-    return js.presets.get(regime, **setup)
-
-
 def run_regime(regime: str, out: dict | None, path: Path, args):
     seeds = list(range(args.seeds)) if out is None else out["seeds"]
     setup = dict(REGIMES[regime]) if out is None else out["scene"]
     if args.quick:
         setup.update(length=10.0, bed_layers=3)
-    scene = regime_scene(regime, setup)
+    scene = js.presets.get(regime, **setup)
     reference_numerics = BASE.replace(**REFERENCE)
     spin = {}
 
@@ -309,7 +305,7 @@ def run_regime(regime: str, out: dict | None, path: Path, args):
 def measure_preset_costs(out: dict, path: Path, args):
     """The warm cost of the reference and of every Numerics preset, one seed, nothing else
     running: the figures of the preset table."""
-    scene = regime_scene(out["regime"], out["scene"])
+    scene = js.presets.get(out["regime"], **out["scene"])
     rows, states = {}, {}
     named = {"reference": BASE.replace(**REFERENCE)}
     named.update({name: js.Numerics.preset(name) for name in NUMERICS_PRESETS})
@@ -325,7 +321,7 @@ def measure_preset_costs(out: dict, path: Path, args):
 
 def measure_costs(out: dict, path: Path, args):
     """Every variant's warm cost again, from one seed's spun-up state (errors unchanged)."""
-    scene = regime_scene(out["regime"], out["scene"])
+    scene = js.presets.get(out["regime"], **out["scene"])
     reference_numerics = BASE.replace(**REFERENCE)
     states = {}
 

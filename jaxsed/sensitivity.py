@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .batch import _equal_shapes, batch_states, common_bins, member, sweep
 from .diagnostics import BagnoldInterface, accumulate, bagnold, new_sums, profiles
 from .fields import cell_window, grid_fields
 from .scene import Numerics, Scene
@@ -151,8 +152,6 @@ def diagnostic_and_gradient(scene: Scene, numerics: Numerics, state: SimState, h
 
 def _evaluate(scene, numerics, states, horizon, wrt, of, gradient, deltas=None):
     """Value (and gradient) per state; `deltas` {name: Δ} shifts the parameters."""
-    from .batch import common_bins
-
     p0 = states[0].particles
     dt = time_step(scene, numerics, float(jnp.min(p0.diameter)))
     n_steps = max(1, int(round(horizon / dt)))
@@ -218,8 +217,6 @@ def sensitivity(scene: Scene, numerics: Numerics | None = None, wrt=("theta",), 
     seeds' mean diagnostic with relative step `fd_step`; the result is the gradient at the
     longest horizon whose every shorter horizon agreed too (|AD − FD| ≤ tolerance·|FD| + 2 σ
     of the difference)."""
-    from .batch import _equal_shapes, batch_states, member, sweep
-
     numerics = Numerics() if numerics is None else numerics
     wrt = _check_wrt(wrt)
     _check_of(of)

@@ -11,6 +11,7 @@ z_M (uniform near the bed, geometrically stretched above). The coupling to the p
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -87,17 +88,26 @@ class FluidGrid:
     def top(self) -> float:
         return float(self.faces[-1])
 
+    @functools.cached_property
+    def _fine_cells(self) -> np.ndarray:
+        """int32 [⌈top/dz⌉ + 1]: the cell holding m dz. No cell is thinner than dz, so the
+        interval [m dz, (m + 1) dz) holds at most one face."""
+        heights = np.arange(int(math.ceil(self.top / self.dz)) + 1) * self.dz
+        cells = np.searchsorted(self.faces, heights, side="right") - 1
+        return np.clip(cells, 0, self.n_cells - 1).astype(np.int32)
+
     def cell_of(self, z):
-        """int32 index of the cell holding height z (closed form, clipped to the grid; at a face
-        rounding may give the neighbour cell, harmless for the continuous interpolants)."""
-        top_u = self.n_uniform * self.dz
-        k = jnp.floor(z / self.dz)
-        if self.stretch > 1.0:
-            q = self.stretch
-            j = jnp.floor(jnp.log1p(jnp.maximum(z - top_u, 0.0) * ((q - 1.0) / (self.dz * q)))
-                          / math.log(q))
-            k = jnp.where(z < top_u, k, self.n_uniform + j)
-        return jnp.clip(k, 0, self.n_cells - 1).astype(jnp.int32)
+        """int32 index of the cell holding height z (clipped to the grid; at a face rounding may
+        give the neighbour cell, harmless for the continuous interpolants). Above the uniform
+        part, a table look-up at resolution dz and one face comparison: the closed form needs a
+        log1p per height, which cost 3× the look-up in a coupled float32 step."""
+        fine = jnp.floor(z / self.dz)
+        if self.stretch == 1.0:
+            return jnp.clip(fine, 0, self.n_cells - 1).astype(jnp.int32)
+        table = self._fine_cells
+        k = jnp.asarray(table)[jnp.clip(fine, 0, table.size - 1).astype(jnp.int32)]
+        upper = jnp.asarray(self.faces[1:], z.dtype)
+        return jnp.minimum(k + (z >= upper[k]).astype(jnp.int32), self.n_cells - 1)
 
 
 def stretched_faces(dz: float, uniform_top: float, top: float, stretch: float = 1.05):

@@ -101,3 +101,25 @@ def test_viscous_penetration_into_a_static_bed(exponent, expected):
     window = (centres > 8.5) & (centres < 9.7)
     slope = np.polyfit(np.asarray(centres)[window], np.log(np.asarray(u)[window]), 1)[0]
     assert 1.0 / slope == pytest.approx(expected, rel=0.02)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_cell_of_finds_the_cell_holding_each_height(dtype):
+    """`FluidGrid.cell_of` (table look-up above the uniform part) against a search of the faces,
+    on stretched and uniform grids, below the wall and above the top (clipped); heights within
+    float32 rounding of a face may land in the neighbour cell."""
+    import jax.numpy as jnp
+
+    from jaxsed.fluid import FluidGrid
+
+    rng = np.random.default_rng(5)
+    for grid in (FluidGrid.covering(0.05, 15.0, 400.0), FluidGrid.covering(0.1, 3.0, 2000.0, 1.2),
+                 FluidGrid.covering(0.05, 15.0, 40.0, 1.0)):
+        faces = grid.faces
+        z = np.concatenate([rng.uniform(-1.0, grid.top + 5.0, 20000),
+                            faces + 0.01 * grid.dz, faces[1:] - 0.01 * grid.dz])
+        expected = np.clip(np.searchsorted(faces, z, side="right") - 1, 0, grid.n_cells - 1)
+        got = np.asarray(grid.cell_of(jnp.asarray(z, dtype)))
+        near_face = np.min(np.abs(z[:, None] - faces[None, :]), axis=1) < 1e-5 * (1 + np.abs(z))
+        assert np.all(got[~near_face] == expected[~near_face])
+        assert np.all(np.abs(got - expected) <= 1)

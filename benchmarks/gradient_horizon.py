@@ -5,7 +5,7 @@
 (--of M failed in session 4 with LLVM "Cannot allocate memory": each compiled M gradient
 program holds ≈ 10 000 memory mappings and the seeds had one program each, 3 seeds × 4 horizons
 past vm.max_map_count = 65 530. Since the seeds share their shapes (one program per horizon)
-it runs: 26 600 mappings at the end, 2026-12-15, docs/figures/gradient_horizon_M.json. On this
+it runs: 26 600 mappings at the end, 2026-12-15, docs/figures/gradient_horizon_M_vertex.json. On this
 10 d bed the finite difference of M is dominated by jumps of the detected z_r — σ of the FD
 3.06 at 1 unit against |AD| 0.07 — so "agree" there is vacuous, not a trusted horizon.)
 
@@ -30,6 +30,10 @@ def main():
     parser.add_argument("--of", default="Q")
     parser.add_argument("--horizons", default="0.05,0.2,0.5,1.0")
     parser.add_argument("--theta", type=float, default=0.3)
+    parser.add_argument("--interface", default="centroid",
+                        help="how z_r is placed (jaxsed.diagnostics.INTERFACES)")
+    parser.add_argument("--fd-step", type=float, default=0.02,
+                        help="relative step of the central difference in Θ")
     args = parser.parse_args()
     scene = js.presets.get("turbulent-bedload", length=args.length, theta=args.theta)
     numerics = js.Numerics()
@@ -38,9 +42,11 @@ def main():
     for of in args.of.split(","):
         tic = time.perf_counter()
         sens = js.sensitivity(scene, numerics, wrt=("theta",), of=of, horizons=horizons,
-                              seeds=range(args.seeds), spinup=5.0)
+                              seeds=range(args.seeds), spinup=5.0,
+                              interface=args.interface, fd_step=args.fd_step)
         out[of] = dict(gradient=sens.gradient, gradient_err=sens.gradient_err,
                        horizon=sens.horizon, trusted=sens.trusted, table=sens.table,
+                       interface=sens.interface, fd_step=args.fd_step,
                        seconds=time.perf_counter() - tic)
         print(f"d{of}/dΘ = {sens.gradient['theta']:.4g} ± {sens.gradient_err['theta']:.2g}, "
               f"trusted up to horizon {sens.horizon:g} ({sens.trusted})", flush=True)
@@ -48,7 +54,8 @@ def main():
             print("   ", {k: (round(v, 5) if isinstance(v, float) else v)
                          for k, v in row.items()}, flush=True)
     path = (Path(__file__).resolve().parent.parent / "docs" / "figures"
-            / f"gradient_horizon_{args.of.replace(',', '_')}.json")
+            / f"gradient_horizon_{args.of.replace(',', '_')}"
+               f"{'' if args.interface == 'centroid' else '_' + args.interface}.json")
     path.write_text(json.dumps(dict(scene=dict(length=args.length, theta=args.theta,
                                                preset="turbulent-bedload"),
                                     seeds=args.seeds, results=out), indent=1, default=float))

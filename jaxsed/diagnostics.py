@@ -40,7 +40,7 @@ from .step import StepConstants, body_forces, make_constants, scene_arrays, time
 
 __all__ = ["ProfileSums", "Profiles", "BagnoldInterface", "new_sums", "accumulate", "profiles",
            "bagnold", "sample_state", "shear_power", "window_integral", "PARTICLE_SUMS",
-           "CONTACT_SUMS", "COLLISION_SUMS"]
+           "CONTACT_SUMS", "COLLISION_SUMS", "INTERFACES", "CENTROID_LEVEL"]
 
 PARTICLE_SUMS = ("V", "vx", "vz", "vxvx", "vzvz", "vxvz", "vzvxvx", "vzvzvz", "vzvzvx",
                  "up", "up_vx", "up_vz", "down", "down_vx", "down_vz",
@@ -440,10 +440,30 @@ def shear_power(prof: Profiles, smooth: float = 0.5):
     return prof.P_zz * _derivative(_ratio(momentum, volume), prof.z), volume
 
 
-def _interface_height(prof: Profiles, smooth: float):
-    """z_r: discrete maximum of `shear_power` among bins holding grains, refined to the vertex
-    of the least-squares parabola through the 5 bins around it (kept within ±1 bin)."""
+INTERFACES = ("vertex", "centroid")
+"""How `bagnold` places z_r on the shear power P_zz γ̇_s: "vertex" of the parabola through the
+5 bins around its discrete maximum (MODEL.md 7.5's sub-bin refinement), or "centroid" of the
+region where it exceeds `CENTROID_LEVEL` × its maximum (continuous in the profiles)."""
+CENTROID_LEVEL = 0.5
+"""Fraction of the maximum of P_zz γ̇_s above which bins weigh in the "centroid" z_r."""
+
+
+def _interface_height(prof: Profiles, smooth: float, interface: str = "vertex"):
+    """z_r on `shear_power` among bins holding grains (`INTERFACES`).
+
+    "vertex": the discrete maximum refined to the vertex of the least-squares parabola through
+    the 5 bins around it (kept within ±1 bin). It jumps by bins when noise moves the maximum
+    between two near-equal peaks, so a finite difference of M(z_r) across a parameter is
+    dominated by those jumps (docs/model-notes.md 15). "centroid": Σ z w dz / Σ w dz with
+    w = max(P − CENTROID_LEVEL · max P, 0): the same height for a symmetric peak, and a
+    continuous function of the profiles (two competing peaks are averaged, not chosen)."""
+    if interface not in INTERFACES:
+        raise ValueError(f"bagnold: interface = {interface!r}: choose one of {INTERFACES}")
     power, volume = shear_power(prof, smooth)
+    if interface == "centroid":
+        power = jnp.where(volume > 0.0, power, 0.0)
+        weight = jnp.maximum(power - CENTROID_LEVEL * jnp.max(power), 0.0) * prof.dz
+        return jnp.sum(weight * prof.z) / jnp.maximum(jnp.sum(weight), jnp.finfo(power.dtype).tiny)
     n = power.shape[0]
     i = jnp.argmax(jnp.where(volume > 0.0, power, -jnp.inf))
     window = jnp.clip(i + jnp.arange(-2, 3), 0, n - 1)
@@ -458,10 +478,13 @@ def _interface_height(prof: Profiles, smooth: float):
 
 
 @eqx.filter_jit
-def bagnold(prof: Profiles, scene: Scene, smooth: float = 0.5) -> BagnoldInterface:
+def bagnold(prof: Profiles, scene: Scene, smooth: float = 0.5,
+            interface: str = "vertex") -> BagnoldInterface:
     """`BagnoldInterface` of time-averaged `Profiles` (MODEL.md 7.5); `smooth` (d) is the height
-    over which ⟨v_x⟩ is averaged for the γ̇ that locates z_r (`shear_power`)."""
-    z_r = _interface_height(prof, smooth)
+    over which ⟨v_x⟩ is averaged for the γ̇ that locates z_r (`shear_power`), `interface` how z_r
+    is placed on it (`INTERFACES`: "vertex", the default, or "centroid", continuous in the
+    profiles, which `js.sensitivity` uses)."""
+    z_r = _interface_height(prof, smooth, interface)
     at = lambda f: jnp.interp(z_r, prof.z, f)
     upper_face = prof.z + 0.5 * prof.dz
     above = jnp.clip(upper_face - z_r, 0.0, prof.dz)  # length of each bin above z_r

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .batch import _equal_shapes, batch_states, common_bins, member, sweep
-from .diagnostics import BagnoldInterface, accumulate, bagnold, new_sums, profiles
+from .diagnostics import INTERFACES, BagnoldInterface, accumulate, bagnold, new_sums, profiles
 from .fields import cell_window, grid_fields
 from .scene import Numerics, Scene
 from .state import SimState, describe_error
@@ -105,7 +105,7 @@ def _with(scene_arr: Scene, params: dict) -> Scene:
 
 
 def _objective(params: dict, scene_arr: Scene, numerics: Numerics, state: SimState, dt,
-               n_steps: int, sums, of: str, max_diameter: float):
+               n_steps: int, sums, of: str, max_diameter: float, interface: str):
     """(the `of` field of the Bagnold interface over the horizon, the final error code)."""
     scene = _with(scene_arr, params)
     if "theta" in params and state.fluid is not None:
@@ -115,7 +115,7 @@ def _objective(params: dict, scene_arr: Scene, numerics: Numerics, state: SimSta
         state = eqx.tree_at(lambda s: s.fluid.u, state, state.fluid.u * scale)
     final, acc, volume = rollout(scene, numerics, state, dt, n_steps, sums, max_diameter)
     prof = profiles(acc, scene, None)
-    bag = bagnold(prof, scene)
+    bag = bagnold(prof, scene, interface=interface)
     if of == "M":  # centre-binned φ is piecewise constant in the heights: its gradient is 0
         above = jnp.clip(prof.z + 0.5 * prof.dz - bag.z_r, 0.0, prof.dz)
         return jnp.sum(volume / jnp.maximum(acc.n_samples, 1.0) * above), final.error
@@ -123,12 +123,18 @@ def _objective(params: dict, scene_arr: Scene, numerics: Numerics, state: SimSta
 
 
 _grad = eqx.filter_jit(jax.value_and_grad(_objective, has_aux=True))
+_value = eqx.filter_jit(_objective)  # the finite differences: no reverse pass (≈ 1/3 the cost)
 
 
 def _check_of(of: str):
     if of not in BagnoldInterface.__dataclass_fields__:
         raise ValueError(f"sensitivity: of = {of!r} is not a BagnoldInterface field: choose one "
                          f"of {list(BagnoldInterface.__dataclass_fields__)}")
+
+
+def _check_interface(interface: str):
+    if interface not in INTERFACES:
+        raise ValueError(f"sensitivity: interface = {interface!r}: choose one of {INTERFACES}")
 
 
 def _check_wrt(wrt) -> tuple[str, ...]:
@@ -140,17 +146,20 @@ def _check_wrt(wrt) -> tuple[str, ...]:
 
 
 def diagnostic_and_gradient(scene: Scene, numerics: Numerics, state: SimState, horizon: float,
-                            wrt=("theta",), of: str = "Q"):
-    """(value, {name: d value/d name}) of the `of` field of the Bagnold interface of the
-    profiles sampled over `horizon` from `state`, one trajectory. Raises RuntimeError when the
-    trajectory goes unstable within the horizon."""
+                            wrt=("theta",), of: str = "Q", interface: str = "centroid"):
+    """(value, {name: d value/d name}) of the `of` field of the Bagnold interface (z_r placed
+    by `interface`, see `sensitivity`) of the profiles sampled over `horizon` from `state`, one
+    trajectory. Raises RuntimeError when the trajectory goes unstable within the horizon."""
     wrt, numerics = _check_wrt(wrt), Numerics() if numerics is None else numerics
     _check_of(of)
-    value, grad, _ = _evaluate(scene, numerics, [state], horizon, wrt, of, gradient=True)
+    _check_interface(interface)
+    value, grad, _ = _evaluate(scene, numerics, [state], horizon, wrt, of, gradient=True,
+                               interface=interface)
     return float(value[0]), {n: float(grad[n][0]) for n in wrt}
 
 
-def _evaluate(scene, numerics, states, horizon, wrt, of, gradient, deltas=None):
+def _evaluate(scene, numerics, states, horizon, wrt, of, gradient, deltas=None,
+              interface="centroid"):
     """Value (and gradient) per state; `deltas` {name: Δ} shifts the parameters."""
     p0 = states[0].particles
     dt = time_step(scene, numerics, float(jnp.min(p0.diameter)))
@@ -168,12 +177,14 @@ def _evaluate(scene, numerics, states, horizon, wrt, of, gradient, deltas=None):
     for state in states:
         sums = new_sums(scene, numerics, state, bins)
         args = (params, scene_arr, numerics, state, jnp.asarray(dt, numerics.dtype), n_steps,
-                sums, of, max_diameter)
-        # one compiled program serves the gradients and the finite differences
-        (value, error), g = _grad(*args)
+                sums, of, max_diameter, interface)
+        # one compiled program for every seed: the gradient's, or the value's for the FD
         if gradient:
+            (value, error), g = _grad(*args)
             for n in wrt:
                 grads[n].append(float(g[n]))
+        else:
+            value, error = _value(*args)
         if int(error):
             raise RuntimeError(f"sensitivity: the run went unstable within the horizon "
                                f"{horizon:g}: {describe_error(int(error))}")
@@ -197,29 +208,42 @@ class Sensitivity:
     """The horizon of `gradient`: the longest measured horizon up to which the gradient agreed
     with the finite difference (the requested one without `horizons`)."""
     trusted: bool
-    """Whether `horizon` passed the finite-difference check (False without `horizons`)."""
+    """Whether `horizon` passed a conclusive finite-difference check (False without
+    `horizons`, or when no measured horizon was conclusive)."""
     table: list[dict]
     """One row per measured horizon: horizon, steps, value, the mean gradient and its error,
-    the finite difference and its error, the gradient's mean norm |g|, and agree."""
+    the finite difference and its error, the gradient's mean norm |g|, agree and conclusive."""
+    interface: str = "centroid"
+    """How z_r was placed (`jaxsed.diagnostics.INTERFACES`)."""
 
 
 def sensitivity(scene: Scene, numerics: Numerics | None = None, wrt=("theta",), of: str = "Q",
                 horizon: float = 0.5, horizons: Sequence[float] | None = None,
                 seeds: Sequence[int] = (0, 1, 2), states: Sequence[SimState] | None = None,
-                spinup: float = 5.0, fd_step: float = 0.02, tolerance: float = 0.1
-                ) -> Sensitivity:
+                spinup: float = 5.0, fd_step: float = 0.02, tolerance: float = 0.1,
+                interface: str = "centroid") -> Sensitivity:
     """d(of)/d(wrt) through the simulation over `horizon` (in sqrt(d/g̃)), averaged over
     `seeds` (one transport state per seed: the beds of `js.sweep` run for `spinup` with the
     model's fluid inertia, or the given `states`). The states share their shapes (neighbour
-    table, fluid window, profile bins), so each horizon compiles one program for all of them.
+    table, fluid window, profile bins), so each horizon compiles one gradient program for all
+    of them (and one forward program for the finite differences).
 
     With `horizons` (increasing), each is measured against a central finite difference of the
-    seeds' mean diagnostic with relative step `fd_step`; the result is the gradient at the
-    longest horizon whose every shorter horizon agreed too (|AD − FD| ≤ tolerance·|FD| + 2 σ
-    of the difference)."""
+    seeds' mean diagnostic with relative step `fd_step`. A horizon agrees when |AD − FD| ≤
+    tolerance·|FD| + 2 σ (σ of the difference), and is conclusive when the finite difference
+    stands out of its noise, |FD| > 2 σ: an agreement inside the noise says nothing (M's 1-unit
+    check "agreed" with FD = 3.1 ± 3.1, docs/model-notes.md 15). The result is the gradient at
+    the longest conclusive horizon before the first disagreement (`trusted`), else at the first
+    horizon with trusted = False.
+
+    `interface` places z_r for the diagnostics that depend on it (M, μ_b, …): "centroid" (the
+    default here) is continuous in the profiles, so a finite difference across a parameter
+    measures the response and not the jumps of a discrete maximum between bins; "vertex" is
+    `js.bagnold`'s default (`jaxsed.diagnostics.INTERFACES`)."""
     numerics = Numerics() if numerics is None else numerics
     wrt = _check_wrt(wrt)
     _check_of(of)
+    _check_interface(interface)
     measured = sorted({float(h) for h in (horizons if horizons is not None else [horizon])})
     if not measured or measured[0] <= 0 or not all(map(math.isfinite, measured)):
         raise ValueError(f"sensitivity: horizons must be finite and > 0, got {measured!r}")
@@ -232,9 +256,10 @@ def sensitivity(scene: Scene, numerics: Numerics | None = None, wrt=("theta",), 
     states = _equal_shapes(list(states), numerics)
     table = []
     for h in measured:
-        values, grads, n_steps = _evaluate(scene, numerics, states, h, wrt, of, gradient=True)
+        values, grads, n_steps = _evaluate(scene, numerics, states, h, wrt, of, gradient=True,
+                                           interface=interface)
         row = dict(horizon=h, steps=n_steps, value=float(values.mean()))
-        agree = True
+        agree = conclusive = True
         for n in wrt:
             g = grads[n]
             row[f"grad_{n}"] = float(g.mean())
@@ -242,33 +267,37 @@ def sensitivity(scene: Scene, numerics: Numerics | None = None, wrt=("theta",), 
             row[f"grad_{n}_norm"] = float(np.mean(np.abs(g)))
             if horizons is not None:
                 delta = fd_step * max(abs(float(getattr(scene, n))), 1e-3)
-                plus, _, _ = _evaluate(scene, numerics, states, h, wrt, of, False, {n: delta})
-                minus, _, _ = _evaluate(scene, numerics, states, h, wrt, of, False, {n: -delta})
+                plus, _, _ = _evaluate(scene, numerics, states, h, wrt, of, False, {n: delta},
+                                       interface)
+                minus, _, _ = _evaluate(scene, numerics, states, h, wrt, of, False,
+                                        {n: -delta}, interface)
                 fd = (plus - minus) / (2 * delta)
                 row[f"fd_{n}"] = float(fd.mean())
                 row[f"fd_{n}_err"] = _sem(fd)
                 gap = abs(row[f"grad_{n}"] - row[f"fd_{n}"])
                 sigma = math.hypot(row[f"grad_{n}_err"], row[f"fd_{n}_err"])
                 agree &= bool(gap <= tolerance * abs(row[f"fd_{n}"]) + 2 * sigma)
+                conclusive &= bool(abs(row[f"fd_{n}"]) > 2 * sigma)
         row["agree"] = agree if horizons is not None else None
+        row["conclusive"] = conclusive if horizons is not None else None
         table.append(row)
-    if horizons is None:
-        chosen, trusted = table[-1], False
-    else:
-        passed = [r for r in _leading(table)]
-        chosen, trusted = (passed[-1], True) if passed else (table[0], False)
+    chosen, trusted = (table[-1], False) if horizons is None else trusted_row(table)
     return Sensitivity(of=of, wrt=wrt, gradient={n: chosen[f"grad_{n}"] for n in wrt},
                        gradient_err={n: chosen[f"grad_{n}_err"] for n in wrt},
                        value=chosen["value"], horizon=chosen["horizon"], trusted=trusted,
-                       table=table)
+                       table=table, interface=interface)
 
 
-def _leading(table):
-    """The rows up to the first that disagreed."""
+def trusted_row(table: list[dict]) -> tuple[dict, bool]:
+    """(row, trusted): the longest conclusive horizon before the first disagreement, or the
+    first row, untrusted, when there is none."""
+    passed = []
     for row in table:
         if not row["agree"]:
-            return
-        yield row
+            break
+        if row["conclusive"]:
+            passed.append(row)
+    return (passed[-1], True) if passed else (table[0], False)
 
 
 def _sem(values: np.ndarray) -> float:

@@ -158,6 +158,32 @@ def test_interface_height_does_not_depend_on_the_bin_size(transport):
     assert max(z_r) - min(z_r) < 0.1, z_r
 
 
+def test_centroid_interface_is_the_vertex_one_moved_continuously(transport):
+    """The "centroid" z_r (js.sensitivity's) lies within 0.25 d of the "vertex" one on the
+    transport run, and along a large random change of the sums it moves continuously: its
+    derivative equals the central difference, and no step of 1 % of the change moves it by more
+    than 0.05 d."""
+    scene, sol = transport
+    prof = sol.profiles
+    vertex = float(js.bagnold(prof, scene).z_r)
+    centroid = float(js.bagnold(prof, scene, interface="centroid").z_r)
+    assert abs(centroid - vertex) < 0.25, (vertex, centroid)
+    rng = np.random.default_rng(1)
+    direction = jnp.asarray(rng.normal(size=sol.sums.particle.shape)) * sol.sums.particle * 0.3
+
+    def z_r(eps):
+        sums = eqx.tree_at(lambda s: s.particle, sol.sums, sol.sums.particle + eps * direction)
+        return js.bagnold(js.profiles(sums, scene), scene, interface="centroid").z_r
+
+    path = np.asarray([float(z_r(jnp.asarray(e))) for e in np.linspace(0.0, 1.0, 101)])
+    assert np.max(np.abs(np.diff(path))) < 0.05, np.max(np.abs(np.diff(path)))
+    step = 1e-6
+    fd = (float(z_r(jnp.asarray(0.5 + step))) - float(z_r(jnp.asarray(0.5 - step)))) / (2 * step)
+    assert float(jax.grad(z_r)(jnp.asarray(0.5))) == pytest.approx(fd, rel=1e-4, abs=1e-9)
+    with pytest.raises(ValueError, match="interface"):
+        js.bagnold(prof, scene, interface="peak")
+
+
 def test_vmap_over_a_batch_equals_a_loop(transport):
     scene, sol = transport
     other = eqx.tree_at(lambda s: s.particle, sol.sums, sol.sums.particle * 1.1)

@@ -36,16 +36,35 @@ def test_gradient_equals_central_differences(moving_bed, of):
 @pytest.mark.slow  # ≈ 60 s: two spin-ups and a gradient program
 def test_seeds_share_one_program_and_the_horizon_is_checked():
     """js.sensitivity end to end: the seeds' states share their shapes, so one gradient
-    program serves every seed and both finite differences; the short horizon agrees."""
-    from jaxsed.sensitivity import _grad
+    program serves every seed, and one value program both finite differences; the short
+    horizon agrees."""
+    from jaxsed.sensitivity import _grad, _value
 
     _grad._cached.clear_cache()
+    _value._cached.clear_cache()
     sens = js.sensitivity(SCENE, NUMERICS, wrt=("theta",), of="Q", horizons=[0.01],
                           seeds=(0, 1), spinup=0.2)
-    assert _grad._cached._cache_size() == 1
+    assert _grad._cached._cache_size() == 1 and _value._cached._cache_size() == 1
     assert sens.trusted and sens.horizon == 0.01 and len(sens.table) == 1
+    assert sens.table[0]["conclusive"] and sens.interface == "centroid"
     row = sens.table[0]
     assert row["grad_theta"] == pytest.approx(row["fd_theta"], rel=0.02), row
+
+
+def test_the_trusted_horizon_is_the_longest_conclusive_agreement():
+    """Agreement inside the noise (|FD| ≤ 2 σ) is no evidence: such horizons are skipped, the
+    first disagreement ends the search, and no conclusive horizon means untrusted."""
+    from jaxsed.sensitivity import trusted_row
+
+    def row(h, agree, conclusive):
+        return dict(horizon=h, agree=agree, conclusive=conclusive)
+
+    table = [row(0.05, True, False), row(0.2, True, True), row(0.5, True, False),
+             row(1.0, True, True), row(2.0, False, True), row(5.0, True, True)]
+    assert trusted_row(table) == (table[3], True)
+    assert trusted_row(table[:3]) == (table[1], True)
+    assert trusted_row([row(0.05, True, False), row(1.0, False, True)]) == (
+        dict(horizon=0.05, agree=True, conclusive=False), False)
 
 
 def test_bad_arguments_are_named():
@@ -55,6 +74,8 @@ def test_bad_arguments_are_named():
         js.sensitivity(SCENE, NUMERICS, of="nonsense", states=[None])
     with pytest.raises(ValueError, match="horizons"):
         js.sensitivity(SCENE, NUMERICS, horizons=[-1.0], states=[None])
+    with pytest.raises(ValueError, match="interface"):
+        js.sensitivity(SCENE, NUMERICS, interface="peak", states=[None])
 
 
 def test_the_differentiable_rollout_is_the_trajectory_simulate_computes(moving_bed):

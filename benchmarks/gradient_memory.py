@@ -31,7 +31,7 @@ def temp_bytes(scene, numerics, state, n, segment):
     sums = new_sums(scene, numerics, state)
 
     def q(theta):
-        final, acc, _ = rollout(_with(arr, {"theta": theta}), numerics, state, dt, n, sums, 1.2,
+        final, acc, _ = rollout(_with(arr, {"theta": theta}), numerics, state, dt, n, sums,
                                 segment=segment)
         return jnp.sum(final.particles.vx)
 

@@ -58,7 +58,7 @@ def main():
         p, column = before.particles, after.fluid
         faces = jnp.asarray(column.grid.faces)
         volume = jnp.pi / 6 * p.diameter**3
-        phi = grid_fields(faces, p.z, 0.5 * p.diameter, volume[None], LENGTH, column.window)[0]
+        phi = grid_fields(column.grid, p.z, 0.5 * p.diameter, volume[None], LENGTH)[0]
         dtau = jnp.diff(column.tau) / jnp.diff(faces)
         du = column.u - before.fluid.u
         return (rho_f * LENGTH * jnp.sum(jnp.minimum(phi, 0.8) * du * jnp.diff(faces)),

@@ -117,7 +117,7 @@ def _stack(trees):
 
 def _equal_shapes(states: list[SimState], numerics: Numerics,
                   at_least: tuple[int, int] = (0, 0)) -> list[SimState]:
-    """The states with one neighbour-table size and one fluid window (the largest of any)."""
+    """The states with one neighbour-table size (the largest of any)."""
     window = max([at_least[0]] + [s.contacts.window for s in states])
     capacity = max([at_least[1]] + [s.contacts.capacity for s in states])
     out = []
@@ -128,10 +128,6 @@ def _equal_shapes(states: list[SimState], numerics: Numerics,
                              at_least=(window, capacity))
             s = eqx.tree_at(lambda q: q.contacts, s, c)
         out.append(s)
-    if out[0].fluid is not None:
-        cells = max(s.fluid.window for s in out)
-        out = [eqx.tree_at(lambda q: q.fluid, s, dataclasses.replace(s.fluid, window=cells))
-               for s in out]
     return out
 
 

@@ -125,9 +125,8 @@ def with_fluid(scene: Scene, numerics: Numerics, state: SimState, surface: float
     beds shares one: `fluid_grid_for`)."""
     p = state.particles
     grid = fluid_grid_for(numerics, [state], [surface]) if grid is None else grid
-    max_d = float(jnp.max(p.diameter)) if p.count else 1.0
-    column = new_column(grid, jnp.dtype(numerics.dtype), max_d, scene.theta, scene.nu,
-                        scene.rho_f, surface, scene.turbulence)
+    column = new_column(grid, jnp.dtype(numerics.dtype), scene.theta, scene.nu, scene.rho_f,
+                        surface, scene.turbulence)
     state = eqx.tree_at(lambda s: s.fluid, state, column, is_leaf=lambda x: x is None)
     scene_arr = scene_arrays(scene, numerics.dtype)
     if relax:

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .fields import cell_window, grid_fields
+from .fields import grid_fields
 from .fluid import (KAPPA, FluidGrid, drag_factor, implicit_step, mixing_length,
                     particle_free_profile, velocity_gradient)
 from .state import FluidColumn, Particles
@@ -147,8 +147,8 @@ def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, vol
     phi = beta = beta_v = None
     if p is not None and p.count:
         *_, slip, c = _slip_and_drag(ff, column, p.z, p.vx, p.vz, p.diameter)
-        phi, beta, drag = grid_fields(faces, p.z, 0.5 * p.diameter,
-                                      jnp.stack([volume, c, c * slip]), ff.length, column.window)
+        phi, beta, drag = grid_fields(grid, p.z, 0.5 * p.diameter,
+                                      jnp.stack([volume, c, c * slip]), ff.length)
         # F_k = β_k (u_k^new − u_k) + Σ_n c_n (u(z_n) − v_n) V_nk/V_n/(AΔz): implicit in the
         # change of u, and at the current u exactly the drag the grains feel (at their centres),
         # so no momentum is lost between the grains and the fluid
@@ -161,8 +161,8 @@ def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, vol
     return column, tau[0]
 
 
-def new_column(grid: FluidGrid, dtype, max_diameter: float, theta, nu, rho_f,
-               surface: float | None, turbulence: bool) -> FluidColumn:
+def new_column(grid: FluidGrid, dtype, theta, nu, rho_f, surface: float | None,
+               turbulence: bool) -> FluidColumn:
     """A fluid column on `grid`: at rest (`surface` None), or u = 0 below `surface` and the
     particle-free steady profile of τ = Θ over a smooth wall at `surface` above it (MODEL.md 2.2).
     τ_f is left at 0: update the column once before stepping (`bed.with_fluid` does)."""
@@ -176,7 +176,7 @@ def new_column(grid: FluidGrid, dtype, max_diameter: float, theta, nu, rho_f,
     m = grid.n_cells
     return FluidColumn(u=jnp.asarray(u, dtype), tau=jnp.zeros(m + 1, dtype),
                        du_dt=jnp.zeros(m, dtype), since_update=jnp.zeros((), jnp.int32),
-                       grid=grid, window=cell_window(grid.faces, max_diameter))
+                       grid=grid)
 
 
 def extend_column(column: FluidColumn, top: float, theta, nu, rho_f,
@@ -198,7 +198,7 @@ def extend_column(column: FluidColumn, top: float, theta, nu, rho_f,
     return FluidColumn(u=jnp.asarray(np.concatenate([u_old, u_new]), dtype),
                        tau=jnp.concatenate([column.tau, jnp.full(new.size, theta, dtype)]),
                        du_dt=jnp.concatenate([column.du_dt, jnp.zeros(new.size, dtype)]),
-                       since_update=column.since_update, grid=grid, window=column.window)
+                       since_update=column.since_update, grid=grid)
 
 
 def fluid_profile(state):

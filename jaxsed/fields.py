@@ -8,56 +8,62 @@ nominal slab depth d (MODEL.md 2.1). The fluid coupling weights drag densities t
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["volume_fraction", "grid_fields", "cell_window", "bed_surface"]
+from .fluid import FluidGrid
 
-
-def _slab_volume(z, radius, lower, upper):
-    """Volume of spheres (centre z, radius) inside slabs [lower, upper] (broadcasting)."""
-    a = jnp.clip(lower - z, -radius, radius)
-    b = jnp.clip(upper - z, -radius, radius)
-    return jnp.pi * (radius**2 * (b - a) - (b**3 - a**3) / 3.0)
+__all__ = ["volume_fraction", "grid_fields", "bed_surface"]
 
 
 def volume_fraction(state, length: float, dz: float = 0.05, top: float | None = None):
     """(z centres, φ) of the state's particles (glued included) on bins of height `dz`."""
     p = state.particles
     top = float(jnp.max(p.z + 0.5 * p.diameter)) + dz if top is None else top
-    faces = jnp.arange(0.0, top + dz, dz, dtype=p.z.dtype)
-    window = cell_window(faces, float(jnp.max(p.diameter)))
-    phi = jax.jit(grid_fields, static_argnums=(4, 5))(faces, p.z, 0.5 * p.diameter,
-                                                      p.mass[None], length, window)[0]
-    return 0.5 * (faces[1:] + faces[:-1]), phi
+    bins = FluidGrid(float(dz), max(int(math.ceil(top / dz)), 1), 1, 1.0)
+    phi = jax.jit(grid_fields, static_argnums=(0, 4))(bins, p.z, 0.5 * p.diameter,
+                                                      p.mass[None], length)[0]
+    return bins.centres, phi
 
 
-def cell_window(faces, max_diameter: float) -> int:
-    """Cells a sphere of `max_diameter` can touch on `faces` (static window of `grid_fields`)."""
-    return int(np.ceil(max_diameter / float(np.min(np.diff(np.asarray(faces)))))) + 2
-
-
-def grid_fields(faces, z, radius, weights, length: float, window: int):
-    """Σ_n w_n V_n,k / V_n / (L Δz_k) on the cells between `faces` for each row of `weights`.
+def grid_fields(grid: FluidGrid, z, radius, weights, length: float):
+    """Σ_n w_n V_n,k / V_n / (L Δz_k) on the cells of `grid` for each row of `weights`.
 
     `weights` [F, N]: per-particle quantities distributed by volume fraction (a row of V_n gives φ;
-    the drag factors c_n and c_n v_n give β and βV, MODEL.md 5.1). Each sphere only touches the
-    `window` cells from the one holding its bottom (`cell_window`), so the cost is O(N · window),
-    not O(N · cells); the sums are a scatter-add. Spheres must lie inside [faces[0], faces[-1]]
-    (the fluid grid reaches above the highest grain, MODEL.md 5.4); volume outside is dropped.
-    """
-    first = jnp.clip(jnp.searchsorted(faces, z - radius, side="right") - 1, 0,
-                     faces.shape[0] - 2)
-    cells = first[:, None] + jnp.arange(window)[None, :]  # [N, window]
-    inside = cells < faces.shape[0] - 1
-    cells = jnp.minimum(cells, faces.shape[0] - 2)
-    fraction = _slab_volume(z[:, None], radius[:, None], faces[cells], faces[cells + 1]) / (
-        4.0 / 3.0 * jnp.pi * radius[:, None] ** 3)
-    fraction = jnp.where(inside, fraction, 0.0)
-    sums = jax.vmap(lambda w: jnp.zeros(faces.shape[0] - 1, z.dtype).at[cells].add(
-        w[:, None] * fraction))(weights)
-    return sums / (length * jnp.diff(faces))
+    the drag factors c_n and c_n v_n give β and βV, MODEL.md 5.1). The share of sphere n below
+    height y is a cubic in y between its bottom a_n and top b_n,
+
+        C_n(y)/V_n = (π/V_n) [(z³/3 − R² z + 2R³/3) + (R² − z²) y + z y² − y³/3],
+
+    0 below and 1 above, so Σ_n w_n C_n(f)/V_n at every face f is a cumulative sum over faces
+    of the cubics' coefficients, scattered once at the first face above a_n (added) and above
+    b_n (removed, and w_n added): O(N + cells), and the cell sums are differences at the faces
+    — the same exact overlap as a sum over the cells each sphere touches, at one fifth of its
+    cost (15 000 grains, 3 fields: 2.1–2.3 ms against 10.7–12.7 ms). In float64 whatever the
+    precision of z: the cubic's terms reach z³ and cancel to the sphere's share. Volume below
+    the wall (z < 0) and above the top face is dropped."""
+    f64, cells = jnp.float64, grid.n_cells
+    faces = jnp.asarray(grid.faces, f64)
+    zz, r = z.astype(f64), radius.astype(f64)
+    coefficients = (3.0 / (4.0 * r**3)) * jnp.stack(
+        [zz**3 / 3.0 - r**2 * zz + 2.0 * r**3 / 3.0, r**2 - zz**2, zz, -jnp.ones_like(zz) / 3.0])
+
+    def first_face_above(y):
+        return jnp.where(y < 0.0, 0, jnp.where(y >= grid.top, cells + 1, grid.cell_of(y) + 1))
+
+    below, above = first_face_above(z - radius), first_face_above(z + radius)
+    w = weights.astype(f64)
+    terms = (w[:, None, :] * coefficients[None]).reshape(-1, z.shape[0])  # [F·4, N]
+    cubic = jnp.zeros((terms.shape[0], cells + 1), f64)
+    cubic = cubic.at[:, below].add(terms, mode="drop").at[:, above].add(-terms, mode="drop")
+    cubic = jnp.cumsum(cubic, axis=-1).reshape(w.shape[0], 4, cells + 1)
+    whole = jnp.cumsum(jnp.zeros((w.shape[0], cells + 1), f64).at[:, above].add(w, mode="drop"),
+                       axis=-1)
+    share = jnp.sum(cubic * (faces[None, :] ** jnp.arange(4)[:, None])[None], axis=1) + whole
+    return (jnp.diff(share, axis=-1) / (length * jnp.diff(faces))).astype(z.dtype)
 
 
 def bed_surface(state, length: float, dz: float = 0.05) -> float:

@@ -41,7 +41,7 @@ import numpy as np
 
 from .batch import _equal_shapes, batch_states, common_bins, member, sweep
 from .diagnostics import INTERFACES, BagnoldInterface, accumulate, bagnold, new_sums, profiles
-from .fields import cell_window, grid_fields
+from .fields import grid_fields
 from .scene import Numerics, Scene
 from .state import SimState, describe_error
 from .step import (_fluid_due, _rebuild, _update_fluid, make_constants, scene_arrays, step,
@@ -58,7 +58,7 @@ PARAMETERS = ("theta", "e", "s", "Ga", "mu_c")
 
 
 def rollout(scene: Scene, numerics: Numerics, state: SimState, dt, n_steps: int,
-            sums, max_diameter: float, segment: int | None = None):
+            sums, segment: int | None = None):
     """`n_steps` steps from `state` as nested scans (checkpointed outer body), sampling the
     profiles into `sums` every `numerics.profile_every` steps; returns (state, sums, Σ over the
     samples of φ on the bins of `sums` by sphere–slab overlap — smooth in the heights, unlike
@@ -68,14 +68,12 @@ def rollout(scene: Scene, numerics: Numerics, state: SimState, dt, n_steps: int,
     every = numerics.profile_every
     segment = segment or max(1, int(math.isqrt(n_steps)))
     n_outer, rest = divmod(n_steps, segment)
-    faces = jnp.asarray(sums.bins.faces, jnp.float64)
-    window = cell_window(sums.bins.faces, max_diameter)
 
     def sample(acc, s):
         p = s.particles
         z = p.z.astype(jnp.float64)
-        volume = grid_fields(faces, z, 0.5 * p.diameter.astype(jnp.float64),
-                             k.mass.astype(jnp.float64)[None], sums.length, window)[0]
+        volume = grid_fields(sums.bins, z, 0.5 * p.diameter.astype(jnp.float64),
+                             k.mass.astype(jnp.float64)[None], sums.length)[0]
         return accumulate(acc[0], k, s), acc[1] + volume
 
     def one(carry, _):
@@ -105,7 +103,7 @@ def _with(scene_arr: Scene, params: dict) -> Scene:
 
 
 def _objective(params: dict, scene_arr: Scene, numerics: Numerics, state: SimState, dt,
-               n_steps: int, sums, of: str, max_diameter: float, interface: str):
+               n_steps: int, sums, of: str, interface: str):
     """(the `of` field of the Bagnold interface over the horizon, the final error code)."""
     scene = _with(scene_arr, params)
     if "theta" in params and state.fluid is not None:
@@ -113,7 +111,7 @@ def _objective(params: dict, scene_arr: Scene, numerics: Numerics, state: SimSta
         # spin-up time: the fluid starts rescaled with u* ∝ sqrt(Θ) instead (module docstring)
         scale = jnp.sqrt(params["theta"] / jax.lax.stop_gradient(scene_arr.theta))
         state = eqx.tree_at(lambda s: s.fluid.u, state, state.fluid.u * scale)
-    final, acc, volume = rollout(scene, numerics, state, dt, n_steps, sums, max_diameter)
+    final, acc, volume = rollout(scene, numerics, state, dt, n_steps, sums)
     prof = profiles(acc, scene, None)
     bag = bagnold(prof, scene, interface=interface)
     if of == "M":  # centre-binned φ is piecewise constant in the heights: its gradient is 0
@@ -171,13 +169,11 @@ def _evaluate(scene, numerics, states, horizon, wrt, of, gradient, deltas=None,
     shift = {} if deltas is None else deltas
     params = {n: jnp.asarray(getattr(scene_arr, n)) + shift.get(n, 0.0) for n in wrt}
     values, grads = [], {n: [] for n in wrt}
-    # one program for every state of equal shapes: common bins and one sphere-window size
-    bins = common_bins(scene, numerics, states)
-    max_diameter = max(float(jnp.max(s.particles.diameter)) for s in states)
+    bins = common_bins(scene, numerics, states)  # one program for every state: common bins
     for state in states:
         sums = new_sums(scene, numerics, state, bins)
         args = (params, scene_arr, numerics, state, jnp.asarray(dt, numerics.dtype), n_steps,
-                sums, of, max_diameter, interface)
+                sums, of, interface)
         # one compiled program for every seed: the gradient's, or the value's for the FD
         if gradient:
             (value, error), g = _grad(*args)
@@ -225,7 +221,7 @@ def sensitivity(scene: Scene, numerics: Numerics | None = None, wrt=("theta",), 
     """d(of)/d(wrt) through the simulation over `horizon` (in sqrt(d/g̃)), averaged over
     `seeds` (one transport state per seed: the beds of `js.sweep` run for `spinup` with the
     model's fluid inertia, or the given `states`). The states share their shapes (neighbour
-    table, fluid window, profile bins), so each horizon compiles one gradient program for all
+    table, fluid grid, profile bins), so each horizon compiles one gradient program for all
     of them (and one forward program for the finite differences).
 
     With `horizons` (increasing), each is measured against a central finite difference of the

@@ -140,8 +140,6 @@ class FluidColumn(eqx.Module):
     since_update: jax.Array
     """int32 DEM steps since the last fluid update (the update is due at Numerics.fluid_every)."""
     grid: FluidGrid = eqx.field(static=True)
-    window: int = eqx.field(static=True)
-    """Cells the largest sphere can overlap (static window of `fields.grid_fields`)."""
 
 
 class SimState(eqx.Module):

@@ -1,4 +1,5 @@
-"""Shared helpers of the test suite: tiny scenes run with their trajectory recorded."""
+"""Shared helpers of the test suite: tiny scenes run with their trajectory recorded, and the
+sphere–slab overlap written out independently of jaxsed.fields."""
 
 from __future__ import annotations
 
@@ -36,3 +37,11 @@ def trajectory(scene, numerics, state, n_steps, every=1):
                             jnp.asarray(dt, numerics.dtype))
     assert int(state.error) == 0, js.state.describe_error(int(state.error))
     return state, {f: np.asarray(a) for f, a in zip(FIELDS, frames)}, dt
+
+
+def slab_overlap(z, radius, faces):
+    """Dense [N, cells] sphere–slab volumes, MODEL.md 5.1 written out in numpy."""
+    z, radius, faces = (np.asarray(a, float) for a in (z, radius, faces))
+    a = np.clip(faces[None, :-1] - z[:, None], -radius[:, None], radius[:, None])
+    b = np.clip(faces[None, 1:] - z[:, None], -radius[:, None], radius[:, None])
+    return np.pi * (radius[:, None] ** 2 * (b - a) - (b**3 - a**3) / 3.0)

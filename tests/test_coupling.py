@@ -1,7 +1,6 @@
 """Grains in the fluid column (MODEL.md 4, 5): settling, added mass, the log profile over a static
 bed, the pure column, and the grid that grows when a grain reaches its top."""
 
-import jax
 import numpy as np
 import pytest
 
@@ -141,8 +140,9 @@ def test_stress_force_is_the_volume_integral_of_the_stress_gradient(dtype):
     import jax.numpy as jnp
 
     from jaxsed.coupling import stress_force
-    from jaxsed.fields import grid_fields
     from jaxsed.fluid import FluidGrid
+
+    from helpers import slab_overlap
 
     grid = FluidGrid.covering(0.05, 15.0, 400.0)
     faces = grid.faces
@@ -153,9 +153,7 @@ def test_stress_force_is_the_volume_integral_of_the_stress_gradient(dtype):
     got = np.asarray(stress_force(grid, jnp.asarray(tau, dtype), jnp.asarray(z, dtype),
                                   jnp.asarray(radius, dtype)), float)
     volume = 4 / 3 * np.pi * radius**3
-    share = np.asarray(jax.vmap(lambda zz, rr, vv: grid_fields(  # V_nk / Δz_k per grain
-        jnp.asarray(faces), zz[None], rr[None], vv[None, None], 1.0, 400)[0])(
-        jnp.asarray(z), jnp.asarray(radius), jnp.asarray(volume)))
+    share = slab_overlap(z, radius, faces) / np.diff(faces)  # V_nk / Δz_k per grain
     tau32 = np.asarray(jnp.asarray(tau, dtype), float)
     expected = share @ (np.diff(tau32))  # Σ_k (V_nk/Δz_k) Δτ_k
     scale = np.max(volume) * np.max(np.abs(np.diff(tau32) / np.diff(faces)))

@@ -4,17 +4,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsed.fields import cell_window, grid_fields
-from jaxsed.fluid import stretched_faces
+from jaxsed.fields import grid_fields
+from jaxsed.fluid import FluidGrid
 
-
-def slab_overlap(z, radius, faces):
-    """Dense [N, cells] sphere–slab volumes, MODEL.md 5.1 written out independently."""
-    a = np.clip(np.asarray(faces)[None, :-1] - np.asarray(z)[:, None], -radius[:, None],
-                radius[:, None])
-    b = np.clip(np.asarray(faces)[None, 1:] - np.asarray(z)[:, None], -radius[:, None],
-                radius[:, None])
-    return np.pi * (radius[:, None] ** 2 * (b - a) - (b**3 - a**3) / 3.0)
+from helpers import slab_overlap
 
 
 @pytest.fixture
@@ -26,22 +19,43 @@ def grains():
     return jnp.asarray(z), jnp.asarray(radius)
 
 
-def test_windowed_fields_equal_the_dense_overlap(grains):
+GRID = FluidGrid.covering(0.05, 10.0, 80.0)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_fields_equal_the_dense_overlap(grains, dtype):
+    """The cumulative-cubic fields equal the sphere–slab overlaps summed cell by cell, for grains
+    in the uniform and the stretched cells (float64 inside whatever the input precision)."""
     z, radius = grains
-    faces = jnp.asarray(stretched_faces(0.05, 10.0, 80.0))
+    faces = GRID.faces
     length = 25.0
     volume = 4.0 / 3.0 * np.pi * radius**3
     weights = jnp.stack([volume, 2.0 * jnp.ones_like(z), z])
-    fields = grid_fields(faces, z, radius, weights, length, cell_window(faces, 1.2))
-    dense = slab_overlap(z, np.asarray(radius), faces) / np.asarray(volume)[:, None]
-    expected = (np.asarray(weights) @ dense) / (length * np.diff(np.asarray(faces)))
-    np.testing.assert_allclose(fields, expected, rtol=1e-10, atol=1e-13)
+    z32, r32, w32 = (np.asarray(jnp.asarray(a, dtype), float) for a in (z, radius, weights))
+    fields = grid_fields(GRID, jnp.asarray(z, dtype), jnp.asarray(radius, dtype),
+                         jnp.asarray(weights, dtype), length)
+    assert fields.dtype == jnp.dtype(dtype)
+    dense = slab_overlap(z32, r32, faces) / (4.0 / 3.0 * np.pi * r32**3)[:, None]
+    expected = (w32 @ dense) / (length * np.diff(faces))
+    tol = 1e-10 if dtype == "float64" else 2e-6  # float32: the rounding of the result
+    np.testing.assert_allclose(fields, expected, rtol=tol, atol=tol * np.max(expected))
+
+
+def test_volume_outside_the_grid_is_dropped():
+    """A sphere cut by the wall keeps only its part above z = 0; one above the top is gone."""
+    z, radius = jnp.asarray([0.2, 85.0]), jnp.asarray([0.5, 0.5])
+    phi = grid_fields(GRID, z, radius, jnp.ones((1, 2)), 1.0)[0]
+    above_wall = np.pi * (0.5**2 * 0.7 - (0.5**3 - (-0.2) ** 3) / 3.0) / (np.pi / 6.0)
+    assert float(jnp.sum(phi * jnp.diff(jnp.asarray(GRID.faces)))) == pytest.approx(
+        above_wall, rel=1e-12)
 
 
 def test_volume_is_conserved(grains):
+    """Σ φ Δz L = Σ V to 1e-10: the float64 rounding of cumulative cubic coefficients that
+    reach ≈ z³ (grains up to 60 d here) and cancel above each grain (measured 1.8e-11)."""
     z, radius = grains
-    faces = jnp.asarray(stretched_faces(0.05, 10.0, 80.0))
+    faces = jnp.asarray(GRID.faces)
     volume = 4.0 / 3.0 * np.pi * radius**3
-    phi = grid_fields(faces, z, radius, volume[None], 25.0, cell_window(faces, 1.2))[0]
+    phi = grid_fields(GRID, z, radius, volume[None], 25.0)[0]
     assert float(jnp.sum(phi * jnp.diff(faces)) * 25.0) == pytest.approx(float(jnp.sum(volume)),
-                                                                         rel=1e-12)
+                                                                         rel=1e-10)

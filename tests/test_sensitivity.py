@@ -92,7 +92,7 @@ def test_the_differentiable_rollout_is_the_trajectory_simulate_computes(moving_b
     dt = jnp.asarray(time_step(SCENE, NUMERICS, float(jnp.min(moving_bed.particles.diameter))))
     n = 300  # fluid updates and neighbour rebuilds fall inside
     sums = new_sums(SCENE, NUMERICS, moving_bed)
-    scanned, *_ = eqx.filter_jit(rollout)(arr, NUMERICS, moving_bed, dt, n, sums, 1.2)
+    scanned, *_ = eqx.filter_jit(rollout)(arr, NUMERICS, moving_bed, dt, n, sums)
     looped, *_ = run_chunk(arr, NUMERICS, moving_bed, jnp.asarray(n, jnp.int32), dt)
     assert int(looped.contacts.n_rebuilds) > int(moving_bed.contacts.n_rebuilds)
     for a, b in zip(jax.tree.leaves(scanned.particles), jax.tree.leaves(looped.particles)):

@@ -26,9 +26,10 @@ NUMERICS_PRESETS: dict[str, dict] = {
 }
 """Named speed/accuracy trades of `Numerics.preset`: the fields each sets. Measured
 (benchmarks/RESULTS.md, "Speed and accuracy"; turbulent bedload, L = 100 d, 2 cores, against a
-float64 Δt = t_c/100, k_n = 2e4, fluid-every-step reference): "fast" 0.40 s per time unit,
-carries Δt = t_c/20's bias (Q +4 ± 3 %, M +14 ± 6 %); "default" 0.74 s (Q +7 ± 10 %, M +30 ±
-17 %, mostly k_n = 5000 against 2e4); "accurate" 4.5 s, within the noise of 3 seeds."""
+float64 Δt = t_c/100, k_n = 2e4, fluid-every-step reference, 3 seeds): "fast" 0.40 s per
+time unit, μ_b −11 ± 7 %, Q +2 ± 10 %, M +29 ± 17 % (unpaired; its Δt = t_c/20 alone, paired:
+Q +4 ± 3 %, M +14 ± 6 %); "default" 0.74 s, μ_b −7 ± 6 %, Q +7 ± 10 %, M +30 ± 17 % (mostly
+k_n = 5000 against 2e4); "accurate" 4.5 s, within the noise of 3 seeds."""
 
 
 def _concrete(value: Any) -> bool:

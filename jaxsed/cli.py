@@ -127,15 +127,13 @@ def _field_options(run) -> None:
     typed from its default; validation stays with Scene / Numerics."""
     import dataclasses
 
-    from jaxsed.scene import Numerics, Scene
+    from jaxsed.scene import NUMERICS_PRESETS, Numerics, Scene
 
-    from jaxsed.scene import NUMERICS_PRESETS
-
-    run.add_argument("--numerics-preset", choices=list(NUMERICS_PRESETS), default="default",
+    run.add_argument("--numerics-preset", choices=list(NUMERICS_PRESETS), default=None,
                      dest="preset_of_numerics",
-                     help="speed/accuracy trade (Numerics.preset; cost and error of each in "
-                          "benchmarks/RESULTS.md); --dtype and the Numerics options below "
-                          "override its fields")
+                     help="speed/accuracy trade (Numerics.preset, default 'default'; cost and "
+                          "error of each in benchmarks/RESULTS.md); --dtype and the Numerics "
+                          "options below override its fields")
     for cls, prefix in ((Scene, "scene"), (Numerics, "numerics")):
         for field in dataclasses.fields(cls):
             if field.name in SCENE_OPTIONS + ("scales", "dtype"):
@@ -151,7 +149,8 @@ def _field_options(run) -> None:
 def _numerics(args, js):
     """The Numerics of --numerics-preset with --dtype and the Numerics options applied."""
     dtype = {} if args.dtype is None else {"dtype": args.dtype}
-    return js.Numerics.preset(args.preset_of_numerics, **dtype, **_given(args, "numerics"))
+    return js.Numerics.preset(args.preset_of_numerics or "default", **dtype,
+                              **_given(args, "numerics"))
 
 
 def _given(args, prefix: str) -> dict:
@@ -258,6 +257,7 @@ def _start(args, js):
 def _resume(args, js, out: Path):
     """The latest checkpoint of `out`; explicit scene options must match it."""
     from jaxsed.checkpoint import read_checkpoint
+    from jaxsed.scene import NUMERICS_PRESETS
 
     ckpt = read_checkpoint(out / "checkpoints")
     given = {"s": args.s, "Ga": args.Ga, "theta": args.theta, "e": args.e, "mu_c": args.mu_c,
@@ -273,6 +273,14 @@ def _resume(args, js, out: Path):
                                  f"{getattr(saved, name)!r}, not {value!r}")
     if args.dtype is not None and args.dtype != ckpt.numerics.dtype:
         raise ValueError(f"--resume: the run in {out} is {ckpt.numerics.dtype}, not {args.dtype}")
+    if args.preset_of_numerics is not None:  # the preset's fields the options did not override
+        wanted = _numerics(args, js)
+        for name in NUMERICS_PRESETS[args.preset_of_numerics]:
+            if getattr(ckpt.numerics, name) != getattr(wanted, name):
+                raise ValueError(f"--resume: the run in {out} has {name} = "
+                                 f"{getattr(ckpt.numerics, name)!r}, not the "
+                                 f"{args.preset_of_numerics!r} preset's "
+                                 f"{getattr(wanted, name)!r}")
     schedule = ckpt.extra
     print(f"jaxsed run: resuming {out} at t = {float(ckpt.state.t):.4g} "
           f"(checkpoint {schedule['segment']})")

@@ -88,6 +88,8 @@ def test_resume_with_other_options_fails_naming_them(tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "theta" in err
     assert main(["run", "--resume", str(out), "--dtype", "float32"]) == 2
     assert "float32" in capsys.readouterr().err
+    assert main(["run", "--resume", str(out), "--numerics-preset", "accurate"]) == 2
+    assert "'accurate' preset" in capsys.readouterr().err
     assert main(["run", *TINY, "--out", str(out)]) == 2  # a second run into the same folder
     assert "--resume" in capsys.readouterr().err
 

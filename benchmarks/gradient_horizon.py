@@ -34,6 +34,7 @@ def main():
                         help="how z_r is placed (jaxsed.diagnostics.INTERFACES)")
     parser.add_argument("--fd-step", type=float, default=0.02,
                         help="relative step of the central difference in Θ")
+    parser.add_argument("--out", default=None, help="JSON path (default docs/figures/…)")
     args = parser.parse_args()
     scene = js.presets.get("turbulent-bedload", length=args.length, theta=args.theta)
     numerics = js.Numerics()
@@ -53,9 +54,10 @@ def main():
         for row in sens.table:
             print("   ", {k: (round(v, 5) if isinstance(v, float) else v)
                          for k, v in row.items()}, flush=True)
-    path = (Path(__file__).resolve().parent.parent / "docs" / "figures"
-            / f"gradient_horizon_{args.of.replace(',', '_')}"
-               f"{'' if args.interface == 'centroid' else '_' + args.interface}.json")
+    path = Path(args.out) if args.out else (
+        Path(__file__).resolve().parent.parent / "docs" / "figures"
+        / f"gradient_horizon_{args.of.replace(',', '_')}"
+          f"{'' if args.interface == 'centroid' else '_' + args.interface}.json")
     path.write_text(json.dumps(dict(scene=dict(length=args.length, theta=args.theta,
                                                preset="turbulent-bedload"),
                                     seeds=args.seeds, results=out), indent=1, default=float))

@@ -208,7 +208,8 @@ class Sensitivity:
     `horizons`, or when no measured horizon was conclusive)."""
     table: list[dict]
     """One row per measured horizon: horizon, steps, value, the mean gradient and its error,
-    the finite difference and its error, the gradient's mean norm |g|, agree and conclusive."""
+    the finite difference and its error, the error of the per-seed differences, the gradient's
+    mean norm |g|, agree and conclusive."""
     interface: str = "centroid"
     """How z_r was placed (`jaxsed.diagnostics.INTERFACES`)."""
 
@@ -225,12 +226,13 @@ def sensitivity(scene: Scene, numerics: Numerics | None = None, wrt=("theta",), 
     of them (and one forward program for the finite differences).
 
     With `horizons` (increasing), each is measured against a central finite difference of the
-    seeds' mean diagnostic with relative step `fd_step`. A horizon agrees when |AD − FD| ≤
-    tolerance·|FD| + 2 σ (σ of the difference), and is conclusive when the finite difference
-    stands out of its noise, |FD| > 2 σ: an agreement inside the noise says nothing (M's 1-unit
-    check "agreed" with FD = 3.1 ± 3.1, docs/model-notes.md 15). The result is the gradient at
-    the longest conclusive horizon before the first disagreement (`trusted`), else at the first
-    horizon with trusted = False.
+    seeds' mean diagnostic with relative step `fd_step` (the same seeds and starting states).
+    A horizon agrees when |AD − FD| ≤ tolerance·|FD| + 2 σ_D, σ_D the standard error of the
+    per-seed differences AD − FD, and is conclusive when a zero gradient would have failed that
+    check, |FD| > tolerance·|FD| + 2 σ_D: an agreement inside the noise says nothing (M's
+    1-unit check "agreed" with FD = 3.1 ± 3.1, docs/model-notes.md 15). The result is the
+    gradient at the longest conclusive horizon before the first disagreement (`trusted`), else
+    at the first horizon with trusted = False.
 
     `interface` places z_r for the diagnostics that depend on it (M, μ_b, …): "centroid" (the
     default here) is continuous in the profiles, so a finite difference across a parameter
@@ -270,10 +272,12 @@ def sensitivity(scene: Scene, numerics: Numerics | None = None, wrt=("theta",), 
                 fd = (plus - minus) / (2 * delta)
                 row[f"fd_{n}"] = float(fd.mean())
                 row[f"fd_{n}_err"] = _sem(fd)
+                # the seeds are common to both: σ of the per-seed differences (0 for one seed)
+                row[f"diff_{n}_err"] = _sem(g - fd)
                 gap = abs(row[f"grad_{n}"] - row[f"fd_{n}"])
-                sigma = math.hypot(row[f"grad_{n}_err"], row[f"fd_{n}_err"])
-                agree &= bool(gap <= tolerance * abs(row[f"fd_{n}"]) + 2 * sigma)
-                conclusive &= bool(abs(row[f"fd_{n}"]) > 2 * sigma)
+                band = tolerance * abs(row[f"fd_{n}"]) + 2 * np.nan_to_num(row[f"diff_{n}_err"])
+                agree &= bool(gap <= band)
+                conclusive &= bool(abs(row[f"fd_{n}"]) > band)  # a zero gradient would fail
         row["agree"] = agree if horizons is not None else None
         row["conclusive"] = conclusive if horizons is not None else None
         table.append(row)

@@ -95,7 +95,10 @@ def test_the_differentiable_rollout_is_the_trajectory_simulate_computes(moving_b
     scanned, *_ = eqx.filter_jit(rollout)(arr, NUMERICS, moving_bed, dt, n, sums)
     looped, *_ = run_chunk(arr, NUMERICS, moving_bed, jnp.asarray(n, jnp.int32), dt)
     assert int(looped.contacts.n_rebuilds) > int(moving_bed.contacts.n_rebuilds)
+    # the two programs sum in different orders: float64 rounding (the grid fields' cubic
+    # coefficients cancel to ≈ 1e-11 relative) grows over 300 steps to 1.7e-12 and 1.5e-10 in
+    # two runs (measured; 1e-12 held before the cumulative-cubic grid fields)
     for a, b in zip(jax.tree.leaves(scanned.particles), jax.tree.leaves(looped.particles)):
         np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=0,
-                                   atol=1e-12)
-    np.testing.assert_allclose(scanned.fluid.u, looped.fluid.u, rtol=0, atol=1e-12)
+                                   atol=1e-8)
+    np.testing.assert_allclose(scanned.fluid.u, looped.fluid.u, rtol=0, atol=1e-8)

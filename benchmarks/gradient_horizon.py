@@ -10,8 +10,10 @@ it runs: 26 600 mappings at the end, 2026-12-15, docs/figures/gradient_horizon_M
 3.06 at 1 unit against |AD| 0.07 — so "agree" there is vacuous, not a trusted horizon.)
 
 For each horizon, the seeds' mean of dQ/dΘ (and dM/dΘ) by reverse mode against a central
-difference (±2 %) of the seeds' mean diagnostic (js.sensitivity with horizons); writes
-docs/figures/gradient_horizon_<of>.json. notebooks/sweep_and_threshold.py makes the same
+difference (±2 %) of the seeds' mean diagnostic (js.sensitivity with horizons: z_r by the
+continuous "centroid" interface, agreement and conclusiveness from the σ of the per-seed
+differences); writes docs/figures/gradient_horizon_<of>.json (or --out). 2026-12-16: Q trusted
+to 1 unit (gradient_horizon_Q_paired.json), M to 0.5 (gradient_horizon_M_paired.json). notebooks/sweep_and_threshold.py makes the same
 measurement on a larger bed with a plot.
 """
 

@@ -40,7 +40,7 @@ from .step import StepConstants, body_forces, make_constants, scene_arrays, time
 
 __all__ = ["ProfileSums", "Profiles", "BagnoldInterface", "new_sums", "accumulate", "profiles",
            "bagnold", "sample_state", "shear_power", "window_integral", "PARTICLE_SUMS",
-           "CONTACT_SUMS", "COLLISION_SUMS", "INTERFACES", "CENTROID_LEVEL"]
+           "CONTACT_SUMS", "COLLISION_SUMS", "INTERFACES", "CENTROID_LEVEL", "check_interface"]
 
 PARTICLE_SUMS = ("V", "vx", "vz", "vxvx", "vzvz", "vxvz", "vzvxvx", "vzvzvz", "vzvzvx",
                  "up", "up_vx", "up_vz", "down", "down_vx", "down_vz",
@@ -448,6 +448,12 @@ CENTROID_LEVEL = 0.5
 """Fraction of the maximum of P_zz γ̇_s above which bins weigh in the "centroid" z_r."""
 
 
+def check_interface(interface: str, caller: str = "bagnold"):
+    """ValueError naming `caller` unless `interface` is one of `INTERFACES`."""
+    if interface not in INTERFACES:
+        raise ValueError(f"{caller}: interface = {interface!r}: choose one of {INTERFACES}")
+
+
 def _interface_height(prof: Profiles, smooth: float, interface: str = "vertex"):
     """z_r on `shear_power` among bins holding grains (`INTERFACES`).
 
@@ -457,8 +463,7 @@ def _interface_height(prof: Profiles, smooth: float, interface: str = "vertex"):
     dominated by those jumps (docs/model-notes.md 15). "centroid": Σ z w dz / Σ w dz with
     w = max(P − CENTROID_LEVEL · max P, 0): the same height for a symmetric peak, and a
     continuous function of the profiles (two competing peaks are averaged, not chosen)."""
-    if interface not in INTERFACES:
-        raise ValueError(f"bagnold: interface = {interface!r}: choose one of {INTERFACES}")
+    check_interface(interface)
     power, volume = shear_power(prof, smooth)
     if interface == "centroid":
         power = jnp.where(volume > 0.0, power, 0.0)

@@ -40,7 +40,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .batch import _equal_shapes, batch_states, common_bins, member, sweep
-from .diagnostics import INTERFACES, BagnoldInterface, accumulate, bagnold, new_sums, profiles
+from .diagnostics import (BagnoldInterface, accumulate, bagnold, check_interface, new_sums,
+                          profiles)
 from .fields import grid_fields
 from .scene import Numerics, Scene
 from .state import SimState, describe_error
@@ -121,18 +122,13 @@ def _objective(params: dict, scene_arr: Scene, numerics: Numerics, state: SimSta
 
 
 _grad = eqx.filter_jit(jax.value_and_grad(_objective, has_aux=True))
-_value = eqx.filter_jit(_objective)  # the finite differences: no reverse pass (≈ 1/3 the cost)
+_value = eqx.filter_jit(_objective)  # the finite differences: the forward pass alone
 
 
 def _check_of(of: str):
     if of not in BagnoldInterface.__dataclass_fields__:
         raise ValueError(f"sensitivity: of = {of!r} is not a BagnoldInterface field: choose one "
                          f"of {list(BagnoldInterface.__dataclass_fields__)}")
-
-
-def _check_interface(interface: str):
-    if interface not in INTERFACES:
-        raise ValueError(f"sensitivity: interface = {interface!r}: choose one of {INTERFACES}")
 
 
 def _check_wrt(wrt) -> tuple[str, ...]:
@@ -150,7 +146,7 @@ def diagnostic_and_gradient(scene: Scene, numerics: Numerics, state: SimState, h
     trajectory. Raises RuntimeError when the trajectory goes unstable within the horizon."""
     wrt, numerics = _check_wrt(wrt), Numerics() if numerics is None else numerics
     _check_of(of)
-    _check_interface(interface)
+    check_interface(interface, "sensitivity")
     value, grad, _ = _evaluate(scene, numerics, [state], horizon, wrt, of, gradient=True,
                                interface=interface)
     return float(value[0]), {n: float(grad[n][0]) for n in wrt}
@@ -241,7 +237,7 @@ def sensitivity(scene: Scene, numerics: Numerics | None = None, wrt=("theta",), 
     numerics = Numerics() if numerics is None else numerics
     wrt = _check_wrt(wrt)
     _check_of(of)
-    _check_interface(interface)
+    check_interface(interface, "sensitivity")
     measured = sorted({float(h) for h in (horizons if horizons is not None else [horizon])})
     if not measured or measured[0] <= 0 or not all(map(math.isfinite, measured)):
         raise ValueError(f"sensitivity: horizons must be finite and > 0, got {measured!r}")

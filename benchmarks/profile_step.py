@@ -62,7 +62,7 @@ def main():
     full = timed("step (fori_loop, no rebuilds)", make_steps())
     real = step_module.contact_forces
 
-    def no_contacts(cp, p, c, radius, dt):
+    def no_contacts(cp, p, c, radius, dt, partners=None):
         zero = jnp.zeros_like(p.z)
         return ContactResult(fx=zero, fz=zero, torque=zero, xi=c.xi, xi_wall=c.xi_wall,
                              overlap=zero, n_contacts=jnp.zeros((), jnp.int32))

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import json
 import os
 import platform
@@ -43,6 +44,7 @@ import jaxsed as js
 from jaxsed.bed import tile, with_fluid
 from jaxsed.diagnostics import new_sums
 from jaxsed.fields import bed_surface
+from jaxsed.sharding import host_devices
 from jaxsed.simulate import run_chunk
 from jaxsed.step import scene_arrays, time_step
 
@@ -71,12 +73,32 @@ def shaken(scene, numerics, state, seed):
                              diameter=np.asarray(p.diameter), fixed=np.asarray(p.fixed))
 
 
-def measure(size: str, dtype: str, steps: int, repeats: int) -> dict:
+@functools.cache
+def dry_bed(size: str, dtype: str):
+    """(scene, settled bed, seconds to build it) of a size, built once per process."""
     length, copies = SIZES[size]
-    numerics = js.Numerics(dtype=dtype)
     tic = time.perf_counter()
-    scene, bed = settled_bed(length, copies, numerics)
-    build = time.perf_counter() - tic
+    scene, bed = settled_bed(length, copies, js.Numerics(dtype=dtype))
+    return scene, bed, time.perf_counter() - tic
+
+
+@functools.cache
+def coupled_bed(size: str, dtype: str):
+    """(dry scene, scene, bed with its fluid spun up for 2 time units, build seconds), once."""
+    length, copies = SIZES[size]
+    numerics = js.Numerics(dtype=dtype, fluid_every=10)
+    tic = time.perf_counter()
+    dry_scene, bed = settled_bed(length, copies, numerics)
+    scene = js.presets.get("turbulent-bedload", theta=0.1, length=length)
+    state = with_fluid(scene, numerics, bed, bed_surface(bed, length), relax=True)
+    state = js.simulate(scene, state, 2.0, numerics, progress=False).state
+    return dry_scene, scene, state, time.perf_counter() - tic
+
+
+def measure(size: str, dtype: str, steps: int, repeats: int, devices: int = 1) -> dict:
+    length, copies = SIZES[size]
+    numerics = js.Numerics(dtype=dtype, devices=devices)
+    scene, bed, build = dry_bed(size, dtype)
     state = shaken(scene, numerics, bed, seed=1)
     dt = jnp.asarray(time_step(scene, numerics, float(jnp.min(state.particles.diameter))), dtype)
     arr = scene_arrays(scene, dtype)
@@ -98,8 +120,8 @@ def measure(size: str, dtype: str, steps: int, repeats: int) -> dict:
         rates.append(state.particles.count * steps / elapsed)
         rebuilds.append(int(out.contacts.n_rebuilds) - before)
     compile_time = first_call - state.particles.count * steps / statistics.median(rates)
-    return dict(size=size, dtype=dtype, particles=state.particles.count, length=length,
-                program_memory_mib=program_memory_mib(arr, numerics, state, n, dt),
+    return dict(size=size, dtype=dtype, devices=devices, particles=state.particles.count,
+                length=length, program_memory_mib=program_memory_mib(arr, numerics, state, n, dt),
                 steps=steps, dt=float(dt), particle_steps_per_second=statistics.median(rates),
                 all_rates=rates, rebuilds_per_run=rebuilds, compile_seconds=compile_time,
                 bed_build_seconds=build, neighbour_slots=state.contacts.capacity,
@@ -134,15 +156,10 @@ def _timed(arr, numerics, state, n, dt, repeats, sums=None):
     return statistics.median(rates), first_call, rebuilds
 
 
-def measure_coupled(size: str, dtype: str, steps: int, repeats: int) -> dict:
+def measure_coupled(size: str, dtype: str, steps: int, repeats: int, devices: int = 1) -> dict:
     length, copies = SIZES[size]
-    numerics = js.Numerics(dtype=dtype, fluid_every=10)
-    tic = time.perf_counter()
-    dry_scene, bed = settled_bed(length, copies, numerics)
-    scene = js.presets.get("turbulent-bedload", theta=0.1, length=length)
-    state = with_fluid(scene, numerics, bed, bed_surface(bed, length), relax=True)
-    state = js.simulate(scene, state, 2.0, numerics, progress=False).state
-    build = time.perf_counter() - tic
+    numerics = js.Numerics(dtype=dtype, fluid_every=10, devices=devices)
+    dry_scene, scene, state, build = coupled_bed(size, dtype)
     dt = jnp.asarray(time_step(scene, numerics, float(jnp.min(state.particles.diameter))), dtype)
     n = jnp.asarray(steps, jnp.int32)
     rate, first_call, rebuilds = _timed(scene_arrays(scene, dtype), numerics, state, n, dt,
@@ -154,7 +171,8 @@ def measure_coupled(size: str, dtype: str, steps: int, repeats: int) -> dict:
     rate_profiles, _, _ = _timed(scene_arrays(scene, dtype), numerics, state, n, dt, repeats,
                                  new_sums(scene, numerics, state))
     step, step_frozen, step_dry = 1 / rate, 1 / rate_frozen, 1 / rate_dry
-    return dict(size=size, dtype=dtype, case="coupled", particles=state.particles.count,
+    return dict(size=size, dtype=dtype, devices=devices, case="coupled",
+                particles=state.particles.count,
                 program_memory_mib=program_memory_mib(scene_arrays(scene, dtype), numerics,
                                                       state, n, dt),
                 length=length, steps=steps, dt=float(dt), fluid_every=10,
@@ -249,8 +267,13 @@ def main():
     parser.add_argument("--members", type=int, default=8, help="batch case: members")
     parser.add_argument("--batch-length", type=float, default=157.5,
                         help="batch case: bed length per member (157.5 d ≈ 2 000 grains)")
+    parser.add_argument("--devices", default="1",
+                        help="comma-separated Numerics.devices to time (CPU: host devices)")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results"))
     args = parser.parse_args()
+    device_counts = [int(d) for d in args.devices.split(",")]
+    if max(device_counts) > 1:
+        host_devices(max(device_counts))
     results = []
     if "batch" in args.cases.split(","):
         for dtype in args.dtypes.split(","):
@@ -264,16 +287,16 @@ def main():
                   f"{r['sequential_compile_seconds']:.1f} s single", flush=True)
     for case in [c for c in args.cases.split(",") if c != "batch"]:
         for size in args.sizes.split(","):
-            for dtype in args.dtypes.split(","):
+            for dtype, devices in [(t, d) for t in args.dtypes.split(",") for d in device_counts]:
                 run = measure if case == "dry" else measure_coupled
-                r = run(size, dtype, args.steps, args.repeats)
+                r = run(size, dtype, args.steps, args.repeats, devices)
                 r.setdefault("case", case)
                 results.append(r)
                 extra = (f"  fluid update {100 * r['fluid_update_share']:.1f} %, fluid forces "
                          f"{100 * r['fluid_forces_share']:.1f} % of the step; profile "
                          f"sampling +{100 * r['profiles_overhead']:.1f} %"
                          if case == "coupled" else "")
-                print(f"{case:7s} {size:6s} {dtype:8s} N={r['particles']:6d}  "
+                print(f"{case:7s} {size:6s} {dtype:8s} devices {devices} N={r['particles']:6d}  "
                       f"{r['particle_steps_per_second']:.3g} particle-steps/s  "
                       f"compile {r['compile_seconds']:.1f} s  rebuilds/run "
                       f"{r['rebuilds_per_run']}  slots {r['neighbour_slots']}  program "

@@ -285,6 +285,10 @@ def sweep(scene: Scene, numerics: Numerics | None = None, theta=None, e=None,
     on a CPU (benchmarks/RESULTS.md: 8 × 2 000 grains, the vmapped batch made 0.36× (float32)
     and 0.46× (float64) the particle-steps per second of the loop on 2 cores)."""
     numerics = Numerics() if numerics is None else numerics
+    if numerics.devices != 1:
+        raise ValueError(f"sweep: Numerics.devices = {numerics.devices} splits one run over "
+                         "devices; a sweep splits its members instead: allowed is "
+                         "Numerics.devices = 1 (pass sweep(devices=...))")
     thetas, es = _values("theta", theta, scene.theta), _values("e", e, scene.e)
     seeds = [int(s) for s in seeds]
     if not seeds:

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from .scene import Numerics, PhysicalScales, Scene
+from .scene import EXECUTION_FIELDS, Numerics, PhysicalScales, Scene
 from .state import SimState
 
 __all__ = ["Checkpoint", "save_checkpoint", "load_checkpoint", "read_checkpoint", "Manager",
@@ -102,6 +102,8 @@ def _check(ckpt: Checkpoint, scene: Scene | None, numerics: Numerics | None, whe
             continue
         theirs, ours = field_values(saved), field_values(given)
         for name in ours:
+            if label == "Numerics" and name in EXECUTION_FIELDS:
+                continue
             if theirs.get(name) != ours[name]:
                 raise CheckpointMismatch(
                     f"checkpoint {where} was made with {label}.{name} = {theirs.get(name)!r}, "

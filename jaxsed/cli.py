@@ -257,7 +257,7 @@ def _start(args, js):
 def _resume(args, js, out: Path):
     """The latest checkpoint of `out`; explicit scene options must match it."""
     from jaxsed.checkpoint import read_checkpoint
-    from jaxsed.scene import NUMERICS_PRESETS
+    from jaxsed.scene import EXECUTION_FIELDS, NUMERICS_PRESETS
 
     ckpt = read_checkpoint(out / "checkpoints")
     given = {"s": args.s, "Ga": args.Ga, "theta": args.theta, "e": args.e, "mu_c": args.mu_c,
@@ -266,8 +266,13 @@ def _resume(args, js, out: Path):
         if value is not None and float(getattr(ckpt.scene, name)) != value:
             raise ValueError(f"--resume: the run in {out} has {name} = "
                              f"{float(getattr(ckpt.scene, name)):g}, not {value:g}")
+    numerics = ckpt.numerics.replace(**{name: value for name, value in
+                                        _given(args, "numerics").items()
+                                        if name in EXECUTION_FIELDS})
     for label, saved in (("scene", ckpt.scene), ("numerics", ckpt.numerics)):
         for name, value in _given(args, label).items():
+            if label == "numerics" and name in EXECUTION_FIELDS:
+                continue
             if getattr(saved, name) != value:
                 raise ValueError(f"--resume: the run in {out} has {name} = "
                                  f"{getattr(saved, name)!r}, not {value!r}")
@@ -284,7 +289,7 @@ def _resume(args, js, out: Path):
     schedule = ckpt.extra
     print(f"jaxsed run: resuming {out} at t = {float(ckpt.state.t):.4g} "
           f"(checkpoint {schedule['segment']})")
-    return ckpt.scene, ckpt.numerics, ckpt.state, ckpt.sums, schedule
+    return ckpt.scene, numerics, ckpt.state, ckpt.sums, schedule
 
 
 def _run(args) -> int:

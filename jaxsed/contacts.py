@@ -31,7 +31,8 @@ import jax.numpy as jnp
 from .neighbors import branch
 from .state import Contacts, Particles
 
-__all__ = ["ContactParams", "contact_forces", "pair_forces", "PairForces"]
+__all__ = ["ContactParams", "contact_forces", "pair_forces", "PairForces", "Partners",
+           "partners_of"]
 
 
 class ContactParams(eqx.Module):
@@ -121,22 +122,43 @@ def _distance_jvp(primals, tangents):
     return root, jnp.where(positive, 0.5 / jnp.where(positive, root, 1.0), 0.0) * tangent
 
 
-def _slot(cp: ContactParams, p: Particles, c: Contacts, k: int, spin, sqrt_k, dt):
-    """Slot `k` of every particle: (f_n, f_t, n_x, n_z, updated ξ, overlap, touching, dx, dz);
-    the force on the particle is −f_n n + f_t t with t = (n_z, −n_x)."""
+class Partners(eqx.Module):
+    """What a slot reads of its partner j: position, velocity and surface speed R_j ω_j (None
+    without rotation). Rows of the particles themselves, or of all particles when the table
+    belongs to one device's block of rows (`jaxsed.sharding`)."""
+
+    cell: jax.Array
+    x_local: jax.Array
+    z: jax.Array
+    vx: jax.Array
+    vz: jax.Array
+    spin: jax.Array | None
+
+
+def partners_of(cp: ContactParams, p: Particles, radius) -> Partners:
+    """`Partners` of the particles `p` (radii `radius`)."""
+    return Partners(cell=p.cell, x_local=p.x_local, z=p.z, vx=p.vx, vz=p.vz,
+                    spin=radius * p.omega if cp.rotation else None)
+
+
+def _slot(cp: ContactParams, p: Particles, c: Contacts, k: int, spin, sqrt_k, dt,
+          q: Partners):
+    """Slot `k` of every particle of `p`, partners read from `q`: (f_n, f_t, n_x, n_z, updated
+    ξ, overlap, touching, dx, dz); the force on the particle is −f_n n + f_t t with
+    t = (n_z, −n_x)."""
     j = c.nbr[k]  # an empty slot (index N) gathers a clamped neighbour but has reach 0
-    dx, dz = branch(p.cell, p.x_local, p.z, p.cell[j], p.x_local[j], p.z[j], p.cell_width,
+    dx, dz = branch(p.cell, p.x_local, p.z, q.cell[j], q.x_local[j], q.z[j], p.cell_width,
                     p.n_cells)
     dist = _distance(dx * dx + dz * dz)
     delta = c.reach[k] - dist
     touching = delta > 0.0
     inv_dist = 1.0 / jnp.where(touching, dist, 1.0)
     nx, nz = dx * inv_dist, dz * inv_dist
-    dvx = p.vx[j] - p.vx
-    dvz = p.vz[j] - p.vz
+    dvx = q.vx[j] - p.vx
+    dvz = q.vz[j] - p.vz
     v_t = dvx * nz - dvz * nx
     if cp.rotation:
-        v_t = v_t - (spin + spin[j])
+        v_t = v_t - (spin + q.spin[j])
     f_n, f_t, xi = _pair_law(cp, dt, delta, -(dvx * nx + dvz * nz), v_t, c.xi[k],
                              sqrt_k * c.sqrt_m_red[k], touching)
     return f_n, f_t, nx, nz, xi, delta, touching, dx, dz
@@ -153,21 +175,24 @@ def _wall(cp: ContactParams, p: Particles, c: Contacts, radius, spin, dt):
     return f_n_w, f_t_w, xi_wall, delta_w, touching_w
 
 
-def contact_forces(cp: ContactParams, p: Particles, c: Contacts, radius, dt):
+def contact_forces(cp: ContactParams, p: Particles, c: Contacts, radius, dt,
+                   partners: Partners | None = None):
     """Forces and torques of all contacts at the current positions and velocities.
 
     The slot-major table is walked slot by slot: each slot's arithmetic runs on [N] vectors that
     stay in cache — 1.6× faster on CPU than one pass over [N, K] arrays, whose intermediates XLA
     writes to memory (benchmarks/RESULTS.md). R_i + R_j and the reduced mass of each slot were
-    stored at the last rebuild.
+    stored at the last rebuild. `partners` (default: `p` itself) is what the table's indices
+    point into.
     """
     spin = radius * p.omega if cp.rotation else None
+    q = partners_of(cp, p, radius) if partners is None else partners
     sqrt_k = jnp.sqrt(cp.k_n)
     fx = fz = torque = overlap = jnp.zeros_like(p.z)
     xi_slots = []
     n_contacts = jnp.zeros((), jnp.int32)
     for k in range(c.capacity):
-        f_n, f_t, nx, nz, xi, delta, touching, _, _ = _slot(cp, p, c, k, spin, sqrt_k, dt)
+        f_n, f_t, nx, nz, xi, delta, touching, _, _ = _slot(cp, p, c, k, spin, sqrt_k, dt, q)
         fx = fx - f_n * nx + f_t * nz
         fz = fz - f_n * nz - f_t * nx
         torque = torque + f_t
@@ -186,12 +211,13 @@ def contact_forces(cp: ContactParams, p: Particles, c: Contacts, radius, dt):
 def pair_forces(cp: ContactParams, p: Particles, c: Contacts, radius) -> PairForces:
     """The force of every slot at the current state, springs as stored (no increment: the force
     the last step applied, with the dashpots at the current velocities)."""
-    spin = radius * p.omega if cp.rotation else None
+    q = partners_of(cp, p, radius)
+    spin = q.spin
     sqrt_k = jnp.sqrt(cp.k_n)
     zero = jnp.zeros((), p.z.dtype)
     fx, fz, dx, dz = [], [], [], []
     for k in range(c.capacity):
-        f_n, f_t, nx, nz, _, _, _, bx, bz = _slot(cp, p, c, k, spin, sqrt_k, zero)
+        f_n, f_t, nx, nz, _, _, _, bx, bz = _slot(cp, p, c, k, spin, sqrt_k, zero, q)
         fx.append(-f_n * nx + f_t * nz)
         fz.append(-f_n * nz - f_t * nx)
         dx.append(bx)

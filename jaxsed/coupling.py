@@ -139,16 +139,19 @@ def fluid_forces(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter, vol
     return fx, -c * vz
 
 
-def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, volume):
+def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, volume,
+                 total=None):
     """One implicit fluid step (MODEL.md 5.5) with the grains' drag densities; returns the new
-    column and the fluid's shear stress on the wall τ_f(0)."""
+    column and the fluid's shear stress on the wall τ_f(0). `total` sums the grid fields of
+    the grains over the devices when they are split (`jaxsed.sharding`)."""
     grid = column.grid
     faces = jnp.asarray(grid.faces, column.u.dtype)
     phi = beta = beta_v = None
     if p is not None and p.count:
         *_, slip, c = _slip_and_drag(ff, column, p.z, p.vx, p.vz, p.diameter)
-        phi, beta, drag = grid_fields(grid, p.z, 0.5 * p.diameter,
-                                      jnp.stack([volume, c, c * slip]), ff.length)
+        fields = grid_fields(grid, p.z, 0.5 * p.diameter, jnp.stack([volume, c, c * slip]),
+                             ff.length)
+        phi, beta, drag = fields if total is None else total(fields)
         # F_k = β_k (u_k^new − u_k) + Σ_n c_n (u(z_n) − v_n) V_nk/V_n/(AΔz): implicit in the
         # change of u, and at the current u exactly the drag the grains feel (at their centres),
         # so no momentum is lost between the grains and the fluid

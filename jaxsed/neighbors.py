@@ -95,40 +95,53 @@ _largest_window = jax.jit(lambda p, cell_height: _candidates(p, cell_height, 1)[
                           static_argnums=1)
 
 
-def _remap_history(old_nbr, old_xi, new_nbr):
-    """Carry each pair's tangential spring from its old slot to its new slot (0 for new pairs)."""
-    n = old_nbr.shape[1]
+def _remap_history(old_nbr, old_xi, new_nbr, n: int):
+    """Carry each pair's tangential spring from its old slot to its new slot (0 for new pairs;
+    index `n`, the particle count, marks an empty slot)."""
     match = (new_nbr[:, None, :] == old_nbr[None, :, :]) & (new_nbr[:, None, :] < n)
     return jnp.sum(jnp.where(match, old_xi[None, :, :], 0.0), axis=1)
 
 
-def _slot_constants(p: Particles, nbr):
-    """(reach, sqrt_m_red) of every slot of `nbr`."""
-    n = p.count
+def _slot_constants(p: Particles, nbr, everyone: Particles | None = None):
+    """(reach, sqrt_m_red) of every slot of `nbr` (rows of `p`, partners in `everyone`,
+    default `p`)."""
+    q = p if everyone is None else everyone
+    n = q.count
     valid = nbr < n
     j = jnp.where(valid, nbr, 0)
-    radius = 0.5 * p.diameter
-    inv_mass = jnp.where(p.fixed, 0.0, 1.0 / p.mass)
-    inv_sum = jnp.where(valid, inv_mass[None, :] + inv_mass[j], 1.0)
-    return (jnp.where(valid, radius[None, :] + radius[j], 0.0),
+
+    def radius_and_inverse_mass(r):
+        return 0.5 * r.diameter, jnp.where(r.fixed, 0.0, 1.0 / r.mass)
+
+    radius, inv_mass = radius_and_inverse_mass(p)
+    radius_q, inv_mass_q = radius_and_inverse_mass(q)
+    inv_sum = jnp.where(valid, inv_mass[None, :] + inv_mass_q[j], 1.0)
+    return (jnp.where(valid, radius[None, :] + radius_q[j], 0.0),
             jnp.where(valid, jnp.sqrt(1.0 / inv_sum), 0.0))
 
 
-def _contacts(p: Particles, nbr, xi, xi_wall, n_rebuilds, window, cell_height, skin):
-    reach, sqrt_m_red = _slot_constants(p, nbr)
+def _contacts(p: Particles, nbr, xi, xi_wall, n_rebuilds, window, cell_height, skin,
+              everyone: Particles | None = None):
+    reach, sqrt_m_red = _slot_constants(p, nbr, everyone)
     return Contacts(nbr=nbr, xi=xi, reach=reach, sqrt_m_red=sqrt_m_red, xi_wall=xi_wall,
                     travel=jnp.zeros((), p.z.dtype), n_rebuilds=n_rebuilds,
                     window=window, cell_height=cell_height, skin=skin)
 
 
-def rebuild(p: Particles, c: Contacts):
-    """A fresh table at the current positions, history remapped; returns (contacts, error bits)."""
-    nbr, largest_window, largest_count = build_table(p, c.cell_height, c.skin, c.window,
+def rebuild(p: Particles, c: Contacts, everyone: Particles | None = None, first_row=0):
+    """A fresh table at the current positions, history remapped; returns (contacts, error bits).
+
+    With `everyone`, `p` and `c` are the rows from `first_row` of the particles `everyone`
+    (one device's block, `jaxsed.sharding`): the whole table is built and those rows kept."""
+    q = p if everyone is None else everyone
+    nbr, largest_window, largest_count = build_table(q, c.cell_height, c.skin, c.window,
                                                      c.capacity)
+    if everyone is not None:
+        nbr = jax.lax.dynamic_slice_in_dim(nbr, first_row, p.count, axis=1)
     error = jnp.where(largest_window > c.window, ErrorCode.WINDOW_OVERFLOW, 0)
     error = error | jnp.where(largest_count > c.capacity, ErrorCode.NEIGHBOR_OVERFLOW, 0)
-    new = _contacts(p, nbr, _remap_history(c.nbr, c.xi, nbr), c.xi_wall, c.n_rebuilds + 1,
-                    c.window, c.cell_height, c.skin)
+    new = _contacts(p, nbr, _remap_history(c.nbr, c.xi, nbr, q.count), c.xi_wall, c.n_rebuilds + 1,
+                    c.window, c.cell_height, c.skin, everyone)
     return new, error.astype(jnp.int32)
 
 
@@ -163,7 +176,7 @@ def new_contacts(p: Particles, cell_height: float, skin: float, safety: float,
         xi_wall = jnp.zeros((n,), p.z.dtype)
         n_rebuilds = jnp.zeros((), jnp.int32)
     else:
-        xi = _remap_history(previous.nbr, previous.xi, nbr)
+        xi = _remap_history(previous.nbr, previous.xi, nbr, n)
         xi_wall, n_rebuilds = previous.xi_wall, previous.n_rebuilds
     return jax.jit(_contacts, static_argnums=(5, 6, 7))(p, nbr, xi, xi_wall, n_rebuilds, window,
                                                         cell_height, skin)

@@ -220,6 +220,11 @@ class Scene(eqx.Module):
         return (self.s * self.theta) ** 0.5
 
 
+EXECUTION_FIELDS = ("devices",)
+"""Numerics fields that choose how a run executes, not what it computes: a checkpoint resumes
+under any value of them."""
+
+
 class Numerics(eqx.Module):
     """How a scene is integrated: precision, step, stiffness and buffer sizes.
 
@@ -275,6 +280,10 @@ class Numerics(eqx.Module):
     profile_uniform: float = eqx.field(static=True, default=10.0)
     """Height above the bed surface (d) up to which the profile bins are uniform; above, each bin
     is 5 % taller than the one below (the rarefied region, MODEL.md 7.1)."""
+    devices: int = eqx.field(static=True, default=1)
+    """Devices a chunk runs on: the state replicated, each step's force evaluation split by rows
+    (`jaxsed.sharding`; results equal to one device's up to rounding). On CPU the devices are
+    host devices sharing the cores (`jaxsed.sharding.host_devices`, `jaxsed run --devices`)."""
 
     def __check_init__(self):
         if self.dtype not in DTYPES:
@@ -295,14 +304,16 @@ class Numerics(eqx.Module):
                   ("fluid_inertia", self.fluid_inertia, 1e-6, "0 < fluid_inertia <= 1"),
                   ("profile_every", self.profile_every, 1, "profile_every >= 1 (an integer)"),
                   ("profile_dz", self.profile_dz, 1e-4, "0.0001 <= profile_dz <= 0.5"),
-                  ("profile_uniform", self.profile_uniform, 0.0, "profile_uniform >= 0"))
+                  ("profile_uniform", self.profile_uniform, 0.0, "profile_uniform >= 0"),
+                  ("devices", self.devices, 1, "devices >= 1 (an integer)"))
         for name, value, lo, allowed in checks:
             too_high = ((name == "max_overlap" and value >= 1)
                         or (name == "fluid_dz" and value > 0.5)
                         or (name == "fluid_stretch" and value > 1.2)
                         or (name == "fluid_inertia" and value > 1)
                         or (name == "profile_dz" and value > 0.5)
-                        or (name in ("fluid_every", "profile_every") and value != int(value)))
+                        or (name in ("fluid_every", "profile_every", "devices")
+                            and value != int(value)))
             if not (math.isfinite(value) and value >= lo) or too_high:
                 raise ValueError(f"Numerics.{name} = {value!r} is invalid: allowed is {allowed}")
 

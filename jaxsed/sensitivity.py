@@ -79,7 +79,7 @@ def rollout(scene: Scene, numerics: Numerics, state: SimState, dt, n_steps: int,
 
     def one(carry, _):
         s, acc, i = carry
-        s = jax.lax.cond(needs_rebuild(s.contacts), _rebuild, lambda q: q, s)
+        s = jax.lax.cond(needs_rebuild(s.contacts), lambda q: _rebuild(k, q), lambda q: q, s)
         if fluid:
             s = jax.lax.cond(_fluid_due(k, s), lambda q: _update_fluid(k, q), lambda q: q, s)
         s = step(k, s)

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from . import sharding
 from .contacts import contact_forces
 from .coupling import extend_column
 from .diagnostics import Profiles, ProfileSums, accumulate, new_sums, profiles
@@ -82,23 +83,49 @@ def chunk(scene: Scene, numerics: Numerics, state: SimState, n_steps, dt,
     """Run `n_steps` steps and return (state, sample, sums). `scene` holds arrays (see
     scene_arrays). With `sums` and `sampling` (a traced bool: one program serves the averaged
     and the unaveraged chunks of a run), the profiles are sampled every
-    `numerics.profile_every` steps (and at the chunk's end) and added to them."""
+    `numerics.profile_every` steps (and at the chunk's end) and added to them. With
+    `numerics.devices` > 1 the chunk runs on that many devices (`jaxsed.sharding`)."""
+    if numerics.devices > 1 and state.particles.count:
+        def body(state, scene, n_steps, dt, sums, sampling):
+            def whole(s):  # the whole state and its constants, on every device
+                s = sharding.gather_state(s)
+                return make_constants(scene, numerics, s.particles, dt, damping), s
+
+            k = make_constants(scene, numerics, state.particles, dt, damping,
+                               shards=numerics.devices)
+            state, sums = _steps(k, numerics, state, n_steps, sums, sampling, whole)
+            k_all, everything = whole(state)
+            return state, (sums, _sample(k_all, scene, everything))
+
+        state, (sums, sample) = sharding.split(body, numerics.devices, state, scene, n_steps,
+                                               dt, sums, jnp.asarray(sampling))
+        return state, sample, sums
     k = make_constants(scene, numerics, state.particles, dt, damping)
+    state, sums = _steps(k, numerics, state, n_steps, sums, sampling)
+    return state, _sample(k, scene, state), sums
+
+
+def _steps(k, numerics: Numerics, state: SimState, n_steps, sums, sampling, whole=None):
+    """The steps of `chunk` and its profile samples; `whole` gives (constants, state) of all
+    the grains for a sample when the rows are split over devices."""
     state = eqx.tree_at(lambda s: s.max_overlap, state, jnp.zeros_like(state.max_overlap))
     if sums is None:
-        state = run_steps(k, state, n_steps)
-    else:
-        def sampled(carry):
-            s, acc, done = carry
-            m = jnp.minimum(numerics.profile_every, n_steps - done)
-            s = run_steps(k, s, m)
-            acc = jax.lax.cond(sampling, lambda a: accumulate(a, k, s), lambda a: a, acc)
-            return s, acc, done + m
+        return run_steps(k, state, n_steps), None
 
-        state, sums, _ = jax.lax.while_loop(
-            lambda carry: (carry[2] < n_steps) & (carry[0].error == 0), sampled,
-            (state, sums, jnp.zeros((), jnp.int32)))
-    return state, _sample(k, scene, state), sums
+    def sample(acc, s):
+        return accumulate(acc, k, s) if whole is None else accumulate(acc, *whole(s))
+
+    def sampled(carry):
+        s, acc, done = carry
+        m = jnp.minimum(numerics.profile_every, n_steps - done)
+        s = run_steps(k, s, m)
+        acc = jax.lax.cond(sampling, lambda a: sample(a, s), lambda a: a, acc)
+        return s, acc, done + m
+
+    state, sums, _ = jax.lax.while_loop(
+        lambda carry: (carry[2] < n_steps) & (carry[0].error == 0), sampled,
+        (state, sums, jnp.zeros((), jnp.int32)))
+    return state, sums
 
 
 run_chunk = eqx.filter_jit(eqx.debug.assert_max_traces(chunk, max_traces=None))

@@ -21,7 +21,8 @@ import jax
 import jax.numpy as jnp
 
 from .contact_law import DURAN_DAMPING, MEAN_MASS, damping_ratio, force_duration
-from .contacts import ContactParams, contact_forces
+from . import sharding
+from .contacts import ContactParams, contact_forces, partners_of
 from .coupling import FluidForcing, fluid_forces, update_fluid
 from .neighbors import needs_rebuild, rebuild
 from .scene import Numerics, Scene
@@ -48,6 +49,9 @@ class StepConstants(eqx.Module):
     gravity: bool = eqx.field(static=True)
     damping: float | None = eqx.field(static=True)
     """Background damping rate (settling only): F −= damping · m v. None = off, not traced."""
+    shards: int = eqx.field(static=True, default=1)
+    """Devices the grains' rows are split over (inside `sharding.split`; 1 = none): the
+    per-grain arrays here and in the state are this device's rows."""
 
 
 def scene_arrays(scene: Scene, dtype) -> Scene:
@@ -83,8 +87,9 @@ def drag_time(scene: Scene, diameter: float) -> float:
 
 
 def make_constants(scene: Scene, numerics: Numerics, p: Particles, dt,
-                   damping: float | None = None) -> StepConstants:
-    """Resolve masses, inertias and contact parameters for one chunk (inside jit)."""
+                   damping: float | None = None, shards: int = 1) -> StepConstants:
+    """Resolve masses, inertias and contact parameters for one chunk (inside jit; with
+    `shards` > 1 for one device's rows inside `sharding.split`)."""
     dtype = p.z.dtype
     radius = 0.5 * p.diameter
     mass = p.mass
@@ -112,7 +117,7 @@ def make_constants(scene: Scene, numerics: Numerics, p: Particles, dt,
     return StepConstants(dt=jnp.asarray(dt, dtype), radius=radius, mass=mass, inv_mass=inv_mass,
                          inv_inertia=inv_inertia, contact=contact, fluid=fluid,
                          max_overlap=numerics.max_overlap, gravity=scene.gravity,
-                         damping=damping)
+                         damping=damping, shards=shards)
 
 
 def body_forces(k: StepConstants, p: Particles, fluid: FluidColumn | None):
@@ -133,10 +138,16 @@ def accelerations(k: StepConstants, p: Particles, c, fluid: FluidColumn | None =
     """(a_x, a_z, α, contact result, F_bottom) of all forces at p's positions and velocities.
 
     F_bottom is the horizontal force on the immovable bodies: minus the contact force on the mobile
-    grains (their mutual contacts cancel), plus the non-contact force on the glued grains."""
-    res = contact_forces(k.contact, p, c, k.radius, k.dt)
+    grains (their mutual contacts cancel), plus the non-contact force on the glued grains.
+    Split over devices, the table's partners are every device's grains (one gather) and F_bottom
+    is summed over the devices."""
+    partners = None
+    if k.shards > 1:
+        mine = partners_of(k.contact, p, k.radius)
+        partners = jax.tree.map(sharding.gather, mine)
+    res = contact_forces(k.contact, p, c, k.radius, k.dt, partners)
     bx, bz = body_forces(k, p, fluid)
-    bottom = jnp.sum(jnp.where(p.fixed, bx, -res.fx))
+    bottom = _total(k, jnp.sum(jnp.where(p.fixed, bx, -res.fx)))
     return ((res.fx + bx) * k.inv_mass, (res.fz + bz) * k.inv_mass, res.torque * k.inv_inertia,
             res, bottom)
 
@@ -150,6 +161,15 @@ def _drift(p: Particles, dt, vx, vz):
     return cell, x_local, p.z + vz * dt
 
 
+def _total(k: StepConstants, x):
+    """x summed over the devices when split (`jaxsed.sharding`)."""
+    return sharding.total(x) if k.shards > 1 else x
+
+
+def _largest(k: StepConstants, x):
+    return sharding.largest(x) if k.shards > 1 else x
+
+
 def _check(state: SimState, k: StepConstants, p: Particles, overlap, t):
     """OR the error bits raised by this step into the state; remember the first culprit."""
     codes = (jnp.where(~(jnp.isfinite(p.z) & jnp.isfinite(p.x_local) & jnp.isfinite(p.vx)
@@ -160,9 +180,11 @@ def _check(state: SimState, k: StepConstants, p: Particles, overlap, t):
         codes = codes | jnp.where(p.z + k.radius > state.fluid.grid.top, ErrorCode.FLUID_TOP, 0)
     codes = codes.astype(jnp.int32)
     raised = jax.lax.reduce(codes, jnp.int32(0), jax.lax.bitwise_or, (0,))
+    culprit = jnp.argmax(codes != 0).astype(jnp.int32)
+    if k.shards > 1:
+        raised, culprit = sharding.first_error(raised, culprit + sharding.first_row(p.count))
     first = (state.error == 0) & (raised != 0)
-    return (state.error | raised,
-            jnp.where(first, jnp.argmax(codes != 0).astype(jnp.int32), state.error_particle),
+    return (state.error | raised, jnp.where(first, culprit, state.error_particle),
             jnp.where(first, t, state.error_time))
 
 
@@ -188,13 +210,14 @@ def step(k: StepConstants, state: SimState) -> SimState:
     particles = eqx.tree_at(lambda q: (q.vx, q.vz, q.omega, q.ax, q.az, q.alpha), moved,
                             (vx, vz, omega, ax, az, alpha))
     error, culprit, when = _check(state, k, particles, res.overlap, t)
-    travel = c.travel + dt * jnp.sqrt(jnp.max(vx_half * vx_half + vz_half * vz_half))
+    travel = c.travel + dt * jnp.sqrt(_largest(k, jnp.max(vx_half * vx_half
+                                                           + vz_half * vz_half)))
     contacts = eqx.tree_at(lambda q: (q.xi, q.xi_wall, q.travel), c, (res.xi, res.xi_wall, travel))
     state = eqx.tree_at(
         lambda s: (s.particles, s.contacts, s.t, s.error, s.error_particle, s.error_time,
                    s.max_overlap, s.bottom_impulse),
         state, (particles, contacts, t, error, culprit, when,
-                jnp.maximum(state.max_overlap, jnp.max(res.overlap, initial=0.0)),
+                jnp.maximum(state.max_overlap, _largest(k, jnp.max(res.overlap, initial=0.0))),
                 state.bottom_impulse + dt.astype(jnp.float64) * bottom))
     if k.fluid is not None:
         state = eqx.tree_at(lambda s: s.fluid.since_update, state, state.fluid.since_update + 1)
@@ -204,7 +227,8 @@ def step(k: StepConstants, state: SimState) -> SimState:
 def _update_fluid(k: StepConstants, state: SimState) -> SimState:
     """One implicit fluid step; the fluid's wall stress joins the bottom impulse for Δt_f."""
     p = state.particles if state.particles.count else None
-    column, wall_stress = update_fluid(k.fluid, state.fluid, p, k.mass)
+    column, wall_stress = update_fluid(k.fluid, state.fluid, p, k.mass,
+                                       sharding.total if k.shards > 1 else None)
     impulse = (k.fluid.dt_fluid * wall_stress * k.fluid.length).astype(jnp.float64)
     return eqx.tree_at(lambda s: (s.fluid, s.bottom_impulse), state,
                        (column, state.bottom_impulse + impulse))
@@ -214,8 +238,13 @@ def _fluid_due(k: StepConstants, state: SimState):
     return state.fluid.since_update >= k.fluid.every
 
 
-def _rebuild(state: SimState) -> SimState:
-    contacts, error = rebuild(state.particles, state.contacts)
+def _rebuild(k: StepConstants, state: SimState) -> SimState:
+    p = state.particles
+    if k.shards > 1:  # every device builds the whole table and keeps its rows
+        contacts, error = rebuild(p, state.contacts, jax.tree.map(sharding.gather, p),
+                                  sharding.first_row(p.count))
+    else:
+        contacts, error = rebuild(p, state.contacts)
     return eqx.tree_at(lambda s: (s.contacts, s.error), state, (contacts, state.error | error))
 
 
@@ -252,7 +281,7 @@ def run_steps(k: StepConstants, state: SimState, n_steps) -> SimState:
 
     def outer(carry):
         s, i = carry
-        s = _when(needs_rebuild(s.contacts), _rebuild, s)
+        s = _when(needs_rebuild(s.contacts), lambda q: _rebuild(k, q), s)
         if fluid:
             s = _when(_fluid_due(k, s), lambda q: _update_fluid(k, q), s)
         return jax.lax.while_loop(stepping, inner, (s, i))

@@ -474,6 +474,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.dtype not in (None, "float32", "float64"):
         print(f"jaxsed: error: --dtype {args.dtype!r}: choose float32 or float64", file=sys.stderr)
         return 2
+    devices = getattr(args, "numerics_devices", None)
+    if devices is not None and devices > 1:  # host devices on CPU, before JAX starts
+        from jaxsed.sharding import host_devices
+
+        try:
+            host_devices(devices)
+        except RuntimeError as error:
+            print(f"jaxsed: error: --devices {devices}: {error}", file=sys.stderr)
+            return 2
     try:
         return _sweep(args) if args.command == "sweep" else _run(args)
     except ValueError as error:

@@ -79,3 +79,14 @@ def test_devices_must_be_a_positive_integer(devices):
 def test_a_sweep_refuses_devices_per_run():
     with pytest.raises(ValueError, match="Numerics.devices = 2"):
         js.sweep(js.presets.get("turbulent-bedload"), js.Numerics(devices=2), theta=[0.1])
+
+
+def test_cli_devices_after_jax_started_exits_naming_xla_flags(monkeypatch, capsys):
+    from jaxsed.cli import main
+
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # restored afterwards
+    jax.devices()  # the backend is up with the devices it has
+    count = len(jax.devices()) + 1
+    assert main(["run", "--devices", str(count), "--duration", "1"]) == 2
+    err = capsys.readouterr().err
+    assert f"--devices {count}" in err and "XLA_FLAGS" in err

@@ -70,8 +70,16 @@ def _storable(tree):
     return jax.tree.map(plain, tree)
 
 
+def _one_device(x):
+    """`x` on one device: a run split over devices (Numerics.devices) is saved like any other,
+    so that it restores under any device count."""
+    if isinstance(x, jax.Array) and len(x.sharding.device_set) > 1:
+        return jax.device_put(x, jax.devices()[0])
+    return x
+
+
 def _items(state: SimState, scene: Scene, numerics: Numerics, sums, extra):
-    tree = {"state": state, "sums": sums}
+    tree = jax.tree.map(_one_device, {"state": state, "sums": sums})
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
     meta = dict(format=FORMAT, scene=field_values(scene), numerics=field_values(numerics),
                 t=float(state.t), particles=int(state.particles.count), extra=extra or {},

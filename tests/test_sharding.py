@@ -38,6 +38,8 @@ SPLIT = textwrap.dedent("""
             impulse=float(sol.state.bottom_impulse), Q=sol.samples["Q"].tolist(),
             n_contacts=sol.samples["n_contacts"].tolist(),
             phi=np.asarray(sol.profiles.phi).tolist())
+        if devices == 2:
+            js.save_checkpoint(sys.argv[1], sol.state, scene, base.replace(devices=2))
     try:
         js.simulate(scene, start, 0.01, base.replace(devices=3), progress=False)
     except ValueError as error:
@@ -46,10 +48,11 @@ SPLIT = textwrap.dedent("""
 """)
 
 
-def test_a_run_split_over_devices_follows_the_one_device_run():
+def test_a_run_split_over_devices_follows_the_one_device_run(tmp_path):
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-c", SPLIT], capture_output=True, text=True,
-                          env=env, timeout=900)
+    saved = tmp_path / "split"
+    proc = subprocess.run([sys.executable, "-c", SPLIT, str(saved)], capture_output=True,
+                          text=True, env=env, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     one, got = out["1"], out["2"]
@@ -63,6 +66,9 @@ def test_a_run_split_over_devices_follows_the_one_device_run():
     np.testing.assert_allclose(got["Q"], one["Q"], rtol=1e-9, atol=1e-12)
     assert got["n_contacts"] == one["n_contacts"]
     np.testing.assert_allclose(got["phi"], one["phi"], rtol=0, atol=1e-9)
+    # its checkpoint restores here, on one device, under any device count
+    restored = js.load_checkpoint(saved, numerics=js.Numerics())
+    np.testing.assert_array_equal(np.asarray(restored.particles.z), got["z"])
 
 
 def test_more_devices_than_jax_sees_is_a_clear_error():

@@ -25,6 +25,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from .scene import EXECUTION_FIELDS, Numerics, PhysicalScales, Scene
+from .sharding import on_one_device
 from .state import SimState
 
 __all__ = ["Checkpoint", "save_checkpoint", "load_checkpoint", "read_checkpoint", "Manager",
@@ -70,16 +71,9 @@ def _storable(tree):
     return jax.tree.map(plain, tree)
 
 
-def _one_device(x):
-    """`x` on one device: a run split over devices (Numerics.devices) is saved like any other,
-    so that it restores under any device count."""
-    if isinstance(x, jax.Array) and len(x.sharding.device_set) > 1:
-        return jax.device_put(x, jax.devices()[0])
-    return x
-
-
 def _items(state: SimState, scene: Scene, numerics: Numerics, sums, extra):
-    tree = jax.tree.map(_one_device, {"state": state, "sums": sums})
+    # saved from one device, so that a run split over devices restores under any device count
+    tree = on_one_device({"state": state, "sums": sums})
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
     meta = dict(format=FORMAT, scene=field_values(scene), numerics=field_values(numerics),
                 t=float(state.t), particles=int(state.particles.count), extra=extra or {},

@@ -27,10 +27,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 __all__ = ["AXIS", "host_devices", "device_mesh", "split", "gather", "gather_state", "total",
-           "largest", "first_row", "first_error"]
+           "largest", "first_row", "first_error", "on_mesh", "on_one_device"]
 
 AXIS = "rows"
 """Mesh axis over which the grains' rows are split."""
@@ -96,6 +96,24 @@ def split(fn, count: int, state, *rest):
     return jax.shard_map(fn, mesh=device_mesh(count),
                          in_specs=(specs,) + (replicated,) * len(rest),
                          out_specs=(specs, replicated), check_vma=False)(state, *rest)
+
+
+def on_mesh(tree, count: int):
+    """`tree` with every array replicated on the `count` devices of `device_mesh(count)` (the
+    input of a split chunk)."""
+    replicated = NamedSharding(device_mesh(count), PartitionSpec())
+    return jax.tree.map(lambda x: jax.device_put(x, replicated)
+                        if isinstance(x, jax.Array) else x, tree)
+
+
+def on_one_device(tree):
+    """`tree` with every array that spans several devices copied to the first device."""
+    def one(x):
+        if isinstance(x, jax.Array) and len(x.sharding.device_set) > 1:
+            return jax.device_put(x, jax.devices()[0])
+        return x
+
+    return jax.tree.map(one, tree)
 
 
 def gather(x):

@@ -186,12 +186,18 @@ def grow_capacity(state: SimState, numerics: Numerics, code: int,
 def run_checked(scene_arr: Scene, numerics: Numerics, state: SimState, n: int, dt: float,
                 damping: float | None = None, sums: ProfileSums | None = None,
                 sampling: bool = True):
-    """One chunk with overflow repair; returns (state, sample, sums, error code of the result)."""
+    """One chunk with overflow repair; returns (state, sample, sums, error code of the result).
+    A chunk split over devices gets its state replicated on them and hands it back on one
+    device, so that everything outside the chunk sees ordinary arrays."""
     while True:
+        if numerics.devices > 1:
+            state, sums = sharding.on_mesh((state, sums), numerics.devices)
         new_state, sample, new_sums_ = run_chunk(scene_arr, numerics, state,
                                                  jnp.asarray(n, jnp.int32),
                                                  jnp.asarray(dt, numerics.dtype), damping, sums,
                                                  jnp.asarray(sampling))
+        if numerics.devices > 1:
+            new_state, new_sums_ = sharding.on_one_device((new_state, new_sums_))
         code = int(jax.device_get(new_state.error))
         if code & ErrorCode.CAPACITY and not code & ~ErrorCode.CAPACITY:
             if code & ErrorCode.FLUID_TOP:

@@ -32,6 +32,7 @@ SPLIT = textwrap.dedent("""
         p = sol.state.particles
         out[devices] = dict(
             n=p.count, rebuilds=int(sol.state.contacts.n_rebuilds),
+            on_devices=len(p.z.sharding.device_set),
             z=np.asarray(p.z).tolist(), vx=np.asarray(p.vx).tolist(),
             omega=np.asarray(p.omega).tolist(), xi=np.asarray(sol.state.contacts.xi).tolist(),
             u=np.asarray(sol.state.fluid.u).tolist(),
@@ -58,6 +59,7 @@ def test_a_run_split_over_devices_follows_the_one_device_run(tmp_path):
     one, got = out["1"], out["2"]
     assert one["n"] % 3 != 0 and "Numerics.devices = 3 does not divide" in out["error"]
     assert one["rebuilds"] > 0  # the table was rebuilt inside the split chunks
+    assert got["on_devices"] == 1  # simulate hands the state back on one device
     # float64 rounding of sums taken in another order, grown over 0.5 time units of a sheared
     # bed (1e-12 after one unit, measured); a wrong row or spring is O(1e-3)
     for name in ("z", "vx", "omega", "xi", "u"):

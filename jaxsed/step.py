@@ -167,6 +167,7 @@ def _total(k: StepConstants, x):
 
 
 def _largest(k: StepConstants, x):
+    """x maximised over the devices when split."""
     return sharding.largest(x) if k.shards > 1 else x
 
 

@@ -61,7 +61,7 @@ def test_a_run_split_over_devices_follows_the_one_device_run(tmp_path):
     assert one["rebuilds"] > 0  # the table was rebuilt inside the split chunks
     assert got["on_devices"] == 1  # simulate hands the state back on one device
     # float64 rounding of sums taken in another order, grown over 0.5 time units of a sheared
-    # bed (1e-12 after one unit, measured); a wrong row or spring is O(1e-3)
+    # bed (velocities ≈ 4e-12 apart after one unit, measured); a wrong row is O(0.1)
     for name in ("z", "vx", "omega", "xi", "u"):
         np.testing.assert_allclose(got[name], one[name], rtol=0, atol=1e-9, err_msg=name)
     assert got["impulse"] == pytest.approx(one["impulse"], rel=1e-10)

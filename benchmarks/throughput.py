@@ -4,6 +4,7 @@
     python benchmarks/throughput.py --sizes large --dtypes float32 --cases coupled --steps 4000
     python benchmarks/throughput.py --cases batch --members 8     # js.sweep's program vs a loop
     python benchmarks/throughput.py --sizes 1k,4k,large,60k --repeats 2   # cost against N
+    python benchmarks/throughput.py --sizes large --kernels native,xla    # the two contact kernels
 
 The large bed is the paper's: L = 1181 d, 12.7 particles per unit length (≈ 15 000 particles),
 built by settling an 1181/11 d bed and tiling it 11 times (jaxsed.bed.tile). The small one has
@@ -44,6 +45,7 @@ import jaxsed as js
 from jaxsed.bed import tile, with_fluid
 from jaxsed.diagnostics import new_sums
 from jaxsed.fields import bed_surface
+from jaxsed.native import contact_kernel
 from jaxsed.sharding import host_devices
 from jaxsed.simulate import run_chunk
 from jaxsed.step import scene_arrays, time_step
@@ -95,9 +97,10 @@ def coupled_bed(size: str, dtype: str):
     return dry_scene, scene, state, time.perf_counter() - tic
 
 
-def measure(size: str, dtype: str, steps: int, repeats: int, devices: int = 1) -> dict:
+def measure(size: str, dtype: str, steps: int, repeats: int, devices: int = 1,
+            kernel: str = "auto") -> dict:
     length, copies = SIZES[size]
-    numerics = js.Numerics(dtype=dtype, devices=devices)
+    numerics = js.Numerics(dtype=dtype, devices=devices, contact_kernel=kernel)
     scene, bed, build = dry_bed(size, dtype)
     state = shaken(scene, numerics, bed, seed=1)
     dt = jnp.asarray(time_step(scene, numerics, float(jnp.min(state.particles.diameter))), dtype)
@@ -121,7 +124,7 @@ def measure(size: str, dtype: str, steps: int, repeats: int, devices: int = 1) -
         rebuilds.append(int(out.contacts.n_rebuilds) - before)
     compile_time = first_call - state.particles.count * steps / statistics.median(rates)
     return dict(size=size, dtype=dtype, devices=devices, particles=state.particles.count,
-                length=length, program_memory_mib=program_memory_mib(arr, numerics, state, n, dt),
+                contact_kernel=contact_kernel(kernel), length=length, program_memory_mib=program_memory_mib(arr, numerics, state, n, dt),
                 steps=steps, dt=float(dt), particle_steps_per_second=statistics.median(rates),
                 all_rates=rates, rebuilds_per_run=rebuilds, compile_seconds=compile_time,
                 bed_build_seconds=build, neighbour_slots=state.contacts.capacity,
@@ -156,9 +159,10 @@ def _timed(arr, numerics, state, n, dt, repeats, sums=None):
     return statistics.median(rates), first_call, rebuilds
 
 
-def measure_coupled(size: str, dtype: str, steps: int, repeats: int, devices: int = 1) -> dict:
+def measure_coupled(size: str, dtype: str, steps: int, repeats: int, devices: int = 1,
+                    kernel: str = "auto") -> dict:
     length, copies = SIZES[size]
-    numerics = js.Numerics(dtype=dtype, fluid_every=10, devices=devices)
+    numerics = js.Numerics(dtype=dtype, fluid_every=10, devices=devices, contact_kernel=kernel)
     dry_scene, scene, state, build = coupled_bed(size, dtype)
     dt = jnp.asarray(time_step(scene, numerics, float(jnp.min(state.particles.diameter))), dtype)
     n = jnp.asarray(steps, jnp.int32)
@@ -172,7 +176,7 @@ def measure_coupled(size: str, dtype: str, steps: int, repeats: int, devices: in
                                  new_sums(scene, numerics, state))
     step, step_frozen, step_dry = 1 / rate, 1 / rate_frozen, 1 / rate_dry
     return dict(size=size, dtype=dtype, devices=devices, case="coupled",
-                particles=state.particles.count,
+                particles=state.particles.count, contact_kernel=contact_kernel(kernel),
                 program_memory_mib=program_memory_mib(scene_arrays(scene, dtype), numerics,
                                                       state, n, dt),
                 length=length, steps=steps, dt=float(dt), fluid_every=10,
@@ -269,6 +273,8 @@ def main():
                         help="batch case: bed length per member (157.5 d ≈ 2 000 grains)")
     parser.add_argument("--devices", default="1",
                         help="comma-separated Numerics.devices to time (CPU: host devices)")
+    parser.add_argument("--kernels", default="auto",
+                        help="comma-separated Numerics.contact_kernel to time (auto, native, xla)")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results"))
     args = parser.parse_args()
     device_counts = [int(d) for d in args.devices.split(",")]
@@ -287,16 +293,19 @@ def main():
                   f"{r['sequential_compile_seconds']:.1f} s single", flush=True)
     for case in [c for c in args.cases.split(",") if c != "batch"]:
         for size in args.sizes.split(","):
-            for dtype, devices in [(t, d) for t in args.dtypes.split(",") for d in device_counts]:
+            for dtype, devices, kernel in [(t, d, k) for t in args.dtypes.split(",")
+                                           for d in device_counts
+                                           for k in args.kernels.split(",")]:
                 run = measure if case == "dry" else measure_coupled
-                r = run(size, dtype, args.steps, args.repeats, devices)
+                r = run(size, dtype, args.steps, args.repeats, devices, kernel)
                 r.setdefault("case", case)
                 results.append(r)
                 extra = (f"  fluid update {100 * r['fluid_update_share']:.1f} %, fluid forces "
                          f"{100 * r['fluid_forces_share']:.1f} % of the step; profile "
                          f"sampling +{100 * r['profiles_overhead']:.1f} %"
                          if case == "coupled" else "")
-                print(f"{case:7s} {size:6s} {dtype:8s} devices {devices} N={r['particles']:6d}  "
+                print(f"{case:7s} {size:6s} {dtype:8s} devices {devices} {r['contact_kernel']:6s} "
+                      f"N={r['particles']:6d}  "
                       f"{r['particle_steps_per_second']:.3g} particle-steps/s  "
                       f"compile {r['compile_seconds']:.1f} s  rebuilds/run "
                       f"{r['rebuilds_per_run']}  slots {r['neighbour_slots']}  program "

@@ -27,7 +27,9 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from . import native
 from .neighbors import branch
 from .state import Contacts, Particles
 
@@ -52,6 +54,8 @@ class ContactParams(eqx.Module):
     tangential: str = eqx.field(static=True)
     clamp_normal: bool = eqx.field(static=True)
     rotation: bool = eqx.field(static=True)
+    kernel: str = eqx.field(static=True, default="xla")
+    """Who walks the slots: "xla" or "native" (the CPU custom call; `jaxsed.native`)."""
 
 
 class ContactResult(eqx.Module):
@@ -175,37 +179,89 @@ def _wall(cp: ContactParams, p: Particles, c: Contacts, radius, spin, dt):
     return f_n_w, f_t_w, xi_wall, delta_w, touching_w
 
 
-def contact_forces(cp: ContactParams, p: Particles, c: Contacts, radius, dt,
-                   partners: Partners | None = None):
-    """Forces and torques of all contacts at the current positions and velocities.
+class SlotSums(eqx.Module):
+    """Sums over the table's slots of each grain (the wall contact excluded)."""
 
-    The slot-major table is walked slot by slot: each slot's arithmetic runs on [N] vectors that
-    stay in cache — 1.6× faster on CPU than one pass over [N, K] arrays, whose intermediates XLA
-    writes to memory (benchmarks/RESULTS.md). R_i + R_j and the reduced mass of each slot were
-    stored at the last rebuild. `partners` (default: `p` itself) is what the table's indices
-    point into.
-    """
-    spin = radius * p.omega if cp.rotation else None
-    q = partners_of(cp, p, radius) if partners is None else partners
+    fx: jax.Array
+    fz: jax.Array
+    f_t: jax.Array
+    """Σ f_t: the torque on the grain is R_i times it."""
+    overlap: jax.Array
+    xi: jax.Array
+    """[K, N] updated springs."""
+    touching: jax.Array
+    """int32 number of touching slots (each pair twice)."""
+
+
+def _slot_sums_xla(cp: ContactParams, p: Particles, c: Contacts, spin, dt, q: Partners):
+    """The slot loop in XLA: each slot's arithmetic runs on [N] vectors that stay in cache —
+    1.6× faster on CPU than one pass over [N, K] arrays, whose intermediates XLA writes to
+    memory (benchmarks/RESULTS.md). The reference formulation, and the derivatives of the
+    native kernel."""
     sqrt_k = jnp.sqrt(cp.k_n)
-    fx = fz = torque = overlap = jnp.zeros_like(p.z)
+    fx = fz = f_t_sum = overlap = jnp.zeros_like(p.z)
     xi_slots = []
-    n_contacts = jnp.zeros((), jnp.int32)
+    touching_slots = jnp.zeros((), jnp.int32)
     for k in range(c.capacity):
         f_n, f_t, nx, nz, xi, delta, touching, _, _ = _slot(cp, p, c, k, spin, sqrt_k, dt, q)
         fx = fx - f_n * nx + f_t * nz
         fz = fz - f_n * nz - f_t * nx
-        torque = torque + f_t
+        f_t_sum = f_t_sum + f_t
         overlap = jnp.maximum(overlap, jnp.where(touching, delta, 0.0))
-        n_contacts = n_contacts + jnp.sum(touching)
+        touching_slots = touching_slots + jnp.sum(touching, dtype=jnp.int32)
         xi_slots.append(xi)
-    torque = radius * torque
-    n_contacts = n_contacts // 2
+    return SlotSums(fx=fx, fz=fz, f_t=f_t_sum, overlap=overlap, xi=jnp.stack(xi_slots),
+                    touching=touching_slots)
+
+
+@jax.custom_jvp
+def _slot_sums_native(cp: ContactParams, p: Particles, c: Contacts, spin, dt, q: Partners):
+    """The slot loop as the CPU custom call of `jaxsed/native/contact_slots.cc` (same law, same
+    order of operations; vectorised and split over XLA's threads). Its derivatives are those
+    of the XLA formulation (custom JVP), so `grad` and `jvp` see the same function."""
+    native.load()
+    dtype = p.z.dtype
+    name = native.CONTACT_SLOTS[jnp.dtype(dtype).name]
+    zero = jnp.zeros_like(p.z)
+    gamma = cp.zeta if cp.gamma_const is None else cp.gamma_const
+    scalars = jnp.stack([jnp.asarray(v, dtype) for v in (
+        cp.k_n, gamma, cp.k_t, cp.mu_c, cp.gamma_t_ratio, dt, p.cell_width, jnp.sqrt(cp.k_n))])
+    vector = jax.ShapeDtypeStruct(p.z.shape, dtype)
+    shapes = (vector, vector, vector, vector, jax.ShapeDtypeStruct(c.xi.shape, dtype),
+              jax.ShapeDtypeStruct((), jnp.int32))
+    call = jax.ffi.ffi_call(name, shapes, vmap_method="sequential")
+    fx, fz, f_t, overlap, xi, touching = call(
+        p.cell, p.x_local, p.z, p.vx, p.vz, zero if spin is None else spin,
+        q.cell, q.x_local, q.z, q.vx, q.vz, jnp.zeros_like(q.z) if q.spin is None else q.spin,
+        c.nbr, c.reach, c.sqrt_m_red, c.xi, scalars,
+        n_cells=np.int64(p.n_cells), rotation=cp.rotation, clamp=cp.clamp_normal,
+        spring=cp.tangential == "spring", gamma_const=cp.gamma_const is not None)
+    return SlotSums(fx=fx, fz=fz, f_t=f_t, overlap=overlap, xi=xi, touching=touching)
+
+
+@_slot_sums_native.defjvp
+def _slot_sums_native_jvp(primals, tangents):
+    return jax.jvp(_slot_sums_xla, primals, tangents)
+
+
+def contact_forces(cp: ContactParams, p: Particles, c: Contacts, radius, dt,
+                   partners: Partners | None = None):
+    """Forces and torques of all contacts at the current positions and velocities.
+
+    The slot-major table is walked slot by slot, by XLA or by the native kernel
+    (`ContactParams.kernel`). R_i + R_j and the reduced mass of each slot were stored at the last
+    rebuild. `partners` (default: `p` itself) is what the table's indices point into.
+    """
+    spin = radius * p.omega if cp.rotation else None
+    q = partners_of(cp, p, radius) if partners is None else partners
+    slot_sums = _slot_sums_native if cp.kernel == "native" else _slot_sums_xla
+    sums = slot_sums(cp, p, c, spin, dt, q)
     f_n_w, f_t_w, xi_wall, delta_w, touching_w = _wall(cp, p, c, radius, spin, dt)
-    return ContactResult(fx=fx - f_t_w, fz=fz + f_n_w, torque=torque + radius * f_t_w,
-                         xi=jnp.stack(xi_slots), xi_wall=xi_wall,
-                         overlap=jnp.maximum(overlap, jnp.where(touching_w, delta_w, 0.0)),
-                         n_contacts=n_contacts + jnp.sum(touching_w))
+    return ContactResult(fx=sums.fx - f_t_w, fz=sums.fz + f_n_w,
+                         torque=radius * sums.f_t + radius * f_t_w,
+                         xi=sums.xi, xi_wall=xi_wall,
+                         overlap=jnp.maximum(sums.overlap, jnp.where(touching_w, delta_w, 0.0)),
+                         n_contacts=sums.touching // 2 + jnp.sum(touching_w))
 
 
 def pair_forces(cp: ContactParams, p: Particles, c: Contacts, radius) -> PairForces:

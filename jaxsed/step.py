@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from .contact_law import DURAN_DAMPING, MEAN_MASS, damping_ratio, force_duration
-from . import sharding
+from . import native, sharding
 from .contacts import ContactParams, contact_forces, partners_of
 from .coupling import FluidForcing, fluid_forces, update_fluid
 from .neighbors import needs_rebuild, rebuild
@@ -113,7 +113,8 @@ def make_constants(scene: Scene, numerics: Numerics, p: Particles, dt,
         gamma_const=jnp.asarray(DURAN_DAMPING, dtype) if scene.duran_constant_damping else None,
         k_t=scene.k_t_ratio * k_n, mu_c=scene.mu_c, gamma_t_ratio=scene.gamma_t_ratio,
         sqrt_k_m_wall=jnp.where(p.fixed, 0.0, jnp.sqrt(k_n * mass)),
-        tangential=scene.tangential, clamp_normal=scene.clamp_normal, rotation=scene.rotation)
+        tangential=scene.tangential, clamp_normal=scene.clamp_normal, rotation=scene.rotation,
+        kernel=native.contact_kernel(numerics.contact_kernel))
     return StepConstants(dt=jnp.asarray(dt, dtype), radius=radius, mass=mass, inv_mass=inv_mass,
                          inv_inertia=inv_inertia, contact=contact, fluid=fluid,
                          max_overlap=numerics.max_overlap, gravity=scene.gravity,

@@ -66,8 +66,10 @@ def test_an_unstable_member_is_reported_and_the_others_finish(initial):
     bad = initial.particles.vx.at[1, -1].set(jnp.nan)
     still = initial.fluid.u.at[2:].set(0.0)
     state = eqx.tree_at(lambda s: (s.particles.vx, s.fluid.u), initial, (bad, still))
+    # dead_below 0.01: on this 10 d bed the jiggling grains of a bed under no stress carry a
+    # flux of ±0.006 (either sign, seed to seed), the Θ = 0.3 member 0.025–0.03 after 0.5
     res = js.sweep(SCENE, NUMERICS, theta=(0.3, 0.0), seeds=SEEDS, duration=0.5,
-                   save_every=0.25, progress=False, initial=state)
+                   save_every=0.25, progress=False, initial=state, dead_below=0.01)
     assert res.status[1] & js.ErrorCode.NON_FINITE
     assert res.status[0] == 0 and res.status[2] == 0 and res.status[3] == 0
     assert np.isnan(res.bagnold.M[1]) and np.isfinite(res.bagnold.M[0])

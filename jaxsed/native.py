@@ -1,0 +1,147 @@
+"""Native CPU kernels: C++ sources in `jaxsed/native/`, built on first use, called through XLA FFI.
+
+The one kernel is the contact slot loop (`native/contact_slots.cc`, the same law as
+`contacts.contact_forces`). It is compiled with the system's C++ compiler (`$CXX`, else `c++`,
+`g++` or `clang++`) against the XLA FFI headers that ship with jaxlib, for this machine's CPU
+(`-march=native`), into a cache keyed by the source, the flags, the compiler, jaxlib and the CPU
+(`$JAXSED_CACHE`, else `$XDG_CACHE_HOME/jaxsed`, else `~/.cache/jaxsed`); the library is written
+under a temporary name and renamed, so concurrent processes never load a half-written file.
+Building takes ≈ 10 s once per machine; a missing compiler or a failed build is reported by
+`unavailable_reason()` and `Numerics.contact_kernel = "auto"` then falls back to XLA.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import jax
+import jaxlib
+
+__all__ = ["CONTACT_SLOTS", "build", "load", "unavailable_reason", "contact_kernel"]
+
+SOURCE_DIR = Path(__file__).with_name("native")
+CONTACT_SLOTS = {"float32": "jaxsed_contact_slots_f32", "float64": "jaxsed_contact_slots_f64"}
+"""FFI target name of the contact slot loop for each precision."""
+_SYMBOLS = {"float32": "JaxsedContactSlotsF32", "float64": "JaxsedContactSlotsF64"}
+FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
+"""-fno-math-errno lets the compiler vectorise the loop with sqrt; no -ffast-math (it would
+reorder the sums and drop the NaN checks)."""
+
+
+def _compiler() -> str | None:
+    for name in (os.environ.get("CXX"), "c++", "g++", "clang++"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _cache_dir() -> Path:
+    if os.environ.get("JAXSED_CACHE"):
+        return Path(os.environ["JAXSED_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "jaxsed"
+
+
+def _cpu_signature() -> str:
+    """Model and feature flags of this CPU (the library is built with -march=native)."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor() or platform.machine()
+    keep = [line for line in lines if line.startswith(("model name", "flags"))][:2]
+    return "\n".join(keep) or platform.machine()
+
+
+def build(source: str = "contact_slots.cc") -> Path:
+    """Path of the compiled library of `source`, compiling it if it is not cached yet.
+
+    Raises RuntimeError naming the compiler, the command and its first error lines."""
+    cxx = _compiler()
+    if cxx is None:
+        raise RuntimeError("no C++ compiler found (set $CXX, or install g++ or clang++)")
+    src = SOURCE_DIR / source
+    include = jax.ffi.include_dir()
+    version = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout
+    key = hashlib.sha256("\0".join([src.read_text(), " ".join(FLAGS), version, jaxlib.__version__,
+                                    _cpu_signature()]).encode()).hexdigest()[:16]
+    cache = _cache_dir()
+    target = cache / f"{src.stem}-{key}.so"
+    if target.exists():
+        return target
+    cache.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=cache, prefix=f".{src.stem}-", suffix=".so")
+    os.close(fd)
+    command = [cxx, *FLAGS, "-I", include, str(src), "-o", tmp]
+    done = subprocess.run(command, capture_output=True, text=True)
+    if done.returncode != 0:
+        os.unlink(tmp)
+        errors = [line for line in done.stderr.splitlines() if "error" in line][:5]
+        raise RuntimeError(f"building {src.name} failed ({' '.join(command)}):\n"
+                           + "\n".join(errors or done.stderr.splitlines()[-5:]))
+    os.replace(tmp, target)
+    return target
+
+
+@functools.cache
+def _loaded() -> str | None:
+    """Build, load and register the kernels once per process; None on success, else why not."""
+    try:
+        library = ctypes.CDLL(str(build()))
+    except (RuntimeError, OSError, AttributeError) as error:
+        return str(error)
+    for dtype, name in CONTACT_SLOTS.items():
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(library, _SYMBOLS[dtype])),
+                                    platform="cpu")
+    return None
+
+
+def unavailable_reason() -> str | None:
+    """None when the native kernels are built and registered in this process, else the reason."""
+    return _loaded()
+
+
+def load():
+    """Build and register the native kernels; RuntimeError with the reason if that fails."""
+    reason = _loaded()
+    if reason is not None:
+        raise RuntimeError(f"the native contact kernel is not available: {reason}")
+
+
+@functools.cache
+def _warn_fallback(reason: str):
+    warnings.warn(f"jaxsed: the native contact kernel is not available ({reason}); the XLA "
+                  "formulation runs instead (≈ 2× slower on CPU). Numerics(contact_kernel='xla') "
+                  "silences this.", RuntimeWarning, stacklevel=3)
+
+
+def contact_kernel(choice: str) -> str:
+    """The kernel a `Numerics.contact_kernel` choice runs on the default backend: "native" or
+    "xla". "native" off a CPU or without a working build raises ValueError saying why."""
+    on_cpu = jax.default_backend() == "cpu"
+    if choice == "xla":
+        return "xla"
+    if choice == "native":
+        if not on_cpu:
+            raise ValueError("Numerics.contact_kernel = 'native' runs on CPU only (the default "
+                             f"backend is {jax.default_backend()!r}): use 'auto' or 'xla'")
+        reason = unavailable_reason()
+        if reason is not None:
+            raise ValueError(f"Numerics.contact_kernel = 'native' cannot be used: {reason}. "
+                             "Use 'auto' or 'xla'.")
+        return "native"
+    if not on_cpu:
+        return "xla"
+    reason = unavailable_reason()
+    if reason is not None:
+        _warn_fallback(reason)
+        return "xla"
+    return "native"

@@ -1,0 +1,248 @@
+// The slot loop of jaxsed.contacts.contact_forces as an XLA FFI custom call for the CPU.
+//
+// Same law, same order of operations as the XLA formulation (MODEL.md Sec. 3; the Python
+// docstring of jaxsed/contacts.py gives the equations): for each slot k of each grain i with
+// partner j = nbr[k, i], the branch vector, overlap δ = reach − |r_ij|, the normal and
+// Coulomb-capped tangential forces and the updated spring ξ. Returns the slot sums per grain
+// (Σ force x, Σ force z, Σ f_t), the largest overlap, the new springs [K, N] and the number of
+// touching slots. The wall contact and the torque's factor R_i stay in JAX.
+//
+// Why a custom call: XLA's CPU backend evaluates the slot arithmetic once per consumer (five
+// loop fusions) with scalar gathers; this loop is vectorised by the compiler (AVX gathers) and
+// its rows are split over XLA's intra-op thread pool (benchmarks/RESULTS.md, "A native contact
+// kernel"). Built on first use by jaxsed/native.py; the XLA formulation stays the reference and
+// supplies the derivatives.
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <memory>
+#include <thread>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+template <typename T>
+struct Slots {
+  int64_t n, capacity, partners;
+  int32_t n_cells;
+  T k_n, zeta_or_gamma, k_t, mu_c, gamma_t_ratio, dt, cell_width, sqrt_k;
+  const int32_t *cell, *q_cell, *nbr;
+  const T *x_local, *z, *vx, *vz, *spin;
+  const T *q_x_local, *q_z, *q_vx, *q_vz, *q_spin;
+  const T *reach, *sqrt_m_red, *xi;
+  T *fx, *fz, *f_t_sum, *overlap, *xi_out;
+};
+
+constexpr int64_t kTile = 64;  // rows whose slot k is skipped together when all are empty
+
+// Rows [lo, hi) (at most kTile) of every slot; returns the number of touching slots. A slot
+// that is empty for every row of the tile is skipped (its springs set as the law would: 0, or
+// unchanged for viscous friction): the table is filled from slot 0, so the last slots of most
+// tiles are empty (≈ 25 % of the tile-slots of a bed).
+template <typename T, bool Rotation, bool Clamp, bool Spring, bool GammaConst>
+int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
+  const int64_t n = a.n;
+  const int32_t nc = a.n_cells, half = a.n_cells / 2, last = int32_t(a.partners - 1);
+  const int32_t* __restrict__ ci = a.cell;
+  const int32_t* __restrict__ cj = a.q_cell;
+  const T* __restrict__ xli = a.x_local;
+  const T* __restrict__ zi = a.z;
+  const T* __restrict__ vxi = a.vx;
+  const T* __restrict__ vzi = a.vz;
+  const T* __restrict__ spi = a.spin;
+  const T* __restrict__ xlj = a.q_x_local;
+  const T* __restrict__ zj = a.q_z;
+  const T* __restrict__ vxj = a.q_vx;
+  const T* __restrict__ vzj = a.q_vz;
+  const T* __restrict__ spj = a.q_spin;
+  T* __restrict__ fx = a.fx;
+  T* __restrict__ fz = a.fz;
+  T* __restrict__ ft = a.f_t_sum;
+  T* __restrict__ ov = a.overlap;
+  const T k_n = a.k_n, zg = a.zeta_or_gamma, k_t = a.k_t, mu_c = a.mu_c;
+  const T gtr = a.gamma_t_ratio, dt = a.dt, cw = a.cell_width, sqrt_k = a.sqrt_k;
+  for (int64_t i = lo; i < hi; ++i) {
+    fx[i] = T(0);
+    fz[i] = T(0);
+    ft[i] = T(0);
+    ov[i] = T(0);
+  }
+  int64_t touching_slots = 0;
+  for (int64_t k = 0; k < a.capacity; ++k) {
+    const int32_t* __restrict__ nb = a.nbr + k * n;
+    const T* __restrict__ rc = a.reach + k * n;
+    const T* __restrict__ sm = a.sqrt_m_red + k * n;
+    const T* __restrict__ xk = a.xi + k * n;
+    T* __restrict__ xo = a.xi_out + k * n;
+    bool filled = false;
+    for (int64_t i = lo; i < hi; ++i) filled |= nb[i] <= last;
+    if (!filled) {
+      for (int64_t i = lo; i < hi; ++i) xo[i] = Spring ? T(0) : xk[i];
+      continue;
+    }
+    int32_t count = 0;
+#pragma GCC ivdep
+    for (int64_t i = lo; i < hi; ++i) {
+      const int32_t j = nb[i] < last ? nb[i] : last;  // an empty slot (index N) has reach 0
+      int32_t dc = cj[j] - ci[i];                     // minimum image of the column offset
+      dc = dc >= nc - half ? dc - nc : dc;
+      dc = dc < -half ? dc + nc : dc;
+      const T dx = T(dc) * cw + (xlj[j] - xli[i]);
+      const T dz = zj[j] - zi[i];
+      const T dist = std::sqrt(dx * dx + dz * dz);
+      const T delta = rc[i] - dist;
+      const bool touching = delta > T(0);
+      const T inv_dist = T(1) / (touching ? dist : T(1));
+      const T nx = dx * inv_dist, nz = dz * inv_dist;
+      const T dvx = vxj[j] - vxi[i], dvz = vzj[j] - vzi[i];
+      T v_t = dvx * nz - dvz * nx;
+      if constexpr (Rotation) v_t = v_t - (spi[i] + spj[j]);
+      const T delta_dot = -(dvx * nx + dvz * nz);
+      T gamma;
+      if constexpr (GammaConst) {
+        gamma = zg;
+      } else {
+        gamma = T(2) * zg * (sqrt_k * sm[i]);
+      }
+      T f_n = k_n * delta + gamma * delta_dot;
+      if constexpr (Clamp) f_n = f_n > T(0) ? f_n : T(0);
+      f_n = touching ? f_n : T(0);
+      const T cap = mu_c * f_n;
+      const T damping_t = gtr * gamma * v_t;
+      T f_t, x = xk[i];
+      if constexpr (Spring) {
+        x = x + v_t * dt;
+        const T trial = k_t * x + damping_t;
+        f_t = trial > -cap ? trial : -cap;
+        f_t = f_t < cap ? f_t : cap;
+        // on slip the spring shrinks so that spring + dashpot equal the Coulomb force
+        x = touching ? (trial == f_t ? x : (f_t - damping_t) / k_t) : T(0);
+      } else {
+        f_t = damping_t > -cap ? damping_t : -cap;
+        f_t = f_t < cap ? f_t : cap;
+      }
+      xo[i] = x;
+      fx[i] = fx[i] - f_n * nx + f_t * nz;
+      fz[i] = fz[i] - f_n * nz - f_t * nx;
+      ft[i] = ft[i] + f_t;
+      const T o = touching ? delta : T(0);
+      ov[i] = ov[i] > o ? ov[i] : o;
+      count += touching ? 1 : 0;
+    }
+    touching_slots += count;
+  }
+  return touching_slots;
+}
+
+template <typename T, bool Rotation, bool Clamp, bool Spring, bool GammaConst>
+int64_t Rows(const Slots<T>& a, int64_t lo, int64_t hi) {
+  int64_t touching_slots = 0;
+  for (int64_t tile = lo; tile < hi; tile += kTile) {
+    touching_slots += Tile<T, Rotation, Clamp, Spring, GammaConst>(a, tile, std::min(hi, tile + kTile));
+  }
+  return touching_slots;
+}
+
+template <typename T>
+using RowsFn = int64_t (*)(const Slots<T>&, int64_t, int64_t);
+
+template <typename T, bool R, bool C, bool S>
+RowsFn<T> Pick3(bool g) { return g ? Rows<T, R, C, S, true> : Rows<T, R, C, S, false>; }
+template <typename T, bool R, bool C>
+RowsFn<T> Pick2(bool s, bool g) { return s ? Pick3<T, R, C, true>(g) : Pick3<T, R, C, false>(g); }
+template <typename T, bool R>
+RowsFn<T> Pick1(bool c, bool s, bool g) { return c ? Pick2<T, R, true>(s, g) : Pick2<T, R, false>(s, g); }
+
+// Blocks of rows shared by the calling thread and up to `helpers` tasks of XLA's pool. Every
+// thread takes blocks from one atomic counter, so the caller never waits for a task that has
+// not started (no deadlock when the pool is busy): it waits only for blocks in progress.
+struct Work {
+  std::atomic<int64_t> next{0}, done{0}, touching{0};
+  int64_t blocks = 0;
+};
+
+template <typename T>
+void Drain(const Slots<T>& a, RowsFn<T> rows, Work& w, int64_t block) {
+  for (int64_t b = w.next.fetch_add(1); b < w.blocks; b = w.next.fetch_add(1)) {
+    const int64_t lo = b * block, hi = std::min(a.n, lo + block);
+    w.touching.fetch_add(rows(a, lo, hi));
+    w.done.fetch_add(1, std::memory_order_release);
+  }
+}
+
+constexpr int64_t kBlock = 2048;  // rows per block: 8 blocks for 15 000 grains
+
+template <typename T, ffi::DataType D>
+ffi::Error SlotSums(ffi::ThreadPool pool,
+                    ffi::Buffer<ffi::S32> cell, ffi::Buffer<D> x_local, ffi::Buffer<D> z,
+                    ffi::Buffer<D> vx, ffi::Buffer<D> vz, ffi::Buffer<D> spin,
+                    ffi::Buffer<ffi::S32> q_cell, ffi::Buffer<D> q_x_local, ffi::Buffer<D> q_z,
+                    ffi::Buffer<D> q_vx, ffi::Buffer<D> q_vz, ffi::Buffer<D> q_spin,
+                    ffi::Buffer<ffi::S32> nbr, ffi::Buffer<D> reach, ffi::Buffer<D> sqrt_m_red,
+                    ffi::Buffer<D> xi, ffi::Buffer<D> scalars,
+                    ffi::ResultBuffer<D> fx, ffi::ResultBuffer<D> fz, ffi::ResultBuffer<D> f_t_sum,
+                    ffi::ResultBuffer<D> overlap, ffi::ResultBuffer<D> xi_out,
+                    ffi::ResultBuffer<ffi::S32> touching_slots,
+                    int64_t n_cells, bool rotation, bool clamp, bool spring, bool gamma_const) {
+  Slots<T> a;
+  a.n = z.element_count();
+  a.capacity = a.n ? nbr.element_count() / a.n : 0;
+  a.partners = q_z.element_count();
+  if (scalars.element_count() != 8 || a.capacity * a.n != nbr.element_count() ||
+      xi.element_count() != nbr.element_count()) {
+    return ffi::Error::InvalidArgument("jaxsed_contact_slots: inconsistent shapes");
+  }
+  a.n_cells = int32_t(n_cells);
+  const T* s = scalars.typed_data();
+  a.k_n = s[0]; a.zeta_or_gamma = s[1]; a.k_t = s[2]; a.mu_c = s[3];
+  a.gamma_t_ratio = s[4]; a.dt = s[5]; a.cell_width = s[6]; a.sqrt_k = s[7];
+  a.cell = cell.typed_data(); a.q_cell = q_cell.typed_data(); a.nbr = nbr.typed_data();
+  a.x_local = x_local.typed_data(); a.z = z.typed_data(); a.vx = vx.typed_data();
+  a.vz = vz.typed_data(); a.spin = spin.typed_data();
+  a.q_x_local = q_x_local.typed_data(); a.q_z = q_z.typed_data(); a.q_vx = q_vx.typed_data();
+  a.q_vz = q_vz.typed_data(); a.q_spin = q_spin.typed_data();
+  a.reach = reach.typed_data(); a.sqrt_m_red = sqrt_m_red.typed_data(); a.xi = xi.typed_data();
+  a.fx = fx->typed_data(); a.fz = fz->typed_data(); a.f_t_sum = f_t_sum->typed_data();
+  a.overlap = overlap->typed_data(); a.xi_out = xi_out->typed_data();
+  const RowsFn<T> rows = rotation ? Pick1<T, true>(clamp, spring, gamma_const)
+                                  : Pick1<T, false>(clamp, spring, gamma_const);
+
+  auto work = std::make_shared<Work>();
+  work->blocks = (a.n + kBlock - 1) / kBlock;
+  const int64_t helpers = std::min<int64_t>(pool.num_threads(), work->blocks) - 1;
+  if (helpers > 0) {
+    auto shared = std::make_shared<Slots<T>>(a);
+    for (int64_t h = 0; h < helpers; ++h) {
+      pool.Schedule([shared, work, rows] { Drain(*shared, rows, *work, kBlock); });
+    }
+  }
+  Drain(a, rows, *work, kBlock);
+  while (work->done.load(std::memory_order_acquire) < work->blocks) std::this_thread::yield();
+  *touching_slots->typed_data() = int32_t(work->touching.load());
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+#define JAXSED_BIND_SLOTS(D)                                                                  \
+  ffi::Ffi::Bind()                                                                           \
+      .Ctx<ffi::ThreadPool>()                                                                \
+      .Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>()              \
+      .Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>()                     \
+      .Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>()              \
+      .Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>()                     \
+      .Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>()              \
+      .Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>()                                           \
+      .Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>()                     \
+      .Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<ffi::S32>>()              \
+      .Attr<int64_t>("n_cells").Attr<bool>("rotation").Attr<bool>("clamp")                   \
+      .Attr<bool>("spring").Attr<bool>("gamma_const")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsedContactSlotsF32, (SlotSums<float, ffi::F32>),
+                              JAXSED_BIND_SLOTS(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsedContactSlotsF64, (SlotSums<double, ffi::F64>),
+                              JAXSED_BIND_SLOTS(ffi::F64));

@@ -1,0 +1,163 @@
+"""The native contact kernel (jaxsed/native/contact_slots.cc) against the XLA formulation.
+
+Same law in both, so on the same state they agree to rounding, for every switch of the contact
+law; the native call's derivatives, vmap and threads are checked too, and so are the fallbacks.
+"""
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsed as js
+from jaxsed import native
+from jaxsed.contacts import contact_forces
+from jaxsed.step import make_constants, scene_arrays
+
+from conftest import BED_LENGTH
+from helpers import dt_of, trajectory
+
+pytestmark = pytest.mark.skipif(native.unavailable_reason() is not None,
+                                reason=f"native kernel unavailable: {native.unavailable_reason()}")
+
+LAWS = {
+    "default": {},
+    "no rotation": {"rotation": False},
+    "viscous friction": {"tangential": "viscous"},
+    "unclamped normal force": {"clamp_normal": False},
+    "constant damping (D12)": {"duran_constant_damping": True},
+}
+XLA = js.Numerics(contact_kernel="xla")
+
+
+def _stirred(bed, dtype="float64", **law):
+    """A dry L = 40 d bed shaken and run 150 steps: contacts sticking, sliding, opening."""
+    scene = js.Scene(fluid=False, length=BED_LENGTH, **law)
+    p = bed.particles
+    rng = np.random.default_rng(3)
+    mobile = ~np.asarray(p.fixed)
+    numerics = XLA.replace(dtype=dtype)
+    state = js.init_particles(scene, numerics, x=np.asarray(p.x), z=np.asarray(p.z),
+                              vx=np.where(mobile, rng.normal(0.0, 0.5, p.count), 0.0),
+                              vz=np.where(mobile, rng.uniform(0.0, 1.0, p.count), 0.0),
+                              diameter=np.asarray(p.diameter), fixed=np.asarray(p.fixed))
+    state, _, _ = trajectory(scene, numerics, state, 150)
+    return scene, numerics, state
+
+
+def _forces(scene, numerics, state, kernel):
+    numerics = numerics.replace(contact_kernel=kernel)
+    dt = jnp.asarray(dt_of(scene, numerics, state), numerics.dtype)
+
+    @jax.jit
+    def evaluate(state):
+        k = make_constants(scene_arrays(scene, numerics.dtype), numerics, state.particles, dt)
+        assert k.contact.kernel == kernel
+        return contact_forces(k.contact, state.particles, state.contacts, k.radius, k.dt)
+
+    return evaluate(state)
+
+
+@pytest.mark.parametrize("law", list(LAWS))
+def test_native_forces_equal_xla_forces(dry_bed, law):
+    scene, numerics, state = _stirred(dry_bed, **LAWS[law])
+    a = _forces(scene, numerics, state, "xla")
+    b = _forces(scene, numerics, state, "native")
+    assert int(a.n_contacts) > 100 and int(b.n_contacts) == int(a.n_contacts)
+    sliding = np.abs(np.asarray(a.xi)) > 0
+    assert sliding.sum() > 50 or law == "viscous friction"
+    for name in ("fx", "fz", "torque", "xi", "overlap"):
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        scale = np.max(np.abs(x))
+        assert scale > 0 or (name == "xi" and law == "viscous friction")
+        np.testing.assert_allclose(y, x, rtol=0, atol=1e-12 * max(scale, 1e-30), err_msg=name)
+
+
+def test_native_forces_in_float32(dry_bed):
+    scene, numerics, state = _stirred(dry_bed, "float32")
+    a = _forces(scene, numerics, state, "xla")
+    b = _forces(scene, numerics, state, "native")
+    for name in ("fx", "fz", "torque", "xi"):
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        np.testing.assert_allclose(y, x, rtol=0, atol=3e-5 * np.max(np.abs(x)), err_msg=name)
+
+
+def test_native_trajectory_equals_xla_trajectory(dry_bed):
+    """200 steps with rebuilds, both kernels from the same stirred state, float64."""
+    scene, numerics, state = _stirred(dry_bed)
+    ends = [trajectory(scene, numerics.replace(contact_kernel=kernel), state, 200)[0]
+            for kernel in ("xla", "native")]
+    for name in ("z", "vx", "vz", "omega"):
+        x, y = (np.asarray(getattr(end.particles, name)) for end in ends)
+        np.testing.assert_allclose(y, x, rtol=0, atol=1e-9, err_msg=name)
+    np.testing.assert_allclose(ends[1].contacts.xi, ends[0].contacts.xi, rtol=0, atol=1e-12)
+
+
+def test_native_derivatives_are_the_xla_ones(dry_bed):
+    """grad of a force sum with respect to the stiffness, the restitution's damping ratio and the
+    velocities: the native call's custom JVP gives the XLA formulation's derivatives."""
+    scene, numerics, state = _stirred(dry_bed)
+    dt = jnp.asarray(dt_of(scene, numerics, state), jnp.float64)
+
+    def loss(kernel, k_n, zeta, vx):
+        n = numerics.replace(contact_kernel=kernel)
+        k = make_constants(scene_arrays(scene, "float64"), n, state.particles, dt)
+        cp = k.contact.__class__(**{**vars(k.contact), "k_n": k_n, "zeta": zeta})
+        res = contact_forces(cp, state.particles.__class__(**{**vars(state.particles), "vx": vx}),
+                             state.contacts, k.radius, k.dt)
+        return jnp.sum(res.fx**2) + jnp.sum(res.torque * res.fz) + jnp.sum(res.xi)
+
+    k = make_constants(scene_arrays(scene, "float64"), numerics, state.particles, dt)
+    args = (k.contact.k_n, k.contact.zeta, state.particles.vx)
+    grads = [jax.jit(jax.grad(lambda *a, kernel=kernel: loss(kernel, *a), argnums=(0, 1, 2)))(*args)
+             for kernel in ("xla", "native")]
+    for x, y in zip(*grads):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-10,
+                                   atol=1e-10 * float(np.max(np.abs(np.asarray(x)))))
+    assert float(jnp.abs(grads[0][0])) > 0
+
+
+def test_native_kernel_under_vmap(dry_bed):
+    """Two members with different velocities in one vmapped call equal two single calls."""
+    scene, numerics, state = _stirred(dry_bed)
+    numerics = numerics.replace(contact_kernel="native")
+    dt = jnp.asarray(dt_of(scene, numerics, state), jnp.float64)
+
+    def fx(vx):
+        p = state.particles.__class__(**{**vars(state.particles), "vx": vx})
+        k = make_constants(scene_arrays(scene, "float64"), numerics, p, dt)
+        return contact_forces(k.contact, p, state.contacts, k.radius, k.dt).fx
+
+    vxs = jnp.stack([state.particles.vx, 1.5 * state.particles.vx])
+    batched = jax.jit(jax.vmap(fx))(vxs)
+    for member in range(2):
+        np.testing.assert_array_equal(batched[member], jax.jit(fx)(vxs[member]))
+
+
+def test_contact_kernel_choices(monkeypatch):
+    with pytest.raises(ValueError, match="contact_kernel"):
+        js.Numerics(contact_kernel="fortran")
+    assert native.contact_kernel("xla") == "xla"
+    assert native.contact_kernel("auto") == "native"
+    monkeypatch.setattr(native, "_loaded", lambda: "no C++ compiler found")
+    native._warn_fallback.cache_clear()
+    with pytest.warns(RuntimeWarning, match="no C\\+\\+ compiler found"):
+        assert native.contact_kernel("auto") == "xla"
+    with pytest.raises(ValueError, match="contact_kernel = 'native' cannot be used: no C"):
+        native.contact_kernel("native")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert native.contact_kernel("xla") == "xla"
+
+
+def test_build_errors_are_clear(monkeypatch, tmp_path):
+    monkeypatch.setenv("JAXSED_CACHE", str(tmp_path))
+    monkeypatch.setattr(native, "_compiler", lambda: None)
+    with pytest.raises(RuntimeError, match="no C\\+\\+ compiler found"):
+        native.build()
+    monkeypatch.setattr(native, "_compiler", lambda: "/bin/false")
+    with pytest.raises(RuntimeError, match="building contact_slots.cc failed"):
+        native.build()
+    assert not list(tmp_path.iterdir())  # nothing half-written left in the cache

@@ -45,7 +45,7 @@ import jaxsed as js
 from jaxsed.bed import tile, with_fluid
 from jaxsed.diagnostics import new_sums
 from jaxsed.fields import bed_surface
-from jaxsed.native import contact_kernel
+from jaxsed.native import resolve
 from jaxsed.sharding import host_devices
 from jaxsed.simulate import run_chunk
 from jaxsed.step import scene_arrays, time_step
@@ -100,7 +100,7 @@ def coupled_bed(size: str, dtype: str):
 def measure(size: str, dtype: str, steps: int, repeats: int, devices: int = 1,
             kernel: str = "auto") -> dict:
     length, copies = SIZES[size]
-    numerics = js.Numerics(dtype=dtype, devices=devices, contact_kernel=kernel)
+    numerics = js.Numerics(dtype=dtype, devices=devices, kernel=kernel)
     scene, bed, build = dry_bed(size, dtype)
     state = shaken(scene, numerics, bed, seed=1)
     dt = jnp.asarray(time_step(scene, numerics, float(jnp.min(state.particles.diameter))), dtype)
@@ -124,7 +124,8 @@ def measure(size: str, dtype: str, steps: int, repeats: int, devices: int = 1,
         rebuilds.append(int(out.contacts.n_rebuilds) - before)
     compile_time = first_call - state.particles.count * steps / statistics.median(rates)
     return dict(size=size, dtype=dtype, devices=devices, particles=state.particles.count,
-                contact_kernel=contact_kernel(kernel), length=length, program_memory_mib=program_memory_mib(arr, numerics, state, n, dt),
+                kernel=resolve(kernel), length=length,
+                program_memory_mib=program_memory_mib(arr, numerics, state, n, dt),
                 steps=steps, dt=float(dt), particle_steps_per_second=statistics.median(rates),
                 all_rates=rates, rebuilds_per_run=rebuilds, compile_seconds=compile_time,
                 bed_build_seconds=build, neighbour_slots=state.contacts.capacity,
@@ -162,7 +163,7 @@ def _timed(arr, numerics, state, n, dt, repeats, sums=None):
 def measure_coupled(size: str, dtype: str, steps: int, repeats: int, devices: int = 1,
                     kernel: str = "auto") -> dict:
     length, copies = SIZES[size]
-    numerics = js.Numerics(dtype=dtype, fluid_every=10, devices=devices, contact_kernel=kernel)
+    numerics = js.Numerics(dtype=dtype, fluid_every=10, devices=devices, kernel=kernel)
     dry_scene, scene, state, build = coupled_bed(size, dtype)
     dt = jnp.asarray(time_step(scene, numerics, float(jnp.min(state.particles.diameter))), dtype)
     n = jnp.asarray(steps, jnp.int32)
@@ -176,7 +177,7 @@ def measure_coupled(size: str, dtype: str, steps: int, repeats: int, devices: in
                                  new_sums(scene, numerics, state))
     step, step_frozen, step_dry = 1 / rate, 1 / rate_frozen, 1 / rate_dry
     return dict(size=size, dtype=dtype, devices=devices, case="coupled",
-                particles=state.particles.count, contact_kernel=contact_kernel(kernel),
+                particles=state.particles.count, kernel=resolve(kernel),
                 program_memory_mib=program_memory_mib(scene_arrays(scene, dtype), numerics,
                                                       state, n, dt),
                 length=length, steps=steps, dt=float(dt), fluid_every=10,
@@ -274,7 +275,7 @@ def main():
     parser.add_argument("--devices", default="1",
                         help="comma-separated Numerics.devices to time (CPU: host devices)")
     parser.add_argument("--kernels", default="auto",
-                        help="comma-separated Numerics.contact_kernel to time (auto, native, xla)")
+                        help="comma-separated Numerics.kernel to time (auto, native, xla)")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results"))
     args = parser.parse_args()
     device_counts = [int(d) for d in args.devices.split(",")]
@@ -304,7 +305,7 @@ def main():
                          f"{100 * r['fluid_forces_share']:.1f} % of the step; profile "
                          f"sampling +{100 * r['profiles_overhead']:.1f} %"
                          if case == "coupled" else "")
-                print(f"{case:7s} {size:6s} {dtype:8s} devices {devices} {r['contact_kernel']:6s} "
+                print(f"{case:7s} {size:6s} {dtype:8s} devices {devices} {r['kernel']:6s} "
                       f"N={r['particles']:6d}  "
                       f"{r['particle_steps_per_second']:.3g} particle-steps/s  "
                       f"compile {r['compile_seconds']:.1f} s  rebuilds/run "

@@ -296,7 +296,7 @@ def _run(args) -> int:
     import jaxsed as js
     from jaxsed.checkpoint import Manager
     from jaxsed.fields import bed_surface, volume_fraction
-    from jaxsed.native import contact_kernel
+    from jaxsed.native import resolve
     from jaxsed.plot import bed as plot_bed
     from jaxsed.step import time_step
 
@@ -366,7 +366,8 @@ def _run(args) -> int:
         schedule={k: schedule[k] for k in ("preset", "spinup", "duration", "average",
                                             "save_every", "checkpoint_every")},
         versions=_versions(), particles=p.count, steps=main_steps, dt=dt,
-        contact_kernel=contact_kernel(numerics.contact_kernel), wall_time_s=wall, bed_build_s=schedule["build_s"], particle_steps_per_second=rate,
+        kernel=resolve(numerics.kernel),
+        wall_time_s=wall, bed_build_s=schedule["build_s"], particle_steps_per_second=rate,
         final_kinetic_energy_per_grain=float(samples["kinetic_energy"][-1]),
         Q_second_half=float(np.mean(samples["Q"][half:])),
         bottom_stress_second_half=float(np.mean(samples["bottom_stress"][half:])),

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import native
 from .fields import grid_fields
 from .fluid import (KAPPA, FluidGrid, drag_factor, implicit_step, mixing_length,
                     particle_free_profile, velocity_gradient)
@@ -58,6 +59,8 @@ class FluidForcing(eqx.Module):
     exponent: float = eqx.field(static=True)
     """a of the (1 − φ)^a factor of the fluid stress (5.2)."""
     turbulence: bool = eqx.field(static=True)
+    kernel: str = eqx.field(static=True, default="xla")
+    """Who evaluates the forces on the grains: "xla" or "native" (`jaxsed.native`)."""
 
 
 def _node_heights(grid: FluidGrid) -> np.ndarray:
@@ -96,14 +99,9 @@ def _slip_and_drag(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter):
     return cell, lower, weight, slip, c
 
 
-def stress_force(grid: FluidGrid, tau, z, radius):
-    """F_A of (4.2) taken over the grain's volume: ∫_sphere ∂τ_f/∂z dV = 2π ∫_{z−R}^{z+R}
-    (z' − z) τ_f(z') dz' (by parts; τ_f linear in each cell between its face values, so exactly
-    Σ_k V_nk ∂τ_f/∂z|_k). The fluid's momentum equation (5.1) sees the grains through φ by
-    sphere–slab overlap; with F_A at the centre instead, the mixture gained 1.6 % of τ L per
-    unit time (docs/model-notes.md Sec. 9). Prefix integrals of τ̃ = τ_f − τ_f(top) and z τ̃
-    at the faces, in float64 whatever the run's precision: the end-point values are ≈ z τ, and
-    their difference ≈ R³ ∂τ/∂z."""
+def _stress_prefix(grid: FluidGrid, tau):
+    """(faces, τ̃ at the faces, slope per cell, prefix integrals of τ̃ and of z τ̃ at the faces)
+    of `stress_force`, all float64."""
     f64 = jnp.float64
     faces = jnp.asarray(grid.faces, f64)
     t = tau.astype(f64) - tau[-1].astype(f64)
@@ -114,6 +112,19 @@ def stress_force(grid: FluidGrid, tau, z, radius):
     p0 = jnp.concatenate([zero, jnp.cumsum(t_lo * dz + 0.5 * slope * dz**2)])
     p1 = jnp.concatenate([zero, jnp.cumsum(lo * t_lo * dz + 0.5 * (lo * slope + t_lo) * dz**2
                                            + slope * dz**3 / 3.0)])
+    return faces, t, slope, p0, p1
+
+
+def stress_force(grid: FluidGrid, tau, z, radius):
+    """F_A of (4.2) taken over the grain's volume: ∫_sphere ∂τ_f/∂z dV = 2π ∫_{z−R}^{z+R}
+    (z' − z) τ_f(z') dz' (by parts; τ_f linear in each cell between its face values, so exactly
+    Σ_k V_nk ∂τ_f/∂z|_k). The fluid's momentum equation (5.1) sees the grains through φ by
+    sphere–slab overlap; with F_A at the centre instead, the mixture gained 1.6 % of τ L per
+    unit time (docs/model-notes.md Sec. 9). Prefix integrals of τ̃ = τ_f − τ_f(top) and z τ̃
+    at the faces, in float64 whatever the run's precision: the end-point values are ≈ z τ, and
+    their difference ≈ R³ ∂τ/∂z."""
+    f64 = jnp.float64
+    faces, t, slope, p0, p1 = _stress_prefix(grid, tau)
 
     def moments(y):  # (∫_0^y τ̃, ∫_0^y z' τ̃)
         k = grid.cell_of(y)
@@ -127,16 +138,51 @@ def stress_force(grid: FluidGrid, tau, z, radius):
     return (2.0 * jnp.pi * ((b1 - a1) - z64 * (b0 - a0))).astype(z.dtype)
 
 
-def fluid_forces(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter, volume):
-    """(F_x, F_z) of the fluid on each grain at height z moving at (vx, vz): drag, F_A (over
-    the grain's volume, `stress_force`) and the fluid-acceleration part of the added-mass
-    force."""
+def _fluid_forces_xla(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter, volume):
     grid = column.grid
     _, lower, weight, slip, c = _slip_and_drag(ff, column, z, vx, vz, diameter)
     fx = c * slip + stress_force(grid, column.tau, z, 0.5 * diameter)
     if ff.added_mass is not None:
         fx = fx + ff.added_mass * volume * _interpolate(grid, column.du_dt, lower, weight)
     return fx, -c * vz
+
+
+@jax.custom_jvp
+def _fluid_forces_native(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter, volume):
+    """`_fluid_forces_xla` as the CPU custom call of `jaxsed/native/fluid_forces.cc` (same
+    formulas; the [M] node values and prefix integrals computed here, the per-grain look-ups
+    there). Derivatives: the XLA formulation's (custom JVP)."""
+    native.load()
+    grid, dtype = column.grid, z.dtype
+    faces, t, slope, p0, p1 = _stress_prefix(grid, column.tau)
+    stretched = grid.stretch != 1.0
+    table = grid._fine_cells if stretched else np.zeros(1, np.int32)
+    zero = jnp.zeros((), dtype)
+    scalars = jnp.stack([jnp.asarray(v, dtype) for v in (
+        ff.nu, ff.rho_f, zero if ff.added_mass is None else ff.added_mass, EPS_SPEED**2)])
+    du_dt = column.du_dt if ff.added_mass is not None else jnp.zeros_like(column.u)
+    vector = jax.ShapeDtypeStruct(z.shape, dtype)
+    call = jax.ffi.ffi_call(native.FLUID_FORCES[jnp.dtype(dtype).name], (vector, vector),
+                            vmap_method="sequential")
+    return call(z, vx, vz, diameter, volume,
+                jnp.asarray(_node_heights(grid), dtype), jnp.asarray(grid.centres, dtype),
+                jnp.asarray(grid.faces[1:], dtype), _node_values(grid, column.u),
+                _node_values(grid, du_dt), jnp.asarray(table, jnp.int32), faces, faces[1:],
+                t, slope, p0, p1, scalars,
+                dz=float(grid.dz), stretched=stretched, added_mass=ff.added_mass is not None)
+
+
+@_fluid_forces_native.defjvp
+def _fluid_forces_native_jvp(primals, tangents):
+    return jax.jvp(_fluid_forces_xla, primals, tangents)
+
+
+def fluid_forces(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter, volume):
+    """(F_x, F_z) of the fluid on each grain at height z moving at (vx, vz): drag, F_A (over
+    the grain's volume, `stress_force`) and the fluid-acceleration part of the added-mass
+    force; by XLA or by the native kernel (`FluidForcing.kernel`)."""
+    forces = _fluid_forces_native if ff.kernel == "native" else _fluid_forces_xla
+    return forces(ff, column, z, vx, vz, diameter, volume)
 
 
 def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, volume,

@@ -7,7 +7,7 @@ The one kernel is the contact slot loop (`native/contact_slots.cc`, the same law
 (`$JAXSED_CACHE`, else `$XDG_CACHE_HOME/jaxsed`, else `~/.cache/jaxsed`); the library is written
 under a temporary name and renamed, so concurrent processes never load a half-written file.
 Building takes ≈ 10 s once per machine; a missing compiler or a failed build is reported by
-`unavailable_reason()` and `Numerics.contact_kernel = "auto"` then falls back to XLA.
+`unavailable_reason()` and `Numerics.kernel = "auto"` then falls back to XLA.
 """
 
 from __future__ import annotations
@@ -26,12 +26,20 @@ from pathlib import Path
 import jax
 import jaxlib
 
-__all__ = ["CONTACT_SLOTS", "build", "load", "unavailable_reason", "contact_kernel"]
+__all__ = ["CONTACT_SLOTS", "build", "load", "unavailable_reason", "resolve"]
 
 SOURCE_DIR = Path(__file__).with_name("native")
+SOURCES = ("contact_slots.cc", "fluid_forces.cc")
+"""The kernels' sources, compiled into one library."""
+HEADERS = ("parallel.h",)
 CONTACT_SLOTS = {"float32": "jaxsed_contact_slots_f32", "float64": "jaxsed_contact_slots_f64"}
 """FFI target name of the contact slot loop for each precision."""
-_SYMBOLS = {"float32": "JaxsedContactSlotsF32", "float64": "JaxsedContactSlotsF64"}
+FLUID_FORCES = {"float32": "jaxsed_fluid_forces_f32", "float64": "jaxsed_fluid_forces_f64"}
+"""FFI target name of the fluid's force on the grains for each precision."""
+_SYMBOLS = {CONTACT_SLOTS["float32"]: "JaxsedContactSlotsF32",
+            CONTACT_SLOTS["float64"]: "JaxsedContactSlotsF64",
+            FLUID_FORCES["float32"]: "JaxsedFluidForcesF32",
+            FLUID_FORCES["float64"]: "JaxsedFluidForcesF64"}
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
 """-fno-math-errno lets the compiler vectorise the loop with sqrt; no -ffast-math (it would
 reorder the sums and drop the NaN checks)."""
@@ -61,31 +69,32 @@ def _cpu_signature() -> str:
     return "\n".join(keep) or platform.machine()
 
 
-def build(source: str = "contact_slots.cc") -> Path:
-    """Path of the compiled library of `source`, compiling it if it is not cached yet.
+def build() -> Path:
+    """Path of the compiled library of SOURCES, compiling it if it is not cached yet.
 
     Raises RuntimeError naming the compiler, the command and its first error lines."""
     cxx = _compiler()
     if cxx is None:
         raise RuntimeError("no C++ compiler found (set $CXX, or install g++ or clang++)")
-    src = SOURCE_DIR / source
+    sources = [SOURCE_DIR / name for name in SOURCES]
     include = jax.ffi.include_dir()
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout
-    key = hashlib.sha256("\0".join([src.read_text(), " ".join(FLAGS), version, jaxlib.__version__,
-                                    _cpu_signature()]).encode()).hexdigest()[:16]
+    texts = [(SOURCE_DIR / name).read_text() for name in SOURCES + HEADERS]
+    key = hashlib.sha256("\0".join([*texts, " ".join(FLAGS),
+                                    version, jaxlib.__version__, _cpu_signature()]).encode())
     cache = _cache_dir()
-    target = cache / f"{src.stem}-{key}.so"
+    target = cache / f"kernels-{key.hexdigest()[:16]}.so"
     if target.exists():
         return target
     cache.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=cache, prefix=f".{src.stem}-", suffix=".so")
+    fd, tmp = tempfile.mkstemp(dir=cache, prefix=".kernels-", suffix=".so")
     os.close(fd)
-    command = [cxx, *FLAGS, "-I", include, str(src), "-o", tmp]
+    command = [cxx, *FLAGS, "-I", include, *map(str, sources), "-o", tmp]
     done = subprocess.run(command, capture_output=True, text=True)
     if done.returncode != 0:
         os.unlink(tmp)
         errors = [line for line in done.stderr.splitlines() if "error" in line][:5]
-        raise RuntimeError(f"building {src.name} failed ({' '.join(command)}):\n"
+        raise RuntimeError(f"building {', '.join(SOURCES)} failed ({' '.join(command)}):\n"
                            + "\n".join(errors or done.stderr.splitlines()[-5:]))
     os.replace(tmp, target)
     return target
@@ -98,8 +107,8 @@ def _loaded() -> str | None:
         library = ctypes.CDLL(str(build()))
     except (RuntimeError, OSError, AttributeError) as error:
         return str(error)
-    for dtype, name in CONTACT_SLOTS.items():
-        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(library, _SYMBOLS[dtype])),
+    for name, symbol in _SYMBOLS.items():
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(library, symbol)),
                                     platform="cpu")
     return None
 
@@ -119,23 +128,23 @@ def load():
 @functools.cache
 def _warn_fallback(reason: str):
     warnings.warn(f"jaxsed: the native contact kernel is not available ({reason}); the XLA "
-                  "formulation runs instead (≈ 2× slower on CPU). Numerics(contact_kernel='xla') "
+                  "formulation runs instead (≈ 2× slower on CPU). Numerics(kernel='xla') "
                   "silences this.", RuntimeWarning, stacklevel=3)
 
 
-def contact_kernel(choice: str) -> str:
-    """The kernel a `Numerics.contact_kernel` choice runs on the default backend: "native" or
+def resolve(choice: str) -> str:
+    """The kernel a `Numerics.kernel` choice runs on the default backend: "native" or
     "xla". "native" off a CPU or without a working build raises ValueError saying why."""
     on_cpu = jax.default_backend() == "cpu"
     if choice == "xla":
         return "xla"
     if choice == "native":
         if not on_cpu:
-            raise ValueError("Numerics.contact_kernel = 'native' runs on CPU only (the default "
+            raise ValueError("Numerics.kernel = 'native' runs on CPU only (the default "
                              f"backend is {jax.default_backend()!r}): use 'auto' or 'xla'")
         reason = unavailable_reason()
         if reason is not None:
-            raise ValueError(f"Numerics.contact_kernel = 'native' cannot be used: {reason}. "
+            raise ValueError(f"Numerics.kernel = 'native' cannot be used: {reason}. "
                              "Use 'auto' or 'xla'.")
         return "native"
     if not on_cpu:

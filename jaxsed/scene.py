@@ -220,9 +220,9 @@ class Scene(eqx.Module):
         return (self.s * self.theta) ** 0.5
 
 
-CONTACT_KERNELS = ("auto", "native", "xla")
-"""Values of Numerics.contact_kernel."""
-EXECUTION_FIELDS = ("devices", "contact_kernel")
+KERNELS = ("auto", "native", "xla")
+"""Values of Numerics.kernel."""
+EXECUTION_FIELDS = ("devices", "kernel")
 """Numerics fields that choose how a run executes, not what it computes: a checkpoint resumes
 under any value of them."""
 
@@ -286,19 +286,20 @@ class Numerics(eqx.Module):
     """Devices a chunk runs on: the state replicated, each step's force evaluation split by rows
     (`jaxsed.sharding`; results equal to one device's up to rounding). On CPU the devices are
     host devices sharing the cores (`jaxsed.sharding.host_devices`, `jaxsed run --devices`)."""
-    contact_kernel: str = eqx.field(static=True, default="auto")
-    """Who evaluates the contact slots: "native" (a C++ custom call, built on first use with the
-    system's compiler, ≈ 2× faster on CPU; `jaxsed.native`), "xla" (the JAX formulation, any
-    device) or "auto" (native on a CPU where it builds, else xla). Same law; results agree to
-    rounding; derivatives are always the XLA formulation's."""
+    kernel: str = eqx.field(static=True, default="auto")
+    """Who evaluates the per-grain loops (the contact slots, the fluid's forces): "native" (C++
+    custom calls built on first use with the system's compiler, 1.6–3× faster on CPU;
+    `jaxsed.native`), "xla" (the JAX formulation, any device) or "auto" (native on a CPU where
+    it builds, else xla). Same equations; results agree to rounding; derivatives are always
+    the XLA formulation's."""
 
     def __check_init__(self):
         if self.dtype not in DTYPES:
             raise ValueError(f"Numerics.dtype = {self.dtype!r} is invalid: allowed values are "
                              f"{DTYPES}")
-        if self.contact_kernel not in CONTACT_KERNELS:
-            raise ValueError(f"Numerics.contact_kernel = {self.contact_kernel!r} is invalid: "
-                             f"allowed values are {CONTACT_KERNELS}")
+        if self.kernel not in KERNELS:
+            raise ValueError(f"Numerics.kernel = {self.kernel!r} is invalid: "
+                             f"allowed values are {KERNELS}")
         if self.dt is not None and not (math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"Numerics.dt = {self.dt!r} is invalid: allowed is None or dt > 0")
         checks = (("dt_fraction", self.dt_fraction, 5.0, "dt_fraction >= 5"),

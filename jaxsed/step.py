@@ -94,6 +94,7 @@ def make_constants(scene: Scene, numerics: Numerics, p: Particles, dt,
     radius = 0.5 * p.diameter
     mass = p.mass
     fluid = None
+    kernel = native.resolve(numerics.kernel)
     if scene.fluid:
         fluid = FluidForcing(
             nu=scene.nu, rho_f=scene.rho_f, theta=scene.theta,
@@ -101,7 +102,7 @@ def make_constants(scene: Scene, numerics: Numerics, p: Particles, dt,
             dt_fluid=jnp.asarray(dt, dtype) * numerics.fluid_every, every=numerics.fluid_every,
             inertia=numerics.fluid_inertia,
             length=scene.length, exponent=scene.fluid_stress_exponent,
-            turbulence=scene.turbulence)
+            turbulence=scene.turbulence, kernel=kernel)
     effective = mass if fluid is None or fluid.added_mass is None else mass * (
         1.0 + fluid.added_mass)
     inv_mass = jnp.where(p.fixed, 0.0, 1.0 / effective)
@@ -114,7 +115,7 @@ def make_constants(scene: Scene, numerics: Numerics, p: Particles, dt,
         k_t=scene.k_t_ratio * k_n, mu_c=scene.mu_c, gamma_t_ratio=scene.gamma_t_ratio,
         sqrt_k_m_wall=jnp.where(p.fixed, 0.0, jnp.sqrt(k_n * mass)),
         tangential=scene.tangential, clamp_normal=scene.clamp_normal, rotation=scene.rotation,
-        kernel=native.contact_kernel(numerics.contact_kernel))
+        kernel=kernel)
     return StepConstants(dt=jnp.asarray(dt, dtype), radius=radius, mass=mass, inv_mass=inv_mass,
                          inv_inertia=inv_inertia, contact=contact, fluid=fluid,
                          max_overlap=numerics.max_overlap, gravity=scene.gravity,

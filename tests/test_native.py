@@ -1,11 +1,14 @@
-"""The native contact kernel (jaxsed/native/contact_slots.cc) against the XLA formulation.
+"""The native kernels (jaxsed/native/*.cc: contact slots, fluid forces) against the XLA
+formulation.
 
-Same law in both, so on the same state they agree to rounding, for every switch of the contact
-law; the native call's derivatives, vmap and threads are checked too, and so are the fallbacks.
+Same equations in both, so on the same state they agree to rounding, for every switch of the
+contact law and of the fluid forces; the native calls' derivatives, vmap and threads are
+checked too, and so are the fallbacks.
 """
 
 import warnings
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,7 +16,10 @@ import pytest
 
 import jaxsed as js
 from jaxsed import native
+from jaxsed.bed import cast, with_fluid
 from jaxsed.contacts import contact_forces
+from jaxsed.coupling import fluid_forces
+from jaxsed.fields import bed_surface
 from jaxsed.step import make_constants, scene_arrays
 
 from conftest import BED_LENGTH
@@ -29,7 +35,7 @@ LAWS = {
     "unclamped normal force": {"clamp_normal": False},
     "constant damping (D12)": {"duran_constant_damping": True},
 }
-XLA = js.Numerics(contact_kernel="xla")
+XLA = js.Numerics(kernel="xla")
 
 
 def _stirred(bed, dtype="float64", **law):
@@ -48,7 +54,7 @@ def _stirred(bed, dtype="float64", **law):
 
 
 def _forces(scene, numerics, state, kernel):
-    numerics = numerics.replace(contact_kernel=kernel)
+    numerics = numerics.replace(kernel=kernel)
     dt = jnp.asarray(dt_of(scene, numerics, state), numerics.dtype)
 
     @jax.jit
@@ -87,7 +93,7 @@ def test_native_forces_in_float32(dry_bed):
 def test_native_trajectory_equals_xla_trajectory(dry_bed):
     """200 steps with rebuilds, both kernels from the same stirred state, float64."""
     scene, numerics, state = _stirred(dry_bed)
-    ends = [trajectory(scene, numerics.replace(contact_kernel=kernel), state, 200)[0]
+    ends = [trajectory(scene, numerics.replace(kernel=kernel), state, 200)[0]
             for kernel in ("xla", "native")]
     for name in ("z", "vx", "vz", "omega"):
         x, y = (np.asarray(getattr(end.particles, name)) for end in ends)
@@ -102,7 +108,7 @@ def test_native_derivatives_are_the_xla_ones(dry_bed):
     dt = jnp.asarray(dt_of(scene, numerics, state), jnp.float64)
 
     def loss(kernel, k_n, zeta, vx):
-        n = numerics.replace(contact_kernel=kernel)
+        n = numerics.replace(kernel=kernel)
         k = make_constants(scene_arrays(scene, "float64"), n, state.particles, dt)
         cp = k.contact.__class__(**{**vars(k.contact), "k_n": k_n, "zeta": zeta})
         res = contact_forces(cp, state.particles.__class__(**{**vars(state.particles), "vx": vx}),
@@ -122,7 +128,7 @@ def test_native_derivatives_are_the_xla_ones(dry_bed):
 def test_native_kernel_under_vmap(dry_bed):
     """Two members with different velocities in one vmapped call equal two single calls."""
     scene, numerics, state = _stirred(dry_bed)
-    numerics = numerics.replace(contact_kernel="native")
+    numerics = numerics.replace(kernel="native")
     dt = jnp.asarray(dt_of(scene, numerics, state), jnp.float64)
 
     def fx(vx):
@@ -136,20 +142,75 @@ def test_native_kernel_under_vmap(dry_bed):
         np.testing.assert_array_equal(batched[member], jax.jit(fx)(vxs[member]))
 
 
-def test_contact_kernel_choices(monkeypatch):
-    with pytest.raises(ValueError, match="contact_kernel"):
-        js.Numerics(contact_kernel="fortran")
-    assert native.contact_kernel("xla") == "xla"
-    assert native.contact_kernel("auto") == "native"
+def _fluid_forces(scene, numerics, state, kernel, vx, vz):
+    numerics = numerics.replace(kernel=kernel)
+    dt = jnp.asarray(dt_of(scene, numerics, state), numerics.dtype)
+
+    @jax.jit
+    def evaluate(state, vx, vz):
+        p = state.particles
+        k = make_constants(scene_arrays(scene, numerics.dtype), numerics, p, dt)
+        assert k.fluid.kernel == kernel
+        return fluid_forces(k.fluid, state.fluid, p.z, vx, vz, p.diameter, k.mass)
+
+    return evaluate(state, vx, vz)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("added_mass", [True, False])
+@pytest.mark.parametrize("stretch", [1.05, 1.0])
+def test_native_fluid_forces_equal_xla_forces(dry_bed, dtype, added_mass, stretch):
+    """Drag, F_A and added mass of every grain of a bed under a relaxed turbulent column moving
+    at random velocities, some grains lifted through the column up to its top."""
+    scene = js.presets.get("turbulent-bedload", length=BED_LENGTH, added_mass=added_mass)
+    numerics = XLA.replace(dtype=dtype, fluid_stretch=stretch, fluid_height=12.0)
+    state = with_fluid(scene, numerics, cast(dry_bed, numerics), bed_surface(dry_bed, BED_LENGTH),
+                       relax=True)
+    state = eqx.tree_at(lambda s: s.fluid.du_dt, state,
+                        0.1 * jnp.sin(jnp.arange(state.fluid.grid.n_cells, dtype=dtype)))
+    top = state.fluid.grid.top
+    rng = np.random.default_rng(5)
+    n = state.particles.count
+    z = np.array(state.particles.z)
+    z[::7] = rng.uniform(0.0, top - 0.6, z[::7].size)
+    state = eqx.tree_at(lambda s: s.particles.z, state, jnp.asarray(z, dtype))
+    vx, vz = (jnp.asarray(rng.normal(0.0, 1.0, n), dtype) for _ in range(2))
+    a = _fluid_forces(scene, numerics, state, "xla", vx, vz)
+    b = _fluid_forces(scene, numerics, state, "native", vx, vz)
+    tol = 1e-12 if dtype == "float64" else 2e-6
+    for x, y, name in zip(a, b, ("fx", "fz")):
+        x, y = np.asarray(x), np.asarray(y)
+        assert np.max(np.abs(x)) > 0
+        np.testing.assert_allclose(y, x, rtol=0, atol=tol * np.max(np.abs(x)), err_msg=name)
+
+
+def test_native_coupled_trajectory_equals_xla_trajectory(dry_bed):
+    """100 coupled steps (drag, F_A, added mass, 10 fluid updates), both kernels, float64."""
+    scene = js.presets.get("turbulent-bedload", length=BED_LENGTH, theta=0.3)
+    state = with_fluid(scene, XLA, dry_bed, bed_surface(dry_bed, BED_LENGTH), relax=True)
+    ends = [trajectory(scene, XLA.replace(kernel=kernel), state, 100)[0]
+            for kernel in ("xla", "native")]
+    for name in ("z", "vx", "vz", "omega"):
+        x, y = (np.asarray(getattr(end.particles, name)) for end in ends)
+        np.testing.assert_allclose(y, x, rtol=0, atol=1e-10, err_msg=name)
+    np.testing.assert_allclose(ends[1].fluid.u, ends[0].fluid.u, rtol=0, atol=1e-10)
+    assert float(jnp.max(jnp.abs(ends[0].fluid.u - state.fluid.u))) > 1e-6
+
+
+def test_kernel_choices(monkeypatch):
+    with pytest.raises(ValueError, match="kernel"):
+        js.Numerics(kernel="fortran")
+    assert native.resolve("xla") == "xla"
+    assert native.resolve("auto") == "native"
     monkeypatch.setattr(native, "_loaded", lambda: "no C++ compiler found")
     native._warn_fallback.cache_clear()
     with pytest.warns(RuntimeWarning, match="no C\\+\\+ compiler found"):
-        assert native.contact_kernel("auto") == "xla"
-    with pytest.raises(ValueError, match="contact_kernel = 'native' cannot be used: no C"):
-        native.contact_kernel("native")
+        assert native.resolve("auto") == "xla"
+    with pytest.raises(ValueError, match="kernel = 'native' cannot be used: no C"):
+        native.resolve("native")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert native.contact_kernel("xla") == "xla"
+        assert native.resolve("xla") == "xla"
 
 
 def test_build_errors_are_clear(monkeypatch, tmp_path):
@@ -158,6 +219,6 @@ def test_build_errors_are_clear(monkeypatch, tmp_path):
     with pytest.raises(RuntimeError, match="no C\\+\\+ compiler found"):
         native.build()
     monkeypatch.setattr(native, "_compiler", lambda: "/bin/false")
-    with pytest.raises(RuntimeError, match="building contact_slots.cc failed"):
+    with pytest.raises(RuntimeError, match="building contact_slots.cc, fluid_forces.cc failed"):
         native.build()
     assert not list(tmp_path.iterdir())  # nothing half-written left in the cache

@@ -13,12 +13,10 @@
 // kernel"). Built on first use by jaxsed/native.py; the XLA formulation stays the reference and
 // supplies the derivatives.
 #include <algorithm>
-#include <atomic>
 #include <cmath>
 #include <cstdint>
-#include <memory>
-#include <thread>
 
+#include "parallel.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -157,23 +155,6 @@ RowsFn<T> Pick2(bool s, bool g) { return s ? Pick3<T, R, C, true>(g) : Pick3<T, 
 template <typename T, bool R>
 RowsFn<T> Pick1(bool c, bool s, bool g) { return c ? Pick2<T, R, true>(s, g) : Pick2<T, R, false>(s, g); }
 
-// Blocks of rows shared by the calling thread and up to `helpers` tasks of XLA's pool. Every
-// thread takes blocks from one atomic counter, so the caller never waits for a task that has
-// not started (no deadlock when the pool is busy): it waits only for blocks in progress.
-struct Work {
-  std::atomic<int64_t> next{0}, done{0}, touching{0};
-  int64_t blocks = 0;
-};
-
-template <typename T>
-void Drain(const Slots<T>& a, RowsFn<T> rows, Work& w, int64_t block) {
-  for (int64_t b = w.next.fetch_add(1); b < w.blocks; b = w.next.fetch_add(1)) {
-    const int64_t lo = b * block, hi = std::min(a.n, lo + block);
-    w.touching.fetch_add(rows(a, lo, hi));
-    w.done.fetch_add(1, std::memory_order_release);
-  }
-}
-
 constexpr int64_t kBlock = 2048;  // rows per block: 8 blocks for 15 000 grains
 
 template <typename T, ffi::DataType D>
@@ -211,18 +192,9 @@ ffi::Error SlotSums(ffi::ThreadPool pool,
   const RowsFn<T> rows = rotation ? Pick1<T, true>(clamp, spring, gamma_const)
                                   : Pick1<T, false>(clamp, spring, gamma_const);
 
-  auto work = std::make_shared<Work>();
-  work->blocks = (a.n + kBlock - 1) / kBlock;
-  const int64_t helpers = std::min<int64_t>(pool.num_threads(), work->blocks) - 1;
-  if (helpers > 0) {
-    auto shared = std::make_shared<Slots<T>>(a);
-    for (int64_t h = 0; h < helpers; ++h) {
-      pool.Schedule([shared, work, rows] { Drain(*shared, rows, *work, kBlock); });
-    }
-  }
-  Drain(a, rows, *work, kBlock);
-  while (work->done.load(std::memory_order_acquire) < work->blocks) std::this_thread::yield();
-  *touching_slots->typed_data() = int32_t(work->touching.load());
+  const int64_t touching = jaxsed::ParallelBlocks(
+      pool, a.n, kBlock, [a, rows](int64_t lo, int64_t hi) { return rows(a, lo, hi); });
+  *touching_slots->typed_data() = int32_t(touching);
   return ffi::Error::Success();
 }
 

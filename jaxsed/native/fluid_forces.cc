@@ -23,10 +23,13 @@ namespace {
 template <typename U>
 inline int32_t CellOf(U y, U inv_dz, const int32_t* __restrict__ table, int32_t table_last,
                       const U* __restrict__ upper, int32_t last_cell, bool stretched) {
-  U fine = std::floor(y * inv_dz);
-  fine = fine >= U(0) ? fine : U(0);  // also NaN → 0
-  if (!stretched) return int32_t(fine < U(last_cell) ? fine : U(last_cell));
-  const int32_t k = table[int32_t(fine < U(table_last) ? fine : U(table_last))];
+  // floor by truncation after clipping to [0, last] (also NaN → 0): it vectorises, floor not
+  U fine = y * inv_dz;
+  fine = fine >= U(0) ? fine : U(0);
+  const U last = U(stretched ? table_last : last_cell);
+  const int32_t m = int32_t(fine < last ? fine : last);
+  if (!stretched) return m;
+  const int32_t k = table[m];
   const int32_t up = k + (y >= upper[k] ? 1 : 0);
   return up < last_cell ? up : last_cell;
 }

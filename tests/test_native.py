@@ -90,14 +90,20 @@ def test_native_forces_in_float32(dry_bed):
         np.testing.assert_allclose(y, x, rtol=0, atol=3e-5 * np.max(np.abs(x)), err_msg=name)
 
 
-def test_native_trajectory_equals_xla_trajectory(dry_bed):
-    """200 steps with rebuilds, both kernels from the same stirred state, float64."""
-    scene, numerics, state = _stirred(dry_bed)
-    ends = [trajectory(scene, numerics.replace(kernel=kernel), state, 200)[0]
+def _ends_of_both_kernels(scene, numerics, state, n_steps, atol):
+    """The states after `n_steps` with each kernel; asserts their grains agree within atol."""
+    ends = [trajectory(scene, numerics.replace(kernel=kernel), state, n_steps)[0]
             for kernel in ("xla", "native")]
     for name in ("z", "vx", "vz", "omega"):
         x, y = (np.asarray(getattr(end.particles, name)) for end in ends)
-        np.testing.assert_allclose(y, x, rtol=0, atol=1e-9, err_msg=name)
+        np.testing.assert_allclose(y, x, rtol=0, atol=atol, err_msg=name)
+    return ends
+
+
+def test_native_trajectory_equals_xla_trajectory(dry_bed):
+    """200 steps with rebuilds, both kernels from the same stirred state, float64."""
+    scene, numerics, state = _stirred(dry_bed)
+    ends = _ends_of_both_kernels(scene, numerics, state, 200, atol=1e-9)
     np.testing.assert_allclose(ends[1].contacts.xi, ends[0].contacts.xi, rtol=0, atol=1e-12)
 
 
@@ -188,11 +194,7 @@ def test_native_coupled_trajectory_equals_xla_trajectory(dry_bed):
     """100 coupled steps (drag, F_A, added mass, 10 fluid updates), both kernels, float64."""
     scene = js.presets.get("turbulent-bedload", length=BED_LENGTH, theta=0.3)
     state = with_fluid(scene, XLA, dry_bed, bed_surface(dry_bed, BED_LENGTH), relax=True)
-    ends = [trajectory(scene, XLA.replace(kernel=kernel), state, 100)[0]
-            for kernel in ("xla", "native")]
-    for name in ("z", "vx", "vz", "omega"):
-        x, y = (np.asarray(getattr(end.particles, name)) for end in ends)
-        np.testing.assert_allclose(y, x, rtol=0, atol=1e-10, err_msg=name)
+    ends = _ends_of_both_kernels(scene, XLA, state, 100, atol=1e-10)
     np.testing.assert_allclose(ends[1].fluid.u, ends[0].fluid.u, rtol=0, atol=1e-10)
     assert float(jnp.max(jnp.abs(ends[0].fluid.u - state.fluid.u))) > 1e-6
 

@@ -1,10 +1,12 @@
 """Native CPU kernels: C++ sources in `jaxsed/native/`, built on first use, called through XLA FFI.
 
-The one kernel is the contact slot loop (`native/contact_slots.cc`, the same law as
-`contacts.contact_forces`). It is compiled with the system's C++ compiler (`$CXX`, else `c++`,
-`g++` or `clang++`) against the XLA FFI headers that ship with jaxlib, for this machine's CPU
-(`-march=native`), into a cache keyed by the source, the flags, the compiler, jaxlib and the CPU
-(`$JAXSED_CACHE`, else `$XDG_CACHE_HOME/jaxsed`, else `~/.cache/jaxsed`); the library is written
+Two kernels, compiled into one library: the contact slot loop (`native/contact_slots.cc`, the
+same law as `contacts._slot_sums_xla`) and the fluid's force on each grain
+(`native/fluid_forces.cc`, as `coupling._fluid_forces_xla`), both splitting their rows over
+XLA's thread pool (`native/parallel.h`). Compiled with the system's C++ compiler (`$CXX`, else
+`c++`, `g++` or `clang++`) against the XLA FFI headers that ship with jaxlib, for this machine's
+CPU (`-march=native`), into a cache keyed by the sources, the flags, the compiler, jaxlib and the
+CPU (`$JAXSED_CACHE`, else `$XDG_CACHE_HOME/jaxsed`, else `~/.cache/jaxsed`); the library is written
 under a temporary name and renamed, so concurrent processes never load a half-written file.
 Building takes ≈ 10 s once per machine; a missing compiler or a failed build is reported by
 `unavailable_reason()` and `Numerics.kernel = "auto"` then falls back to XLA.
@@ -26,7 +28,8 @@ from pathlib import Path
 import jax
 import jaxlib
 
-__all__ = ["CONTACT_SLOTS", "build", "load", "unavailable_reason", "resolve"]
+__all__ = ["CONTACT_SLOTS", "FLUID_FORCES", "build", "load", "unavailable_reason",
+           "resolve"]
 
 SOURCE_DIR = Path(__file__).with_name("native")
 SOURCES = ("contact_slots.cc", "fluid_forces.cc")

@@ -229,7 +229,8 @@ def _slot_sums_native(cp: ContactParams, p: Particles, c: Contacts, spin, dt, q:
     vector = jax.ShapeDtypeStruct(p.z.shape, dtype)
     shapes = (vector, vector, vector, vector, jax.ShapeDtypeStruct(c.xi.shape, dtype),
               jax.ShapeDtypeStruct((), jnp.int32))
-    call = jax.ffi.ffi_call(name, shapes, vmap_method="sequential")
+    # the springs are updated in place (xi → the fifth result): no copy of the [K, N] table
+    call = jax.ffi.ffi_call(name, shapes, vmap_method="sequential", input_output_aliases={15: 4})
     fx, fz, f_t, overlap, xi, touching = call(
         p.cell, p.x_local, p.z, p.vx, p.vz, zero if spin is None else spin,
         q.cell, q.x_local, q.z, q.vx, q.vz, jnp.zeros_like(q.z) if q.spin is None else q.spin,

@@ -46,6 +46,10 @@ _SYMBOLS = {CONTACT_SLOTS["float32"]: "JaxsedContactSlotsF32",
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
 """-fno-math-errno lets the compiler vectorise the loop with sqrt; no -ffast-math (it would
 reorder the sums and drop the NaN checks)."""
+GCC_FLAGS = ("-mtune-ctrl=^use_gather_2parts,^use_gather_4parts,^use_gather",)
+"""GCC only: load a vector of partners element by element instead of with AVX2 gather
+instructions, which are slow on the Xeons we run on (contact slots, 15 004 grains, float32, one
+thread: 1.27–1.44 ms with gathers, 0.69–0.72 ms without; benchmarks/RESULTS.md)."""
 
 
 def _compiler() -> str | None:
@@ -82,8 +86,9 @@ def build() -> Path:
     sources = [SOURCE_DIR / name for name in SOURCES]
     include = jax.ffi.include_dir()
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout
+    flags = FLAGS + (GCC_FLAGS if "Free Software Foundation" in version else ())
     texts = [(SOURCE_DIR / name).read_text() for name in SOURCES + HEADERS]
-    key = hashlib.sha256("\0".join([*texts, " ".join(FLAGS),
+    key = hashlib.sha256("\0".join([*texts, " ".join(flags),
                                     version, jaxlib.__version__, _cpu_signature()]).encode())
     cache = _cache_dir()
     target = cache / f"kernels-{key.hexdigest()[:16]}.so"
@@ -92,7 +97,7 @@ def build() -> Path:
     cache.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=cache, prefix=".kernels-", suffix=".so")
     os.close(fd)
-    command = [cxx, *FLAGS, "-I", include, *map(str, sources), "-o", tmp]
+    command = [cxx, *flags, "-I", include, *map(str, sources), "-o", tmp]
     done = subprocess.run(command, capture_output=True, text=True)
     if done.returncode != 0:
         os.unlink(tmp)

@@ -183,12 +183,21 @@ def _check(state: SimState, k: StepConstants, p: Particles, overlap, t):
         codes = codes | jnp.where(p.z + k.radius > state.fluid.grid.top, ErrorCode.FLUID_TOP, 0)
     codes = codes.astype(jnp.int32)
     raised = jax.lax.reduce(codes, jnp.int32(0), jax.lax.bitwise_or, (0,))
-    culprit = jnp.argmax(codes != 0).astype(jnp.int32)
+    culprit = _first_nonzero(codes)
     if k.shards > 1:
         raised, culprit = sharding.first_error(raised, culprit + sharding.first_row(p.count))
     first = (state.error == 0) & (raised != 0)
     return (state.error | raised, jnp.where(first, culprit, state.error_particle),
             jnp.where(first, t, state.error_time))
+
+
+def _first_nonzero(codes):
+    """Index of the first nonzero entry of `codes` (0 when none, as argmax would give): a min
+    over an int32 iota, which vectorises; argmax's (value, int64 index) reduction cost 0.22 ms
+    of a 1.6 ms step (15 004 grains, float32, CPU)."""
+    n = codes.shape[0]
+    first = jnp.min(jnp.where(codes != 0, jnp.arange(n, dtype=jnp.int32), n), initial=n)
+    return jnp.where(first < n, first, 0).astype(jnp.int32)
 
 
 def step(k: StepConstants, state: SimState) -> SimState:

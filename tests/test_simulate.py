@@ -9,6 +9,7 @@ import pytest
 import jaxsed as js
 from jaxsed.contact_law import MEAN_MASS
 from jaxsed.simulate import run_chunk
+from jaxsed.state import ErrorCode
 from jaxsed.step import scene_arrays, time_step
 
 
@@ -98,6 +99,22 @@ def test_non_finite_is_reported():
     scene, _, state = _gas(n=50, length=20.0)
     with pytest.raises(js.SimulationError, match="non-finite|overlap|bottom wall"):
         js.simulate(scene, state, 1.0, js.Numerics(dt=0.05))
+
+
+def test_the_error_names_the_first_culprit():
+    """Grains 11 and 7 (one row, same height) are shot into the wall in the same step: the error
+    names grain 7, the time and the bit."""
+    scene, numerics, state = _gas(n=50, length=20.0)
+    p = state.particles
+    z, vz = np.asarray(p.z).copy(), np.asarray(p.vz).copy()
+    z[[7, 11]], vz[[7, 11]] = 1.0, -1e4
+    state = eqx.tree_at(lambda s: (s.particles.z, s.particles.vz), state,
+                        (jnp.asarray(z, p.z.dtype), jnp.asarray(vz, p.vz.dtype)))
+    with pytest.raises(js.SimulationError) as caught:
+        js.simulate(scene, state, 1.0, numerics)
+    assert caught.value.particle == 7
+    assert caught.value.code & ErrorCode.BELOW_WALL
+    assert 0.0 < caught.value.time < 0.01
 
 
 def test_wrong_inputs_to_simulate():

@@ -74,8 +74,8 @@ int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
     const int32_t* __restrict__ nb = a.nbr + k * n;
     const T* __restrict__ rc = a.reach + k * n;
     const T* __restrict__ sm = a.sqrt_m_red + k * n;
-    const T* __restrict__ xk = a.xi + k * n;
-    T* __restrict__ xo = a.xi_out + k * n;
+    const T* xk = a.xi + k * n;  // xi_out may alias xi (in place): same element read, then written
+    T* xo = a.xi_out + k * n;
     bool filled = false;
     for (int64_t i = lo; i < hi; ++i) filled |= nb[i] <= last;
     if (!filled) {

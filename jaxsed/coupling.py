@@ -196,7 +196,7 @@ def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, vol
     if p is not None and p.count:
         *_, slip, c = _slip_and_drag(ff, column, p.z, p.vx, p.vz, p.diameter)
         fields = grid_fields(grid, p.z, 0.5 * p.diameter, jnp.stack([volume, c, c * slip]),
-                             ff.length)
+                             ff.length, ff.kernel)
         phi, beta, drag = fields if total is None else total(fields)
         # F_k = β_k (u_k^new − u_k) + Σ_n c_n (u(z_n) − v_n) V_nk/V_n/(AΔz): implicit in the
         # change of u, and at the current u exactly the drag the grains feel (at their centres),

@@ -8,12 +8,14 @@ nominal slab depth d (MODEL.md 2.1). The fluid coupling weights drag densities t
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import native
 from .fluid import FluidGrid
 
 __all__ = ["volume_fraction", "grid_fields", "bed_surface"]
@@ -29,12 +31,40 @@ def volume_fraction(state, length: float, dz: float = 0.05, top: float | None = 
     return bins.centres, phi
 
 
-def grid_fields(grid: FluidGrid, z, radius, weights, length: float):
+def grid_fields(grid: FluidGrid, z, radius, weights, length: float, kernel: str = "xla"):
     """Σ_n w_n V_n,k / V_n / (L Δz_k) on the cells of `grid` for each row of `weights`.
 
     `weights` [F, N]: per-particle quantities distributed by volume fraction (a row of V_n gives φ;
-    the drag factors c_n and c_n v_n give β and βV, MODEL.md 5.1). The share of sphere n below
-    height y is a cubic in y between its bottom a_n and top b_n,
+    the drag factors c_n and c_n v_n give β and βV, MODEL.md 5.1). Computed by XLA
+    (`_grid_fields_xla`, which gives the equations) or by the native CPU kernel
+    (`kernel="native"`, `jaxsed/native/grid_fields.cc`: the same construction in one pass over
+    the grains, its derivatives the XLA formulation's)."""
+    fields = _grid_fields_native if kernel == "native" else _grid_fields_xla
+    return fields(grid, z, radius, weights, length)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 4))
+def _grid_fields_native(grid: FluidGrid, z, radius, weights, length: float):
+    native.load()
+    dtype = z.dtype
+    stretched = grid.stretch != 1.0
+    table = grid._fine_cells if stretched else np.zeros(1, np.int32)
+    call = jax.ffi.ffi_call(native.GRID_FIELDS[jnp.dtype(dtype).name],
+                            jax.ShapeDtypeStruct((weights.shape[0], grid.n_cells), dtype),
+                            vmap_method="sequential")
+    return call(z, radius.astype(dtype), weights.astype(dtype), jnp.asarray(table, jnp.int32),
+                jnp.asarray(grid.faces[1:], dtype), jnp.asarray(grid.faces, jnp.float64),
+                dz=float(grid.dz), stretched=stretched, length=float(length))
+
+
+@_grid_fields_native.defjvp
+def _grid_fields_native_jvp(grid, length, primals, tangents):
+    return jax.jvp(lambda *a: _grid_fields_xla(grid, *a, length), primals, tangents)
+
+
+def _grid_fields_xla(grid: FluidGrid, z, radius, weights, length: float):
+    """`grid_fields` in XLA, the reference formulation. The share of sphere n below height y is
+    a cubic in y between its bottom a_n and top b_n,
 
         C_n(y)/V_n = (π/V_n) [(z³/3 − R² z + 2R³/3) + (R² − z²) y + z y² − y³/3],
 

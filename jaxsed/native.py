@@ -1,13 +1,15 @@
 """Native CPU kernels: C++ sources in `jaxsed/native/`, built on first use, called through XLA FFI.
 
-Two kernels, compiled into one library: the contact slot loop (`native/contact_slots.cc`, the
+Three kernels, compiled into one library: the contact slot loop (`native/contact_slots.cc`, the
 same law as `contacts._slot_sums_xla`) and the fluid's force on each grain
 (`native/fluid_forces.cc`, as `coupling._fluid_forces_xla`), both splitting their rows over
-XLA's thread pool (`native/parallel.h`). Compiled with the system's C++ compiler (`$CXX`, else
-`c++`, `g++` or `clang++`) against the XLA FFI headers that ship with jaxlib, for this machine's
-CPU (`-march=native`), into a cache keyed by the sources, the flags, the compiler, jaxlib and the
-CPU (`$JAXSED_CACHE`, else `$XDG_CACHE_HOME/jaxsed`, else `~/.cache/jaxsed`); the library is written
-under a temporary name and renamed, so concurrent processes never load a half-written file.
+XLA's thread pool (`native/parallel.h`), and the grains' fields on the fluid grid
+(`native/grid_fields.cc`, as `fields._grid_fields_xla`; one pass, no threads). Compiled with
+the system's C++ compiler (`$CXX`, else `c++`, `g++` or `clang++`) against the XLA FFI headers
+that ship with jaxlib, for this machine's CPU (`-march=native`), into a cache keyed by the
+sources, the flags, the compiler, jaxlib and the CPU (`$JAXSED_CACHE`, else
+`$XDG_CACHE_HOME/jaxsed`, else `~/.cache/jaxsed`); the library is written under a temporary
+name and renamed, so concurrent processes never load a half-written file.
 Building takes ≈ 10 s once per machine; a missing compiler or a failed build is reported by
 `unavailable_reason()` and `Numerics.kernel = "auto"` then falls back to XLA.
 """
@@ -28,21 +30,25 @@ from pathlib import Path
 import jax
 import jaxlib
 
-__all__ = ["CONTACT_SLOTS", "FLUID_FORCES", "build", "load", "unavailable_reason",
+__all__ = ["CONTACT_SLOTS", "FLUID_FORCES", "GRID_FIELDS", "build", "load", "unavailable_reason",
            "resolve"]
 
 SOURCE_DIR = Path(__file__).with_name("native")
-SOURCES = ("contact_slots.cc", "fluid_forces.cc")
+SOURCES = ("contact_slots.cc", "fluid_forces.cc", "grid_fields.cc")
 """The kernels' sources, compiled into one library."""
-HEADERS = ("parallel.h",)
+HEADERS = ("parallel.h", "grid.h")
 CONTACT_SLOTS = {"float32": "jaxsed_contact_slots_f32", "float64": "jaxsed_contact_slots_f64"}
 """FFI target name of the contact slot loop for each precision."""
 FLUID_FORCES = {"float32": "jaxsed_fluid_forces_f32", "float64": "jaxsed_fluid_forces_f64"}
 """FFI target name of the fluid's force on the grains for each precision."""
+GRID_FIELDS = {"float32": "jaxsed_grid_fields_f32", "float64": "jaxsed_grid_fields_f64"}
+"""FFI target name of the grains' fields on the fluid grid for each precision."""
 _SYMBOLS = {CONTACT_SLOTS["float32"]: "JaxsedContactSlotsF32",
             CONTACT_SLOTS["float64"]: "JaxsedContactSlotsF64",
             FLUID_FORCES["float32"]: "JaxsedFluidForcesF32",
-            FLUID_FORCES["float64"]: "JaxsedFluidForcesF64"}
+            FLUID_FORCES["float64"]: "JaxsedFluidForcesF64",
+            GRID_FIELDS["float32"]: "JaxsedGridFieldsF32",
+            GRID_FIELDS["float64"]: "JaxsedGridFieldsF64"}
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
 """-fno-math-errno lets the compiler vectorise the loop with sqrt; no -ffast-math (it would
 reorder the sums and drop the NaN checks)."""
@@ -130,7 +136,7 @@ def load():
     """Build and register the native kernels; RuntimeError with the reason if that fails."""
     reason = _loaded()
     if reason is not None:
-        raise RuntimeError(f"the native contact kernel is not available: {reason}")
+        raise RuntimeError(f"the native kernels are not available: {reason}")
 
 
 @functools.cache

@@ -1,5 +1,5 @@
-"""The native kernels (jaxsed/native/*.cc: contact slots, fluid forces) against the XLA
-formulation.
+"""The native kernels (jaxsed/native/*.cc: contact slots, fluid forces, grid fields) against the
+XLA formulation.
 
 Same equations in both, so on the same state they agree to rounding, for every switch of the
 contact law and of the fluid forces; the native calls' derivatives, vmap and threads are
@@ -19,7 +19,8 @@ from jaxsed import native
 from jaxsed.bed import cast, with_fluid
 from jaxsed.contacts import contact_forces
 from jaxsed.coupling import fluid_forces
-from jaxsed.fields import bed_surface
+from jaxsed.fields import bed_surface, grid_fields
+from jaxsed.fluid import FluidGrid
 from jaxsed.step import make_constants, scene_arrays
 
 from conftest import BED_LENGTH
@@ -199,6 +200,44 @@ def test_native_coupled_trajectory_equals_xla_trajectory(dry_bed):
     assert float(jnp.max(jnp.abs(ends[0].fluid.u - state.fluid.u))) > 1e-6
 
 
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("stretch", [1.05, 1.0])
+def test_native_grid_fields_equal_xla_fields(dtype, stretch):
+    """φ-like, β-like and signed fields of 3 000 grains spread over a fluid grid, grains cut by
+    the wall, lying on faces, reaching and passing the top face; their derivatives (the XLA
+    formulation's) and vmap."""
+    grid = FluidGrid.covering(0.05, 5.0, 20.0, stretch)
+    rng = np.random.default_rng(3)
+    n = 3000
+    edges = [0.2, 0.5 + 0.05 * 7, grid.faces[-3], grid.top - 0.3, grid.top + 0.7, 25.0]
+    z = jnp.asarray(np.concatenate([rng.uniform(-0.1, 19.0, n - len(edges)), edges]), dtype)
+    radius = jnp.asarray(rng.uniform(0.35, 0.6, n), dtype)
+    weights = jnp.asarray(np.stack([np.ones(n), rng.uniform(0.5, 2.0, n), rng.normal(0, 1, n)]),
+                          dtype)
+
+    def fields(kernel):
+        return jax.jit(lambda z, r, w: grid_fields(grid, z, r, w, 40.0, kernel))
+
+    xla, ours = fields("xla")(z, radius, weights), fields("native")(z, radius, weights)
+    scale = float(jnp.max(jnp.abs(xla)))
+    np.testing.assert_allclose(ours, xla, rtol=0, atol=1e-9 * scale)
+    assert float(jnp.max(xla[0])) > 0.3 and float(jnp.min(xla[2])) < 0.0  # not trivial
+
+    probe = jnp.asarray(rng.normal(0, 1, xla.shape), dtype)
+    for argnum in (0, 1, 2):
+        def loss(kernel, *args):
+            return jnp.sum(probe * grid_fields(grid, *args, 40.0, kernel))
+        g_x, g_n = (jax.grad(loss, argnums=1 + argnum)(kernel, z, radius, weights)
+                    for kernel in ("xla", "native"))
+        # the same function, compiled in two programs: rounding (float64 cubics cancel to ≈ 1e-10)
+        tolerance = (1e-8 if dtype == "float64" else 1e-5) * float(jnp.max(jnp.abs(g_x)))
+        np.testing.assert_allclose(g_n, g_x, rtol=0, atol=tolerance)
+
+    batched = jax.vmap(fields("native"), in_axes=(0, None, None))(jnp.stack([z, z + 0.1]),
+                                                                  radius, weights)
+    np.testing.assert_array_equal(batched[1], fields("native")(z + 0.1, radius, weights))
+
+
 def test_kernel_choices(monkeypatch):
     with pytest.raises(ValueError, match="kernel"):
         js.Numerics(kernel="fortran")
@@ -221,6 +260,6 @@ def test_build_errors_are_clear(monkeypatch, tmp_path):
     with pytest.raises(RuntimeError, match="no C\\+\\+ compiler found"):
         native.build()
     monkeypatch.setattr(native, "_compiler", lambda: "/bin/false")
-    with pytest.raises(RuntimeError, match="building contact_slots.cc, fluid_forces.cc failed"):
+    with pytest.raises(RuntimeError, match="building contact_slots.cc, fluid_forces.cc, grid_fields.cc failed"):
         native.build()
     assert not list(tmp_path.iterdir())  # nothing half-written left in the cache

@@ -105,6 +105,9 @@ def build() -> Path:
     os.close(fd)
     command = [cxx, *flags, "-I", include, *map(str, sources), "-o", tmp]
     done = subprocess.run(command, capture_output=True, text=True)
+    if done.returncode != 0 and flags != FLAGS:  # a GCC that lacks those tuning names
+        command = [cxx, *FLAGS, "-I", include, *map(str, sources), "-o", tmp]
+        done = subprocess.run(command, capture_output=True, text=True)
     if done.returncode != 0:
         os.unlink(tmp)
         errors = [line for line in done.stderr.splitlines() if "error" in line][:5]
@@ -141,8 +144,8 @@ def load():
 
 @functools.cache
 def _warn_fallback(reason: str):
-    warnings.warn(f"jaxsed: the native contact kernel is not available ({reason}); the XLA "
-                  "formulation runs instead (≈ 2× slower on CPU). Numerics(kernel='xla') "
+    warnings.warn(f"jaxsed: the native kernels are not available ({reason}); the XLA "
+                  "formulation runs instead (≈ 3× slower on CPU). Numerics(kernel='xla') "
                   "silences this.", RuntimeWarning, stacklevel=3)
 
 

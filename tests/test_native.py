@@ -236,6 +236,8 @@ def test_native_grid_fields_equal_xla_fields(dtype, stretch):
     batched = jax.vmap(fields("native"), in_axes=(0, None, None))(jnp.stack([z, z + 0.1]),
                                                                   radius, weights)
     np.testing.assert_array_equal(batched[1], fields("native")(z + 0.1, radius, weights))
+    np.testing.assert_array_equal(fields("native")(z[:0], radius[:0], weights[:, :0]),
+                                  jnp.zeros_like(xla))  # no grains
 
 
 def test_kernel_choices(monkeypatch):
@@ -263,3 +265,20 @@ def test_build_errors_are_clear(monkeypatch, tmp_path):
     with pytest.raises(RuntimeError, match="building contact_slots.cc, fluid_forces.cc, grid_fields.cc failed"):
         native.build()
     assert not list(tmp_path.iterdir())  # nothing half-written left in the cache
+
+
+def test_a_gcc_without_the_tuning_flags_builds_without_them(monkeypatch, tmp_path):
+    """GCC_FLAGS name GCC 12's tuning features; a compiler that rejects them still builds."""
+    if "Free Software Foundation" not in native.subprocess.run(
+            [native._compiler() or "false", "--version"], capture_output=True, text=True).stdout:
+        pytest.skip("the GCC flags apply to GCC only")
+    source = tmp_path / "src"
+    source.mkdir()
+    (source / "tiny.cc").write_text("extern \"C\" int jaxsed_tiny() { return 1; }\n")
+    monkeypatch.setenv("JAXSED_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(native, "SOURCE_DIR", source)
+    monkeypatch.setattr(native, "SOURCES", ("tiny.cc",))
+    monkeypatch.setattr(native, "HEADERS", ())
+    monkeypatch.setattr(native, "GCC_FLAGS", ("-mtune-ctrl=^no_such_tuning_feature",))
+    library = native.build()
+    assert native.ctypes.CDLL(str(library)).jaxsed_tiny() == 1

@@ -24,7 +24,7 @@ ffi::Error GridFields(ffi::Buffer<D> z, ffi::Buffer<D> radius, ffi::Buffer<D> we
                       ffi::Buffer<ffi::F64> faces, ffi::ResultBuffer<D> fields, double dz,
                       bool stretched, double length) {
   const int64_t n = z.element_count(), n_faces = faces.element_count(), cells = n_faces - 1;
-  const int64_t n_fields = n ? weights.element_count() / n : 0;
+  const int64_t n_fields = cells > 0 ? fields->element_count() / cells : 0;
   if (cells < 1 || radius.element_count() != n || n_fields * n != weights.element_count() ||
       upper.element_count() != cells || fields->element_count() != n_fields * cells ||
       table.element_count() < 1) {

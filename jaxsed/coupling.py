@@ -155,8 +155,7 @@ def _fluid_forces_native(ff: FluidForcing, column: FluidColumn, z, vx, vz, diame
     native.load()
     grid, dtype = column.grid, z.dtype
     faces, t, slope, p0, p1 = _stress_prefix(grid, column.tau)
-    stretched = grid.stretch != 1.0
-    table = grid._fine_cells if stretched else np.zeros(1, np.int32)
+    table, lookup = native.cell_lookup(grid)
     zero = jnp.zeros((), dtype)
     scalars = jnp.stack([jnp.asarray(v, dtype) for v in (
         ff.nu, ff.rho_f, zero if ff.added_mass is None else ff.added_mass, EPS_SPEED**2)])
@@ -167,9 +166,8 @@ def _fluid_forces_native(ff: FluidForcing, column: FluidColumn, z, vx, vz, diame
     return call(z, vx, vz, diameter, volume,
                 jnp.asarray(_node_heights(grid), dtype), jnp.asarray(grid.centres, dtype),
                 jnp.asarray(grid.faces[1:], dtype), _node_values(grid, column.u),
-                _node_values(grid, du_dt), jnp.asarray(table, jnp.int32), faces, faces[1:],
-                t, slope, p0, p1, scalars,
-                dz=float(grid.dz), stretched=stretched, added_mass=ff.added_mass is not None)
+                _node_values(grid, du_dt), table, faces, faces[1:], t, slope, p0, p1, scalars,
+                added_mass=ff.added_mass is not None, **lookup)
 
 
 @_fluid_forces_native.defjvp

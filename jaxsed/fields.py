@@ -47,14 +47,13 @@ def grid_fields(grid: FluidGrid, z, radius, weights, length: float, kernel: str 
 def _grid_fields_native(grid: FluidGrid, z, radius, weights, length: float):
     native.load()
     dtype = z.dtype
-    stretched = grid.stretch != 1.0
-    table = grid._fine_cells if stretched else np.zeros(1, np.int32)
+    table, lookup = native.cell_lookup(grid)
     call = jax.ffi.ffi_call(native.GRID_FIELDS[jnp.dtype(dtype).name],
                             jax.ShapeDtypeStruct((weights.shape[0], grid.n_cells), dtype),
                             vmap_method="sequential")
-    return call(z, radius.astype(dtype), weights.astype(dtype), jnp.asarray(table, jnp.int32),
+    return call(z, radius.astype(dtype), weights.astype(dtype), table,
                 jnp.asarray(grid.faces[1:], dtype), jnp.asarray(grid.faces, jnp.float64),
-                dz=float(grid.dz), stretched=stretched, length=float(length))
+                length=float(length), **lookup)
 
 
 @_grid_fields_native.defjvp

@@ -28,10 +28,12 @@ import warnings
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import jaxlib
+import numpy as np
 
 __all__ = ["CONTACT_SLOTS", "FLUID_FORCES", "GRID_FIELDS", "build", "load", "unavailable_reason",
-           "resolve"]
+           "resolve", "cell_lookup"]
 
 SOURCE_DIR = Path(__file__).with_name("native")
 SOURCES = ("contact_slots.cc", "fluid_forces.cc", "grid_fields.cc")
@@ -171,3 +173,13 @@ def resolve(choice: str) -> str:
         _warn_fallback(reason)
         return "xla"
     return "native"
+
+
+def cell_lookup(grid):
+    """(table, attributes) that the kernels' `jaxsed::CellOf` (native/grid.h) reads for
+    `FluidGrid.cell_of`: the int32 table of cells at resolution dz (a dummy entry on a uniform
+    grid) and the call attributes `dz` and `stretched`; the upper faces go with it in the
+    precision of the heights looked up."""
+    stretched = grid.stretch != 1.0
+    table = grid._fine_cells if stretched else np.zeros(1, np.int32)
+    return jnp.asarray(table, jnp.int32), dict(dz=float(grid.dz), stretched=stretched)

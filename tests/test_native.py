@@ -262,7 +262,8 @@ def test_build_errors_are_clear(monkeypatch, tmp_path):
     with pytest.raises(RuntimeError, match="no C\\+\\+ compiler found"):
         native.build()
     monkeypatch.setattr(native, "_compiler", lambda: "/bin/false")
-    with pytest.raises(RuntimeError, match="building contact_slots.cc, fluid_forces.cc, grid_fields.cc failed"):
+    with pytest.raises(RuntimeError, match="building contact_slots.cc, fluid_forces.cc, "
+                                           "grid_fields.cc failed"):
         native.build()
     assert not list(tmp_path.iterdir())  # nothing half-written left in the cache
 

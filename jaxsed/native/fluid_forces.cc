@@ -18,8 +18,6 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-using jaxsed::CellOf;
-
 template <typename T>
 struct Fluid {
   const T *z, *vx, *vz, *diameter, *volume, *heights, *centres, *upper, *u_nodes, *du_dt_nodes;
@@ -59,7 +57,7 @@ int64_t Grains(const Fluid<T>& a, int64_t lo, int64_t hi) {
 #pragma GCC ivdep
   for (int64_t i = lo; i < hi; ++i) {
     const T zn = z[i], d = diameter[i], vz = vz_[i];
-    const int32_t cell = CellOf<T>(zn, inv_dz, table, table_last, upper, last_cell,
+    const int32_t cell = jaxsed::CellOf<T>(zn, inv_dz, table, table_last, upper, last_cell,
                                    Stretched);
     const int32_t lower = cell + (zn >= centres[cell] ? 1 : 0);
     const T h0 = heights[lower];
@@ -72,9 +70,9 @@ int64_t Grains(const Fluid<T>& a, int64_t lo, int64_t hi) {
     // F_A: (∫_0^y τ̃, ∫_0^y z' τ̃) at the grain's bottom ya and top yb (coupling.stress_force)
     const double z64 = double(zn), r64 = double(T(0.5) * d);
     const double ya = z64 - r64 > 0.0 ? z64 - r64 : 0.0, yb = z64 + r64;
-    const int32_t ka = CellOf<double>(ya, inv_dz64, table, table_last, upper64,
+    const int32_t ka = jaxsed::CellOf<double>(ya, inv_dz64, table, table_last, upper64,
                                       last_cell, Stretched);
-    const int32_t kb = CellOf<double>(yb, inv_dz64, table, table_last, upper64,
+    const int32_t kb = jaxsed::CellOf<double>(yb, inv_dz64, table, table_last, upper64,
                                       last_cell, Stretched);
     const double fa = faces[ka], ta = tt[ka], ga = slope[ka], xa = ya - fa;
     const double fb = faces[kb], tb = tt[kb], gb = slope[kb], xb = yb - fb;

@@ -50,14 +50,16 @@ ffi::Error GridFields(ffi::Buffer<D> z, ffi::Buffer<D> radius, ffi::Buffer<D> we
   for (int64_t i = 0; i < n; ++i) {
     const double zz = double(zs[i]), r = double(rs[i]);
     const double scale = 3.0 / (4.0 * (r * r * r));
-    const double coefficient[4] = {scale * (zz * zz * zz / 3.0 - r * r * zz + 2.0 * (r * r * r) / 3.0),
-                                   scale * (r * r - zz * zz), scale * zz, scale * (-1.0 / 3.0)};
+    const double coefficient[4] = {
+        scale * (zz * zz * zz / 3.0 - r * r * zz + 2.0 * (r * r * r) / 3.0),
+        scale * (r * r - zz * zz), scale * zz, scale * (-1.0 / 3.0)};
     for (int64_t field = 0; field < n_fields; ++field) {
       const double wn = double(w[field * n + i]);
       for (int power = 0; power < 4; ++power) terms[field * 4 + power] = wn * coefficient[power];
       terms[n_fields * 4 + field] = wn;
     }
-    const int64_t below = first_face_above(zs[i] - rs[i]), above = first_face_above(zs[i] + rs[i]);
+    const int64_t below = first_face_above(zs[i] - rs[i]);
+    const int64_t above = first_face_above(zs[i] + rs[i]);
     if (below < n_faces) {
       double* row = sums.data() + below * stride;
       for (int64_t j = 0; j < n_fields * 4; ++j) row[j] += terms[j];
@@ -80,7 +82,8 @@ ffi::Error GridFields(ffi::Buffer<D> z, ffi::Buffer<D> radius, ffi::Buffer<D> we
   };
   for (int64_t field = 0; field < n_fields; ++field) {
     for (int64_t k = 0; k < cells; ++k) {
-      out[field * cells + k] = T((share(field, k + 1) - share(field, k)) / (length * (f[k + 1] - f[k])));
+      const double width = f[k + 1] - f[k];
+      out[field * cells + k] = T((share(field, k + 1) - share(field, k)) / (length * width));
     }
   }
   return ffi::Error::Success();

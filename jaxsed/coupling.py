@@ -183,6 +183,37 @@ def fluid_forces(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter, vol
     return forces(ff, column, z, vx, vz, diameter, volume)
 
 
+def _drag_fields_xla(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter, volume):
+    """[3, M] (φ, β, Σ_n c_n (u(z_n) − v_x,n) V_nk/V_n/(AΔz)) of the grains for the fluid
+    update: `grid_fields` of the rows V_n, c_n and c_n (u(z_n) − v_x,n)."""
+    *_, slip, c = _slip_and_drag(ff, column, z, vx, vz, diameter)
+    return grid_fields(column.grid, z, 0.5 * diameter, jnp.stack([volume, c, c * slip]),
+                       ff.length)
+
+
+@jax.custom_jvp
+def _drag_fields_native(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter, volume):
+    """`_drag_fields_xla` as one CPU custom call (`jaxsed/native/grid_fields.cc`): the drag
+    factors and the three fields in one pass over the grains, no [3, N] rows in memory.
+    Derivatives: the XLA formulation's (custom JVP)."""
+    native.load()
+    grid, dtype = column.grid, z.dtype
+    table, lookup = native.cell_lookup(grid)
+    scalars = jnp.stack([jnp.asarray(v, dtype) for v in (ff.nu, ff.rho_f, EPS_SPEED**2)])
+    call = jax.ffi.ffi_call(native.DRAG_FIELDS[jnp.dtype(dtype).name],
+                            jax.ShapeDtypeStruct((3, grid.n_cells), dtype),
+                            vmap_method="sequential")
+    return call(z, vx, vz, diameter, volume.astype(dtype),
+                jnp.asarray(_node_heights(grid), dtype), jnp.asarray(grid.centres, dtype),
+                _node_values(grid, column.u), table, jnp.asarray(grid.faces[1:], dtype),
+                jnp.asarray(grid.faces, jnp.float64), scalars, length=float(ff.length), **lookup)
+
+
+@_drag_fields_native.defjvp
+def _drag_fields_native_jvp(primals, tangents):
+    return jax.jvp(_drag_fields_xla, primals, tangents)
+
+
 def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, volume,
                  total=None):
     """One implicit fluid step (MODEL.md 5.5) with the grains' drag densities; returns the new
@@ -192,9 +223,8 @@ def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, vol
     faces = jnp.asarray(grid.faces, column.u.dtype)
     phi = beta = beta_v = None
     if p is not None and p.count:
-        *_, slip, c = _slip_and_drag(ff, column, p.z, p.vx, p.vz, p.diameter)
-        fields = grid_fields(grid, p.z, 0.5 * p.diameter, jnp.stack([volume, c, c * slip]),
-                             ff.length, ff.kernel)
+        drag_fields = _drag_fields_native if ff.kernel == "native" else _drag_fields_xla
+        fields = drag_fields(ff, column, p.z, p.vx, p.vz, p.diameter, volume)
         phi, beta, drag = fields if total is None else total(fields)
         # F_k = β_k (u_k^new − u_k) + Σ_n c_n (u(z_n) − v_n) V_nk/V_n/(AΔz): implicit in the
         # change of u, and at the current u exactly the drag the grains feel (at their centres),

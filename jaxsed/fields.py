@@ -38,8 +38,10 @@ def grid_fields(grid: FluidGrid, z, radius, weights, length: float, kernel: str 
     the drag factors c_n and c_n v_n give β and βV, MODEL.md 5.1). Computed by XLA
     (`_grid_fields_xla`, which gives the equations) or by the native CPU kernel
     (`kernel="native"`, `jaxsed/native/grid_fields.cc`: the same construction in one pass over
-    the grains, its derivatives the XLA formulation's)."""
-    fields = _grid_fields_native if kernel == "native" else _grid_fields_xla
+    the grains, its derivatives the XLA formulation's; up to `native.MAX_FIELDS` rows, XLA
+    beyond)."""
+    native_fits = weights.shape[0] <= native.MAX_FIELDS
+    fields = _grid_fields_native if kernel == "native" and native_fits else _grid_fields_xla
     return fields(grid, z, radius, weights, length)
 
 

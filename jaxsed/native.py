@@ -1,10 +1,13 @@
 """Native CPU kernels: C++ sources in `jaxsed/native/`, built on first use, called through XLA FFI.
 
-Three kernels, compiled into one library: the contact slot loop (`native/contact_slots.cc`, the
-same law as `contacts._slot_sums_xla`) and the fluid's force on each grain
-(`native/fluid_forces.cc`, as `coupling._fluid_forces_xla`), both splitting their rows over
-XLA's thread pool (`native/parallel.h`), and the grains' fields on the fluid grid
-(`native/grid_fields.cc`, as `fields._grid_fields_xla`; one pass, no threads). Compiled with
+Five kernels, compiled into one library, each splitting its grains over XLA's thread pool
+(`native/parallel.h`): the contact slot loop (`native/contact_slots.cc`, the same law as
+`contacts._slot_sums_xla`), the fluid's force on each grain (`native/fluid_forces.cc`, as
+`coupling._fluid_forces_xla`), the grains' fields on the fluid grid (`native/grid_fields.cc`,
+as `fields._grid_fields_xla`) and, in the same file, the drag fields of the fluid update (as
+`coupling._drag_fields_xla`: the drag factors and the fields in one pass), and the neighbour
+table's rebuild (`native/neighbor_table.cc`, as `neighbors.build_table` with the springs
+carried over). Compiled with
 the system's C++ compiler (`$CXX`, else `c++`, `g++` or `clang++`) against the XLA FFI headers
 that ship with jaxlib, for this machine's CPU (`-march=native`), into a cache keyed by the
 sources, the flags, the compiler, jaxlib and the CPU (`$JAXSED_CACHE`, else
@@ -32,11 +35,11 @@ import jax.numpy as jnp
 import jaxlib
 import numpy as np
 
-__all__ = ["CONTACT_SLOTS", "FLUID_FORCES", "GRID_FIELDS", "build", "load", "unavailable_reason",
-           "resolve", "cell_lookup"]
+__all__ = ["CONTACT_SLOTS", "FLUID_FORCES", "GRID_FIELDS", "DRAG_FIELDS", "NEIGHBOR_TABLE",
+           "MAX_FIELDS", "build", "load", "unavailable_reason", "resolve", "cell_lookup"]
 
 SOURCE_DIR = Path(__file__).with_name("native")
-SOURCES = ("contact_slots.cc", "fluid_forces.cc", "grid_fields.cc")
+SOURCES = ("contact_slots.cc", "fluid_forces.cc", "grid_fields.cc", "neighbor_table.cc")
 """The kernels' sources, compiled into one library."""
 HEADERS = ("parallel.h", "grid.h")
 CONTACT_SLOTS = {"float32": "jaxsed_contact_slots_f32", "float64": "jaxsed_contact_slots_f64"}
@@ -45,12 +48,23 @@ FLUID_FORCES = {"float32": "jaxsed_fluid_forces_f32", "float64": "jaxsed_fluid_f
 """FFI target name of the fluid's force on the grains for each precision."""
 GRID_FIELDS = {"float32": "jaxsed_grid_fields_f32", "float64": "jaxsed_grid_fields_f64"}
 """FFI target name of the grains' fields on the fluid grid for each precision."""
+NEIGHBOR_TABLE = {"float32": "jaxsed_neighbor_table_f32",
+                  "float64": "jaxsed_neighbor_table_f64"}
+"""FFI target name of the neighbour-table rebuild for each precision."""
+MAX_FIELDS = 4
+"""Most weight rows the native grid-fields call takes (its loops are unrolled per count)."""
+DRAG_FIELDS = {"float32": "jaxsed_drag_fields_f32", "float64": "jaxsed_drag_fields_f64"}
+"""FFI target name of the fluid update's drag fields (φ, β, drag) for each precision."""
 _SYMBOLS = {CONTACT_SLOTS["float32"]: "JaxsedContactSlotsF32",
             CONTACT_SLOTS["float64"]: "JaxsedContactSlotsF64",
             FLUID_FORCES["float32"]: "JaxsedFluidForcesF32",
             FLUID_FORCES["float64"]: "JaxsedFluidForcesF64",
             GRID_FIELDS["float32"]: "JaxsedGridFieldsF32",
-            GRID_FIELDS["float64"]: "JaxsedGridFieldsF64"}
+            GRID_FIELDS["float64"]: "JaxsedGridFieldsF64",
+            DRAG_FIELDS["float32"]: "JaxsedDragFieldsF32",
+            DRAG_FIELDS["float64"]: "JaxsedDragFieldsF64",
+            NEIGHBOR_TABLE["float32"]: "JaxsedNeighborTableF32",
+            NEIGHBOR_TABLE["float64"]: "JaxsedNeighborTableF64"}
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
 """-fno-math-errno lets the compiler vectorise the loop with sqrt; no -ffast-math (it would
 reorder the sums and drop the NaN checks)."""

@@ -17,6 +17,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from . import native
 from .state import Contacts, ErrorCode, Particles
 
 __all__ = ["Grid", "branch", "build_table", "rebuild", "needs_rebuild",
@@ -128,20 +129,58 @@ def _contacts(p: Particles, nbr, xi, xi_wall, n_rebuilds, window, cell_height, s
                     window=window, cell_height=cell_height, skin=skin)
 
 
-def rebuild(p: Particles, c: Contacts, everyone: Particles | None = None, first_row=0):
+def _table_xla(p: Particles, c: Contacts):
+    """(table, springs carried over, largest window, largest count) of `build_table` and
+    `_remap_history`: the reference formulation of `_table_native`."""
+    nbr, largest_window, largest_count = build_table(p, c.cell_height, c.skin, c.window,
+                                                     c.capacity)
+    return nbr, _remap_history(c.nbr, c.xi, nbr, p.count), largest_window, largest_count
+
+
+@jax.custom_jvp
+def _table_native(p: Particles, c: Contacts):
+    """`_table_xla` as the CPU custom call of `jaxsed/native/neighbor_table.cc`: the same
+    table slot for slot, from one sort and one pass over the grains. Derivatives (of the
+    carried springs; the table is integer): the XLA formulation's (custom JVP)."""
+    native.load()
+    dtype = p.z.dtype
+    n, capacity = p.count, c.capacity
+    call = jax.ffi.ffi_call(native.NEIGHBOR_TABLE[jnp.dtype(dtype).name],
+                            (jax.ShapeDtypeStruct((capacity, n), jnp.int32),
+                             jax.ShapeDtypeStruct((capacity, n), dtype),
+                             jax.ShapeDtypeStruct((), jnp.int32),
+                             jax.ShapeDtypeStruct((), jnp.int32)),
+                            vmap_method="sequential")
+    return call(p.cell, p.x_local, p.z, p.diameter, p.fixed, c.nbr, c.xi.astype(dtype),
+                cell_height=float(c.cell_height), cell_width=float(p.cell_width),
+                skin=float(c.skin), window=int(c.window), n_cells=int(p.n_cells))
+
+
+@_table_native.defjvp
+def _table_native_jvp(primals, tangents):
+    return jax.jvp(_table_xla, primals, tangents)
+
+
+def rebuild(p: Particles, c: Contacts, everyone: Particles | None = None, first_row=0,
+            kernel: str = "xla"):
     """A fresh table at the current positions, history remapped; returns (contacts, error bits).
 
     With `everyone`, `p` and `c` are the rows from `first_row` of the particles `everyone`
-    (one device's block, `jaxsed.sharding`): the whole table is built and those rows kept."""
-    q = p if everyone is None else everyone
-    nbr, largest_window, largest_count = build_table(q, c.cell_height, c.skin, c.window,
-                                                     c.capacity)
-    if everyone is not None:
+    (one device's block, `jaxsed.sharding`): the whole table is built and those rows kept.
+    `kernel` "native" builds the table of a whole (unsplit) set of grains with the CPU custom
+    call (`_table_native`), else XLA builds it."""
+    if everyone is None:
+        table = _table_native if kernel == "native" and p.count else _table_xla
+        nbr, xi, largest_window, largest_count = table(p, c)
+    else:
+        nbr, largest_window, largest_count = build_table(everyone, c.cell_height, c.skin,
+                                                         c.window, c.capacity)
         nbr = jax.lax.dynamic_slice_in_dim(nbr, first_row, p.count, axis=1)
+        xi = _remap_history(c.nbr, c.xi, nbr, everyone.count)
     error = jnp.where(largest_window > c.window, ErrorCode.WINDOW_OVERFLOW, 0)
     error = error | jnp.where(largest_count > c.capacity, ErrorCode.NEIGHBOR_OVERFLOW, 0)
-    new = _contacts(p, nbr, _remap_history(c.nbr, c.xi, nbr, q.count), c.xi_wall, c.n_rebuilds + 1,
-                    c.window, c.cell_height, c.skin, everyone)
+    new = _contacts(p, nbr, xi, c.xi_wall, c.n_rebuilds + 1, c.window, c.cell_height, c.skin,
+                    everyone)
     return new, error.astype(jnp.int32)
 
 

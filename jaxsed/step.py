@@ -256,7 +256,7 @@ def _rebuild(k: StepConstants, state: SimState) -> SimState:
         contacts, error = rebuild(p, state.contacts, jax.tree.map(sharding.gather, p),
                                   sharding.first_row(p.count))
     else:
-        contacts, error = rebuild(p, state.contacts)
+        contacts, error = rebuild(p, state.contacts, kernel=k.contact.kernel)
     return eqx.tree_at(lambda s: (s.contacts, s.error), state, (contacts, state.error | error))
 
 

@@ -1,5 +1,5 @@
-"""The native kernels (jaxsed/native/*.cc: contact slots, fluid forces, grid fields) against the
-XLA formulation.
+"""The native kernels (jaxsed/native/*.cc: contact slots, fluid forces, grid and drag fields)
+against the XLA formulation.
 
 Same equations in both, so on the same state they agree to rounding, for every switch of the
 contact law and of the fluid forces; the native calls' derivatives, vmap and threads are
@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 import jaxsed as js
-from jaxsed import native
+from jaxsed import native, neighbors
 from jaxsed.bed import cast, with_fluid
 from jaxsed.contacts import contact_forces
-from jaxsed.coupling import fluid_forces
+from jaxsed.coupling import _drag_fields_native, _drag_fields_xla, fluid_forces
 from jaxsed.fields import bed_surface, grid_fields
 from jaxsed.fluid import FluidGrid
 from jaxsed.step import make_constants, scene_arrays
@@ -149,6 +149,33 @@ def test_native_kernel_under_vmap(dry_bed):
         np.testing.assert_array_equal(batched[member], jax.jit(fx)(vxs[member]))
 
 
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_native_neighbor_table_equals_xla_table(dry_bed, dtype):
+    """The rebuilt table slot for slot, the springs carried to their new slots and the largest
+    window and count, on a stirred bed with grains flung up and across the periodic seam; also
+    with a window and a table too small (the overflow counts)."""
+    scene, numerics, state = _stirred(dry_bed, dtype)
+    p, c = state.particles, state.contacts
+    rng = np.random.default_rng(4)
+    lifted = np.array(p.z)
+    lifted[::11] += rng.uniform(0.0, 30.0, lifted[::11].size)
+    p = eqx.tree_at(lambda q: q.z, p, jnp.asarray(lifted, dtype))
+    springs = jnp.where(c.nbr < p.count, jnp.asarray(rng.normal(0, 1, c.nbr.shape), dtype), 0)
+    c = eqx.tree_at(lambda q: q.xi, c, springs)
+    small_window = c.__class__(**{**vars(c), "window": 3})
+    small_table = eqx.tree_at(lambda q: (q.nbr, q.xi), c, (c.nbr[:3], c.xi[:3]))
+    tables = []
+    for contacts in (c, small_window, small_table):
+        xla = jax.jit(neighbors._table_xla)(p, contacts)
+        ours = jax.jit(neighbors._table_native)(p, contacts)
+        for x, y, name in zip(xla, ours, ("table", "springs", "window", "count")):
+            np.testing.assert_array_equal(y, x, err_msg=name)
+        tables.append(ours)
+    assert int(tables[1][2]) > 3 and int(tables[2][3]) > 3  # the small sizes overflow
+    assert int(jnp.sum(tables[0][0] < p.count)) > 1000
+    assert np.count_nonzero(np.asarray(tables[0][1])) > 100  # springs followed their pairs
+
+
 def _fluid_forces(scene, numerics, state, kernel, vx, vz):
     numerics = numerics.replace(kernel=kernel)
     dt = jnp.asarray(dt_of(scene, numerics, state), numerics.dtype)
@@ -163,12 +190,9 @@ def _fluid_forces(scene, numerics, state, kernel, vx, vz):
     return evaluate(state, vx, vz)
 
 
-@pytest.mark.parametrize("dtype", ["float64", "float32"])
-@pytest.mark.parametrize("added_mass", [True, False])
-@pytest.mark.parametrize("stretch", [1.05, 1.0])
-def test_native_fluid_forces_equal_xla_forces(dry_bed, dtype, added_mass, stretch):
-    """Drag, F_A and added mass of every grain of a bed under a relaxed turbulent column moving
-    at random velocities, some grains lifted through the column up to its top."""
+def _lifted(dry_bed, dtype, stretch, added_mass=True):
+    """(scene, numerics, state, vx, vz): a bed under a relaxed turbulent column, every 7th grain
+    lifted to a random height up to the column's top, random velocities."""
     scene = js.presets.get("turbulent-bedload", length=BED_LENGTH, added_mass=added_mass)
     numerics = XLA.replace(dtype=dtype, fluid_stretch=stretch, fluid_height=12.0)
     state = with_fluid(scene, numerics, cast(dry_bed, numerics), bed_surface(dry_bed, BED_LENGTH),
@@ -182,6 +206,16 @@ def test_native_fluid_forces_equal_xla_forces(dry_bed, dtype, added_mass, stretc
     z[::7] = rng.uniform(0.0, top - 0.6, z[::7].size)
     state = eqx.tree_at(lambda s: s.particles.z, state, jnp.asarray(z, dtype))
     vx, vz = (jnp.asarray(rng.normal(0.0, 1.0, n), dtype) for _ in range(2))
+    return scene, numerics, state, vx, vz
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("added_mass", [True, False])
+@pytest.mark.parametrize("stretch", [1.05, 1.0])
+def test_native_fluid_forces_equal_xla_forces(dry_bed, dtype, added_mass, stretch):
+    """Drag, F_A and added mass of every grain of a bed under a relaxed turbulent column moving
+    at random velocities, some grains lifted through the column up to its top."""
+    scene, numerics, state, vx, vz = _lifted(dry_bed, dtype, stretch, added_mass)
     a = _fluid_forces(scene, numerics, state, "xla", vx, vz)
     b = _fluid_forces(scene, numerics, state, "native", vx, vz)
     tol = 1e-12 if dtype == "float64" else 2e-6
@@ -189,6 +223,37 @@ def test_native_fluid_forces_equal_xla_forces(dry_bed, dtype, added_mass, stretc
         x, y = np.asarray(x), np.asarray(y)
         assert np.max(np.abs(x)) > 0
         np.testing.assert_allclose(y, x, rtol=0, atol=tol * np.max(np.abs(x)), err_msg=name)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("stretch", [1.05, 1.0])
+def test_native_drag_fields_equal_xla_fields(dry_bed, dtype, stretch):
+    """φ, β and the drag density of the fluid update (one call computing the drag factors and
+    the fields) against the XLA formulation on the lifted bed; derivatives and vmap."""
+    scene, numerics, state, vx, vz = _lifted(dry_bed, dtype, stretch)
+    p = state.particles
+    dt = jnp.asarray(dt_of(scene, numerics, state), dtype)
+    k = make_constants(scene_arrays(scene, dtype), numerics.replace(kernel="native"), p, dt)
+
+    def fields(drag_fields):
+        return jax.jit(lambda vx, vz: drag_fields(k.fluid, state.fluid, p.z, vx, vz, p.diameter,
+                                                  k.mass))
+
+    xla, ours = (fields(f)(vx, vz) for f in (_drag_fields_xla, _drag_fields_native))
+    assert float(jnp.max(xla[0])) > 0.3 and float(jnp.min(xla[2])) < 0.0  # not trivial
+    tol = 1e-9 if dtype == "float64" else 2e-6
+    for row, name in enumerate(("phi", "beta", "drag")):
+        scale = float(jnp.max(jnp.abs(xla[row])))
+        np.testing.assert_allclose(ours[row], xla[row], rtol=0, atol=tol * scale, err_msg=name)
+
+    probe = jnp.asarray(np.random.default_rng(2).normal(0, 1, xla.shape), dtype)
+    g_x, g_n = (jax.jit(jax.grad(lambda vx, f=f: jnp.sum(probe * f(k.fluid, state.fluid, p.z, vx,
+                                                                   vz, p.diameter, k.mass))))(vx)
+                for f in (_drag_fields_xla, _drag_fields_native))
+    np.testing.assert_allclose(g_n, g_x, rtol=0, atol=(1e-8 if dtype == "float64" else 1e-5)
+                               * float(jnp.max(jnp.abs(g_x))))
+    batched = jax.vmap(fields(_drag_fields_native))(jnp.stack([vx, 2 * vx]), jnp.stack([vz, vz]))
+    np.testing.assert_array_equal(batched[1], fields(_drag_fields_native)(2 * vx, vz))
 
 
 def test_native_coupled_trajectory_equals_xla_trajectory(dry_bed):
@@ -238,6 +303,9 @@ def test_native_grid_fields_equal_xla_fields(dtype, stretch):
     np.testing.assert_array_equal(batched[1], fields("native")(z + 0.1, radius, weights))
     np.testing.assert_array_equal(fields("native")(z[:0], radius[:0], weights[:, :0]),
                                   jnp.zeros_like(xla))  # no grains
+    many = jnp.concatenate([weights, weights[:2]])  # more rows than the native call takes: XLA
+    assert many.shape[0] > native.MAX_FIELDS
+    np.testing.assert_array_equal(fields("native")(z, radius, many), fields("xla")(z, radius, many))
 
 
 def test_kernel_choices(monkeypatch):
@@ -262,8 +330,7 @@ def test_build_errors_are_clear(monkeypatch, tmp_path):
     with pytest.raises(RuntimeError, match="no C\\+\\+ compiler found"):
         native.build()
     monkeypatch.setattr(native, "_compiler", lambda: "/bin/false")
-    with pytest.raises(RuntimeError, match="building contact_slots.cc, fluid_forces.cc, "
-                                           "grid_fields.cc failed"):
+    with pytest.raises(RuntimeError, match=f"building {', '.join(native.SOURCES)} failed"):
         native.build()
     assert not list(tmp_path.iterdir())  # nothing half-written left in the cache
 

@@ -214,35 +214,54 @@ def _slot_sums_xla(cp: ContactParams, p: Particles, c: Contacts, spin, dt, q: Pa
                     touching=touching_slots)
 
 
+def _contact_forces_xla(cp: ContactParams, p: Particles, c: Contacts, radius, dt,
+                        q: Partners) -> ContactResult:
+    """The slots (`_slot_sums_xla`) and the wall contact in XLA: the reference formulation and
+    the derivatives of the native kernel."""
+    spin = radius * p.omega if cp.rotation else None
+    sums = _slot_sums_xla(cp, p, c, spin, dt, q)
+    f_n_w, f_t_w, xi_wall, delta_w, touching_w = _wall(cp, p, c, radius, spin, dt)
+    return ContactResult(fx=sums.fx - f_t_w, fz=sums.fz + f_n_w,
+                         torque=radius * sums.f_t + radius * f_t_w,
+                         xi=sums.xi, xi_wall=xi_wall,
+                         overlap=jnp.maximum(sums.overlap, jnp.where(touching_w, delta_w, 0.0)),
+                         n_contacts=sums.touching // 2 + jnp.sum(touching_w))
+
+
 @jax.custom_jvp
-def _slot_sums_native(cp: ContactParams, p: Particles, c: Contacts, spin, dt, q: Partners):
-    """The slot loop as the CPU custom call of `jaxsed/native/contact_slots.cc` (same law, same
-    order of operations; vectorised and split over XLA's threads). Its derivatives are those
-    of the XLA formulation (custom JVP), so `grad` and `jvp` see the same function."""
+def _contact_forces_native(cp: ContactParams, p: Particles, c: Contacts, radius, dt,
+                           q: Partners) -> ContactResult:
+    """`_contact_forces_xla` as the CPU custom call of `jaxsed/native/contact_slots.cc` (same
+    law, same order of operations; vectorised and split over XLA's threads): the slot loop and
+    the wall contact of each grain in one pass. Its derivatives are those of the XLA
+    formulation (custom JVP), so `grad` and `jvp` see the same function."""
     native.load()
     dtype = p.z.dtype
     name = native.CONTACT_SLOTS[jnp.dtype(dtype).name]
-    zero = jnp.zeros_like(p.z)
+    spin = radius * p.omega if cp.rotation else jnp.zeros_like(p.z)
     gamma = cp.zeta if cp.gamma_const is None else cp.gamma_const
     scalars = jnp.stack([jnp.asarray(v, dtype) for v in (
         cp.k_n, gamma, cp.k_t, cp.mu_c, cp.gamma_t_ratio, dt, p.cell_width, jnp.sqrt(cp.k_n))])
     vector = jax.ShapeDtypeStruct(p.z.shape, dtype)
-    shapes = (vector, vector, vector, vector, jax.ShapeDtypeStruct(c.xi.shape, dtype),
+    shapes = (vector, vector, vector, vector, jax.ShapeDtypeStruct(c.xi.shape, dtype), vector,
               jax.ShapeDtypeStruct((), jnp.int32))
-    # the springs are updated in place (xi → the fifth result): no copy of the [K, N] table
-    call = jax.ffi.ffi_call(name, shapes, vmap_method="sequential", input_output_aliases={15: 4})
-    fx, fz, f_t, overlap, xi, touching = call(
-        p.cell, p.x_local, p.z, p.vx, p.vz, zero if spin is None else spin,
+    # the springs are updated in place (xi, xi_wall → the fifth, sixth results): no copies
+    call = jax.ffi.ffi_call(name, shapes, vmap_method="sequential",
+                            input_output_aliases={15: 4, 20: 5})
+    fx, fz, torque, overlap, xi, xi_wall, n_contacts = call(
+        p.cell, p.x_local, p.z, p.vx, p.vz, spin,
         q.cell, q.x_local, q.z, q.vx, q.vz, jnp.zeros_like(q.z) if q.spin is None else q.spin,
-        c.nbr, c.reach, c.sqrt_m_red, c.xi, scalars,
+        c.nbr, c.reach, c.sqrt_m_red, c.xi, scalars, radius.astype(dtype), p.fixed,
+        cp.sqrt_k_m_wall.astype(dtype), c.xi_wall,
         n_cells=np.int64(p.n_cells), rotation=cp.rotation, clamp=cp.clamp_normal,
         spring=cp.tangential == "spring", gamma_const=cp.gamma_const is not None)
-    return SlotSums(fx=fx, fz=fz, f_t=f_t, overlap=overlap, xi=xi, touching=touching)
+    return ContactResult(fx=fx, fz=fz, torque=torque, xi=xi, xi_wall=xi_wall, overlap=overlap,
+                         n_contacts=n_contacts)
 
 
-@_slot_sums_native.defjvp
-def _slot_sums_native_jvp(primals, tangents):
-    return jax.jvp(_slot_sums_xla, primals, tangents)
+@_contact_forces_native.defjvp
+def _contact_forces_native_jvp(primals, tangents):
+    return jax.jvp(_contact_forces_xla, primals, tangents)
 
 
 def contact_forces(cp: ContactParams, p: Particles, c: Contacts, radius, dt,
@@ -253,16 +272,9 @@ def contact_forces(cp: ContactParams, p: Particles, c: Contacts, radius, dt,
     (`ContactParams.kernel`). R_i + R_j and the reduced mass of each slot were stored at the last
     rebuild. `partners` (default: `p` itself) is what the table's indices point into.
     """
-    spin = radius * p.omega if cp.rotation else None
     q = partners_of(cp, p, radius) if partners is None else partners
-    slot_sums = _slot_sums_native if cp.kernel == "native" else _slot_sums_xla
-    sums = slot_sums(cp, p, c, spin, dt, q)
-    f_n_w, f_t_w, xi_wall, delta_w, touching_w = _wall(cp, p, c, radius, spin, dt)
-    return ContactResult(fx=sums.fx - f_t_w, fz=sums.fz + f_n_w,
-                         torque=radius * sums.f_t + radius * f_t_w,
-                         xi=sums.xi, xi_wall=xi_wall,
-                         overlap=jnp.maximum(sums.overlap, jnp.where(touching_w, delta_w, 0.0)),
-                         n_contacts=sums.touching // 2 + jnp.sum(touching_w))
+    forces = _contact_forces_native if cp.kernel == "native" else _contact_forces_xla
+    return forces(cp, p, c, radius, dt, q)
 
 
 def pair_forces(cp: ContactParams, p: Particles, c: Contacts, radius) -> PairForces:

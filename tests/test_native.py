@@ -67,15 +67,31 @@ def _forces(scene, numerics, state, kernel):
     return evaluate(state)
 
 
+def _on_the_wall(state, seed=8):
+    """`state` with every 13th mobile grain pressed into the bottom wall (overlap ≤ 0.02 d) and
+    a random wall spring: the wall contact of the kernels."""
+    p = state.particles
+    rng = np.random.default_rng(seed)
+    pick = np.flatnonzero(~np.asarray(p.fixed))[::13]
+    z = np.array(p.z)
+    z[pick] = 0.5 * np.asarray(p.diameter)[pick] - rng.uniform(0.0, 0.02, pick.size)
+    xi_wall = np.zeros(p.count)
+    xi_wall[pick] = rng.normal(0.0, 0.01, pick.size)
+    dtype = p.z.dtype
+    return eqx.tree_at(lambda s: (s.particles.z, s.contacts.xi_wall), state,
+                       (jnp.asarray(z, dtype), jnp.asarray(xi_wall, dtype)))
+
+
 @pytest.mark.parametrize("law", list(LAWS))
 def test_native_forces_equal_xla_forces(dry_bed, law):
     scene, numerics, state = _stirred(dry_bed, **LAWS[law])
+    state = _on_the_wall(state)
     a = _forces(scene, numerics, state, "xla")
     b = _forces(scene, numerics, state, "native")
     assert int(a.n_contacts) > 100 and int(b.n_contacts) == int(a.n_contacts)
     sliding = np.abs(np.asarray(a.xi)) > 0
     assert sliding.sum() > 50 or law == "viscous friction"
-    for name in ("fx", "fz", "torque", "xi", "overlap"):
+    for name in ("fx", "fz", "torque", "xi", "overlap", "xi_wall"):
         x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
         scale = np.max(np.abs(x))
         assert scale > 0 or (name == "xi" and law == "viscous friction")
@@ -84,9 +100,11 @@ def test_native_forces_equal_xla_forces(dry_bed, law):
 
 def test_native_forces_in_float32(dry_bed):
     scene, numerics, state = _stirred(dry_bed, "float32")
+    state = _on_the_wall(state)
     a = _forces(scene, numerics, state, "xla")
     b = _forces(scene, numerics, state, "native")
-    for name in ("fx", "fz", "torque", "xi"):
+    assert int(b.n_contacts) == int(a.n_contacts)
+    for name in ("fx", "fz", "torque", "xi", "xi_wall"):
         x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
         np.testing.assert_allclose(y, x, rtol=0, atol=3e-5 * np.max(np.abs(x)), err_msg=name)
 

@@ -3,9 +3,10 @@
 // Same law, same order of operations as the XLA formulation (MODEL.md Sec. 3; the Python
 // docstring of jaxsed/contacts.py gives the equations): for each slot k of each grain i with
 // partner j = nbr[k, i], the branch vector, overlap δ = reach − |r_ij|, the normal and
-// Coulomb-capped tangential forces and the updated spring ξ. Returns the slot sums per grain
-// (Σ force x, Σ force z, Σ f_t), the largest overlap, the new springs [K, N] and the number of
-// touching slots. The wall contact and the torque's factor R_i stay in JAX.
+// Coulomb-capped tangential forces and the updated spring ξ; then the grain's contact with the
+// bottom wall (contacts._wall). Returns the contact force and torque of each grain, its largest
+// overlap, the new springs [K, N] and [N] of the wall, and the number of contacts (touching
+// pairs, each once, plus wall contacts): contacts._contact_forces_xla's ContactResult.
 //
 // Why a custom call: XLA's CPU backend evaluates the slot arithmetic once per consumer (five
 // loop fusions) with scalar gathers; this loop is vectorised by the compiler (AVX gathers) and
@@ -32,12 +33,41 @@ struct Slots {
   const T *x_local, *z, *vx, *vz, *spin;
   const T *q_x_local, *q_z, *q_vx, *q_vz, *q_spin;
   const T *reach, *sqrt_m_red, *xi;
-  T *fx, *fz, *f_t_sum, *overlap, *xi_out;
+  const T *radius, *sqrt_k_m_wall, *xi_wall;
+  const bool* fixed;
+  T *fx, *fz, *torque, *overlap, *xi_out, *xi_wall_out;
 };
+
+// The normal and capped tangential force of one contact and its updated spring
+// (contacts._pair_law); `gamma` is the normal damping coefficient.
+template <typename T, bool Clamp, bool Spring>
+inline void PairLaw(T k_n, T k_t, T mu_c, T gtr, T dt, T delta, T delta_dot, T v_t, T gamma,
+                    bool touching, T* f_n_out, T* f_t_out, T* xi) {
+  T f_n = k_n * delta + gamma * delta_dot;
+  if constexpr (Clamp) f_n = f_n > T(0) ? f_n : T(0);
+  f_n = touching ? f_n : T(0);
+  const T cap = mu_c * f_n;
+  const T damping_t = gtr * gamma * v_t;
+  T f_t;
+  if constexpr (Spring) {
+    T x = *xi + v_t * dt;
+    const T trial = k_t * x + damping_t;
+    f_t = trial > -cap ? trial : -cap;
+    f_t = f_t < cap ? f_t : cap;
+    // on slip the spring shrinks so that spring + dashpot equal the Coulomb force
+    *xi = touching ? (trial == f_t ? x : (f_t - damping_t) / k_t) : T(0);
+  } else {
+    f_t = damping_t > -cap ? damping_t : -cap;
+    f_t = f_t < cap ? f_t : cap;
+  }
+  *f_n_out = f_n;
+  *f_t_out = f_t;
+}
 
 constexpr int64_t kTile = 64;  // rows whose slot k is skipped together when all are empty
 
-// Rows [lo, hi) (at most kTile) of every slot; returns the number of touching slots. A slot
+// Rows [lo, hi) (at most kTile) of every slot, then of the wall; returns the number of touching
+// slots plus 2^32 × the number of wall contacts. A slot
 // that is empty for every row of the tile is skipped (its springs set as the law would: 0, or
 // unchanged for viscous friction): the table is filled from slot 0, so the last slots of most
 // tiles are empty (≈ 25 % of the tile-slots of a bed).
@@ -59,7 +89,7 @@ int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
   const T* __restrict__ spj = a.q_spin;
   T* __restrict__ fx = a.fx;
   T* __restrict__ fz = a.fz;
-  T* __restrict__ ft = a.f_t_sum;
+  T* __restrict__ ft = a.torque;  // Σ f_t over the slots, then R_i times it plus the wall's
   T* __restrict__ ov = a.overlap;
   const T k_n = a.k_n, zg = a.zeta_or_gamma, k_t = a.k_t, mu_c = a.mu_c;
   const T gtr = a.gamma_t_ratio, dt = a.dt, cw = a.cell_width, sqrt_k = a.sqrt_k;
@@ -100,29 +130,10 @@ int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
       T v_t = dvx * nz - dvz * nx;
       if constexpr (Rotation) v_t = v_t - (spi[i] + spj[j]);
       const T delta_dot = -(dvx * nx + dvz * nz);
-      T gamma;
-      if constexpr (GammaConst) {
-        gamma = zg;
-      } else {
-        gamma = T(2) * zg * (sqrt_k * sm[i]);
-      }
-      T f_n = k_n * delta + gamma * delta_dot;
-      if constexpr (Clamp) f_n = f_n > T(0) ? f_n : T(0);
-      f_n = touching ? f_n : T(0);
-      const T cap = mu_c * f_n;
-      const T damping_t = gtr * gamma * v_t;
-      T f_t, x = xk[i];
-      if constexpr (Spring) {
-        x = x + v_t * dt;
-        const T trial = k_t * x + damping_t;
-        f_t = trial > -cap ? trial : -cap;
-        f_t = f_t < cap ? f_t : cap;
-        // on slip the spring shrinks so that spring + dashpot equal the Coulomb force
-        x = touching ? (trial == f_t ? x : (f_t - damping_t) / k_t) : T(0);
-      } else {
-        f_t = damping_t > -cap ? damping_t : -cap;
-        f_t = f_t < cap ? f_t : cap;
-      }
+      const T gamma = GammaConst ? zg : T(2) * zg * (sqrt_k * sm[i]);
+      T f_n, f_t, x = xk[i];
+      PairLaw<T, Clamp, Spring>(k_n, k_t, mu_c, gtr, dt, delta, delta_dot, v_t, gamma, touching,
+                                &f_n, &f_t, &x);
       xo[i] = x;
       fx[i] = fx[i] - f_n * nx + f_t * nz;
       fz[i] = fz[i] - f_n * nz - f_t * nx;
@@ -133,7 +144,33 @@ int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
     }
     touching_slots += count;
   }
-  return touching_slots;
+  // the bottom wall: partner at rest below, n = (0, −1), t = (−1, 0) (contacts._wall)
+  const T* __restrict__ radius = a.radius;
+  const T* __restrict__ skw = a.sqrt_k_m_wall;
+  const T* __restrict__ xw = a.xi_wall;
+  const bool* __restrict__ fixed = a.fixed;
+  T* __restrict__ xwo = a.xi_wall_out;
+  int64_t wall_contacts = 0;
+#pragma GCC ivdep
+  for (int64_t i = lo; i < hi; ++i) {
+    const T r = radius[i];
+    const T delta = r - zi[i];
+    const bool touching = !fixed[i] && delta > T(0);
+    T v_t = vxi[i];
+    if constexpr (Rotation) v_t = v_t - spi[i];
+    const T gamma = GammaConst ? zg : T(2) * zg * skw[i];
+    T f_n, f_t, x = xw[i];
+    PairLaw<T, Clamp, Spring>(k_n, k_t, mu_c, gtr, dt, delta, -vzi[i], v_t, gamma, touching,
+                              &f_n, &f_t, &x);
+    xwo[i] = x;
+    fx[i] = fx[i] - f_t;
+    fz[i] = fz[i] + f_n;
+    ft[i] = r * ft[i] + r * f_t;
+    const T o = touching ? delta : T(0);
+    ov[i] = ov[i] > o ? ov[i] : o;
+    wall_contacts += touching ? 1 : 0;
+  }
+  return touching_slots + (wall_contacts << 32);
 }
 
 template <typename T, bool Rotation, bool Clamp, bool Spring, bool GammaConst>
@@ -164,17 +201,21 @@ ffi::Error SlotSums(ffi::ThreadPool pool,
                     ffi::Buffer<ffi::S32> q_cell, ffi::Buffer<D> q_x_local, ffi::Buffer<D> q_z,
                     ffi::Buffer<D> q_vx, ffi::Buffer<D> q_vz, ffi::Buffer<D> q_spin,
                     ffi::Buffer<ffi::S32> nbr, ffi::Buffer<D> reach, ffi::Buffer<D> sqrt_m_red,
-                    ffi::Buffer<D> xi, ffi::Buffer<D> scalars,
-                    ffi::ResultBuffer<D> fx, ffi::ResultBuffer<D> fz, ffi::ResultBuffer<D> f_t_sum,
+                    ffi::Buffer<D> xi, ffi::Buffer<D> scalars, ffi::Buffer<D> radius,
+                    ffi::Buffer<ffi::PRED> fixed, ffi::Buffer<D> sqrt_k_m_wall,
+                    ffi::Buffer<D> xi_wall,
+                    ffi::ResultBuffer<D> fx, ffi::ResultBuffer<D> fz, ffi::ResultBuffer<D> torque,
                     ffi::ResultBuffer<D> overlap, ffi::ResultBuffer<D> xi_out,
-                    ffi::ResultBuffer<ffi::S32> touching_slots,
+                    ffi::ResultBuffer<D> xi_wall_out, ffi::ResultBuffer<ffi::S32> n_contacts,
                     int64_t n_cells, bool rotation, bool clamp, bool spring, bool gamma_const) {
   Slots<T> a;
   a.n = z.element_count();
   a.capacity = a.n ? nbr.element_count() / a.n : 0;
   a.partners = q_z.element_count();
   if (scalars.element_count() != 8 || a.capacity * a.n != nbr.element_count() ||
-      xi.element_count() != nbr.element_count()) {
+      xi.element_count() != nbr.element_count() || radius.element_count() != a.n ||
+      fixed.element_count() != a.n || sqrt_k_m_wall.element_count() != a.n ||
+      xi_wall.element_count() != a.n) {
     return ffi::Error::InvalidArgument("jaxsed_contact_slots: inconsistent shapes");
   }
   a.n_cells = int32_t(n_cells);
@@ -187,14 +228,18 @@ ffi::Error SlotSums(ffi::ThreadPool pool,
   a.q_x_local = q_x_local.typed_data(); a.q_z = q_z.typed_data(); a.q_vx = q_vx.typed_data();
   a.q_vz = q_vz.typed_data(); a.q_spin = q_spin.typed_data();
   a.reach = reach.typed_data(); a.sqrt_m_red = sqrt_m_red.typed_data(); a.xi = xi.typed_data();
-  a.fx = fx->typed_data(); a.fz = fz->typed_data(); a.f_t_sum = f_t_sum->typed_data();
+  a.radius = radius.typed_data(); a.fixed = fixed.typed_data();
+  a.sqrt_k_m_wall = sqrt_k_m_wall.typed_data(); a.xi_wall = xi_wall.typed_data();
+  a.fx = fx->typed_data(); a.fz = fz->typed_data(); a.torque = torque->typed_data();
   a.overlap = overlap->typed_data(); a.xi_out = xi_out->typed_data();
+  a.xi_wall_out = xi_wall_out->typed_data();
   const RowsFn<T> rows = rotation ? Pick1<T, true>(clamp, spring, gamma_const)
                                   : Pick1<T, false>(clamp, spring, gamma_const);
 
-  const int64_t touching = jaxsed::ParallelBlocks(
+  const int64_t counts = jaxsed::ParallelBlocks(
       pool, a.n, kBlock, [a, rows](int64_t lo, int64_t hi) { return rows(a, lo, hi); });
-  *touching_slots->typed_data() = int32_t(touching);
+  const int64_t slots = counts & 0xffffffff, wall = counts >> 32;
+  *n_contacts->typed_data() = int32_t(slots / 2 + wall);
   return ffi::Error::Success();
 }
 
@@ -209,8 +254,11 @@ ffi::Error SlotSums(ffi::ThreadPool pool,
       .Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>()                     \
       .Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>()              \
       .Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>()                                           \
+      .Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<ffi::PRED>>().Arg<ffi::Buffer<D>>()             \
+      .Arg<ffi::Buffer<D>>()                                                                 \
       .Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>()                     \
-      .Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<ffi::S32>>()              \
+      .Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>()                     \
+      .Ret<ffi::Buffer<ffi::S32>>()                                                          \
       .Attr<int64_t>("n_cells").Attr<bool>("rotation").Attr<bool>("clamp")                   \
       .Attr<bool>("spring").Attr<bool>("gamma_const")
 

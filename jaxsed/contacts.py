@@ -225,7 +225,7 @@ def _contact_forces_xla(cp: ContactParams, p: Particles, c: Contacts, radius, dt
                          torque=radius * sums.f_t + radius * f_t_w,
                          xi=sums.xi, xi_wall=xi_wall,
                          overlap=jnp.maximum(sums.overlap, jnp.where(touching_w, delta_w, 0.0)),
-                         n_contacts=sums.touching // 2 + jnp.sum(touching_w))
+                         n_contacts=sums.touching // 2 + jnp.sum(touching_w, dtype=jnp.int32))
 
 
 @jax.custom_jvp

@@ -134,7 +134,8 @@ def _table_xla(p: Particles, c: Contacts):
     `_remap_history`: the reference formulation of `_table_native`."""
     nbr, largest_window, largest_count = build_table(p, c.cell_height, c.skin, c.window,
                                                      c.capacity)
-    return nbr, _remap_history(c.nbr, c.xi, nbr, p.count), largest_window, largest_count
+    return (nbr, _remap_history(c.nbr, c.xi, nbr, p.count), largest_window.astype(jnp.int32),
+            largest_count.astype(jnp.int32))
 
 
 @jax.custom_jvp

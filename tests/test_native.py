@@ -89,6 +89,7 @@ def test_native_forces_equal_xla_forces(dry_bed, law):
     a = _forces(scene, numerics, state, "xla")
     b = _forces(scene, numerics, state, "native")
     assert int(a.n_contacts) > 100 and int(b.n_contacts) == int(a.n_contacts)
+    assert a.n_contacts.dtype == b.n_contacts.dtype  # a custom JVP needs the same dtypes
     sliding = np.abs(np.asarray(a.xi)) > 0
     assert sliding.sum() > 50 or law == "viscous friction"
     for name in ("fx", "fz", "torque", "xi", "overlap", "xi_wall"):
@@ -188,6 +189,7 @@ def test_native_neighbor_table_equals_xla_table(dry_bed, dtype):
         ours = jax.jit(neighbors._table_native)(p, contacts)
         for x, y, name in zip(xla, ours, ("table", "springs", "window", "count")):
             np.testing.assert_array_equal(y, x, err_msg=name)
+            assert x.dtype == y.dtype, name  # a custom JVP needs the same dtypes
         tables.append(ours)
     assert int(tables[1][2]) > 3 and int(tables[2][3]) > 3  # the small sizes overflow
     assert int(jnp.sum(tables[0][0] < p.count)) > 1000

@@ -31,7 +31,7 @@ struct Fluid {
 
 template <typename T, bool Stretched, bool AddedMass>
 int64_t Grains(const Fluid<T>& a, int64_t lo, int64_t hi) {
-  const T pi8 = T(M_PI / 8.0), nu = a.nu, rho_f = a.rho_f, c_m = a.c_m, eps2 = a.eps2;
+  const T nu = a.nu, rho_f = a.rho_f, c_m = a.c_m, eps2 = a.eps2;
   const T inv_dz = a.inv_dz;
   const double inv_dz64 = a.inv_dz64;
   const int32_t table_last = a.table_last, last_cell = a.last_cell;
@@ -59,14 +59,10 @@ int64_t Grains(const Fluid<T>& a, int64_t lo, int64_t hi) {
     const T zn = z[i], d = diameter[i], vz = vz_[i];
     const int32_t cell = jaxsed::CellOf<T>(zn, inv_dz, table, table_last, upper, last_cell,
                                    Stretched);
-    const int32_t lower = cell + (zn >= centres[cell] ? 1 : 0);
-    const T h0 = heights[lower];
-    const T w = (zn - h0) / (heights[lower + 1] - h0);
-    const T u0 = un[lower];
-    const T slip = (u0 + w * (un[lower + 1] - u0)) - vx[i];
-    const T speed = std::sqrt(slip * slip + vz * vz + eps2);
-    const T root = std::sqrt(T(0.5) * speed) + std::sqrt(T(24.0) * nu / d);
-    const T c = pi8 * rho_f * (d * d) * (root * root);
+    const jaxsed::Slip<T> at = jaxsed::SlipAndDrag<T>(zn, vx[i], vz, d, cell, centres, heights,
+                                                     un, nu, rho_f, eps2);
+    const int32_t lower = at.lower;
+    const T w = at.weight, slip = at.slip, c = at.c;
     // F_A: (∫_0^y τ̃, ∫_0^y z' τ̃) at the grain's bottom ya and top yb (coupling.stress_force)
     const double z64 = double(zn), r64 = double(T(0.5) * d);
     const double ya = z64 - r64 > 0.0 ? z64 - r64 : 0.0, yb = z64 + r64;

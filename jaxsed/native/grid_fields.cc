@@ -215,7 +215,7 @@ ffi::Error DragFields(ffi::ThreadPool pool, ffi::Buffer<D> z, ffi::Buffer<D> vx,
     return ffi::Error::InvalidArgument("jaxsed_drag_fields: inconsistent shapes");
   }
   const T* s = scalars.typed_data();
-  const T nu = s[0], rho_f = s[1], eps2 = s[2], pi8 = T(M_PI / 8.0);
+  const T nu = s[0], rho_f = s[1], eps2 = s[2];
   const T* zs = z.typed_data();
   const T* d = diameter.typed_data();
   const T* vxs = vx.typed_data();
@@ -231,17 +231,11 @@ ffi::Error DragFields(ffi::ThreadPool pool, ffi::Buffer<D> z, ffi::Buffer<D> vx,
       const T zn = zs_[i], dn = d[i], vzn = vzs[i];
       const int32_t cell = jaxsed::CellOf<T>(zn, g.inv_dz, g.table, g.table_last, g.upper,
                                              g.last_cell, g.stretched);
-      const int32_t lower = cell + (zn >= cen[cell] ? 1 : 0);
-      const T h0 = h[lower];
-      const T weight = (zn - h0) / (h[lower + 1] - h0);
-      const T u0 = un[lower];
-      const T slip = (u0 + weight * (un[lower + 1] - u0)) - vxs[i];
-      const T speed = std::sqrt(slip * slip + vzn * vzn + eps2);
-      const T root = std::sqrt(T(0.5) * speed) + std::sqrt(T(24.0) * nu / dn);
-      const T c = pi8 * rho_f * (dn * dn) * (root * root);
+      const jaxsed::Slip<T> at = jaxsed::SlipAndDrag<T>(zn, vxs[i], vzn, dn, cell, cen, h, un,
+                                                       nu, rho_f, eps2);
       w[i - lo] = double(vol[i]);
-      w[kChunk + i - lo] = double(c);
-      w[2 * kChunk + i - lo] = double(c * slip);
+      w[kChunk + i - lo] = double(at.c);
+      w[2 * kChunk + i - lo] = double(at.c * at.slip);
     }
   };
   Fields<T, 3>(pool, g, weights, length, fields->typed_data());

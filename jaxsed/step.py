@@ -188,8 +188,8 @@ def _check(state: SimState, k: StepConstants, p: Particles, overlap, t):
     """OR the error bits raised by this step into the state; remember the first culprit.
 
     The codes are only sorted out (bits OR-ed, culprit found) when some grain has one: one
-    reduction per healthy step instead of three passes (≈ 50 µs of a 1.4 ms coupled float32
-    step, 15 004 grains)."""
+    reduction per healthy step instead of three passes (coupled float32 run, 15 004 grains,
+    8 alternations: 1.204 against 1.235 ms per step at best, 1.399 against 1.502 median)."""
     any_raised = jnp.max(_error_codes(state, k, p, overlap), initial=0) != 0
 
     def sort_out(_):

@@ -68,7 +68,7 @@ def rollout(scene: Scene, numerics: Numerics, state: SimState, dt, n_steps: int,
     fluid = k.fluid is not None
     every = numerics.profile_every
     segment = segment or max(1, int(math.isqrt(n_steps)))
-    n_outer, rest = divmod(n_steps, segment)
+    n_outer = -(-n_steps // segment)  # the last segment's steps past n_steps do nothing
 
     def sample(acc, s):
         p = s.particles
@@ -77,14 +77,19 @@ def rollout(scene: Scene, numerics: Numerics, state: SimState, dt, n_steps: int,
                              k.mass.astype(jnp.float64)[None], sums.length)[0]
         return accumulate(acc[0], k, s), acc[1] + volume
 
-    def one(carry, _):
+    def advance(carry):
         s, acc, i = carry
         s = jax.lax.cond(needs_rebuild(s.contacts), lambda q: _rebuild(k, q), lambda q: q, s)
         if fluid:
             s = jax.lax.cond(_fluid_due(k, s), lambda q: _update_fluid(k, q), lambda q: q, s)
         s = step(k, s)
         acc = jax.lax.cond((i + 1) % every == 0, lambda a: sample(a, s), lambda a: a, acc)
-        return (s, acc, i + 1), None
+        return s, acc, i + 1
+
+    def one(carry, _):
+        # one copy of the step in the program (a separate scan for the n_steps % segment
+        # left-over steps doubled the gradient program: 86 s of XLA compilation)
+        return jax.lax.cond(carry[2] < n_steps, advance, lambda c: c, carry), None
 
     @jax.checkpoint
     def outer(carry, _):
@@ -92,8 +97,6 @@ def rollout(scene: Scene, numerics: Numerics, state: SimState, dt, n_steps: int,
 
     carry = (state, (sums, jnp.zeros(sums.bins.n_cells, jnp.float64)), jnp.zeros((), jnp.int32))
     carry, _ = jax.lax.scan(outer, carry, None, length=n_outer)
-    if rest:
-        carry, _ = jax.lax.scan(one, carry, None, length=rest)
     return carry[0], carry[1][0], carry[1][1]
 
 

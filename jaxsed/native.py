@@ -1,13 +1,14 @@
 """Native CPU kernels: C++ sources in `jaxsed/native/`, built on first use, called through XLA FFI.
 
-Five kernels, compiled into one library, each splitting its grains over XLA's thread pool
+Six kernels, compiled into one library, each splitting its grains over XLA's thread pool
 (`native/parallel.h`): the contact slot loop (`native/contact_slots.cc`, the same law as
 `contacts._slot_sums_xla`), the fluid's force on each grain (`native/fluid_forces.cc`, as
 `coupling._fluid_forces_xla`), the grains' fields on the fluid grid (`native/grid_fields.cc`,
 as `fields._grid_fields_xla`) and, in the same file, the drag fields of the fluid update (as
-`coupling._drag_fields_xla`: the drag factors and the fields in one pass), and the neighbour
+`coupling._drag_fields_xla`: the drag factors and the fields in one pass), the neighbour
 table's rebuild (`native/neighbor_table.cc`, as `neighbors.build_table` with the springs
-carried over). Compiled with
+carried over), and the end of a step (`native/step_end.cc`, as `step._step_end_xla`: the final
+kick, the error bits and the step's reductions in one pass). Compiled with
 the system's C++ compiler (`$CXX`, else `c++`, `g++` or `clang++`) against the XLA FFI headers
 that ship with jaxlib, for this machine's CPU (`-march=native`), into a cache keyed by the
 sources, the flags, the compiler, jaxlib and the CPU (`$JAXSED_CACHE`, else
@@ -36,10 +37,11 @@ import jaxlib
 import numpy as np
 
 __all__ = ["CONTACT_SLOTS", "FLUID_FORCES", "GRID_FIELDS", "DRAG_FIELDS", "NEIGHBOR_TABLE",
-           "MAX_FIELDS", "build", "load", "unavailable_reason", "resolve", "cell_lookup"]
+           "STEP_END", "MAX_FIELDS", "build", "load", "unavailable_reason", "resolve", "cell_lookup"]
 
 SOURCE_DIR = Path(__file__).with_name("native")
-SOURCES = ("contact_slots.cc", "fluid_forces.cc", "grid_fields.cc", "neighbor_table.cc")
+SOURCES = ("contact_slots.cc", "fluid_forces.cc", "grid_fields.cc", "neighbor_table.cc",
+           "step_end.cc")
 """The kernels' sources, compiled into one library."""
 HEADERS = ("parallel.h", "grid.h")
 CONTACT_SLOTS = {"float32": "jaxsed_contact_slots_f32", "float64": "jaxsed_contact_slots_f64"}
@@ -55,6 +57,8 @@ MAX_FIELDS = 4
 """Most weight rows the native grid-fields call takes (its loops are unrolled per count)."""
 DRAG_FIELDS = {"float32": "jaxsed_drag_fields_f32", "float64": "jaxsed_drag_fields_f64"}
 """FFI target name of the fluid update's drag fields (φ, β, drag) for each precision."""
+STEP_END = {"float32": "jaxsed_step_end_f32", "float64": "jaxsed_step_end_f64"}
+"""FFI target name of the end of a step (final kick, error bits, reductions) per precision."""
 _SYMBOLS = {CONTACT_SLOTS["float32"]: "JaxsedContactSlotsF32",
             CONTACT_SLOTS["float64"]: "JaxsedContactSlotsF64",
             FLUID_FORCES["float32"]: "JaxsedFluidForcesF32",
@@ -64,10 +68,14 @@ _SYMBOLS = {CONTACT_SLOTS["float32"]: "JaxsedContactSlotsF32",
             DRAG_FIELDS["float32"]: "JaxsedDragFieldsF32",
             DRAG_FIELDS["float64"]: "JaxsedDragFieldsF64",
             NEIGHBOR_TABLE["float32"]: "JaxsedNeighborTableF32",
-            NEIGHBOR_TABLE["float64"]: "JaxsedNeighborTableF64"}
-FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
+            NEIGHBOR_TABLE["float64"]: "JaxsedNeighborTableF64",
+            STEP_END["float32"]: "JaxsedStepEndF32",
+            STEP_END["float64"]: "JaxsedStepEndF64"}
+FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-std=c++17", "-shared",
+         "-fPIC")
 """-fno-math-errno lets the compiler vectorise the loop with sqrt; no -ffast-math (it would
-reorder the sums and drop the NaN checks)."""
+reorder the sums and drop the NaN checks); -fopenmp-simd honours `#pragma omp simd` (the
+reductions of native/step_end.cc) without OpenMP's runtime."""
 GCC_FLAGS = ("-mtune-ctrl=^use_gather_2parts,^use_gather_4parts,^use_gather",)
 """GCC only: load a vector of partners element by element instead of with AVX2 gather
 instructions, which are slow on the Xeons we run on (contact slots, 15 004 grains, float32, one

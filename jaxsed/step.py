@@ -19,6 +19,7 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .contact_law import DURAN_DAMPING, MEAN_MASS, damping_ratio, force_duration
 from . import native, sharding
@@ -136,22 +137,27 @@ def body_forces(k: StepConstants, p: Particles, fluid: FluidColumn | None):
     return fx, fz
 
 
-def accelerations(k: StepConstants, p: Particles, c, fluid: FluidColumn | None = None):
-    """(a_x, a_z, α, contact result, F_bottom) of all forces at p's positions and velocities.
-
-    F_bottom is the horizontal force on the immovable bodies: minus the contact force on the mobile
-    grains (their mutual contacts cancel), plus the non-contact force on the glued grains.
-    Split over devices, the table's partners are every device's grains (one gather) and F_bottom
-    is summed over the devices."""
+def _forces(k: StepConstants, p: Particles, c, fluid: FluidColumn | None):
+    """(contact result, F_body,x, F_body,z) at p's positions and velocities. Split over devices,
+    the table's partners are every device's grains (one gather)."""
     partners = None
     if k.shards > 1:
         mine = partners_of(k.contact, p, k.radius)
         partners = jax.tree.map(sharding.gather, mine)
     res = contact_forces(k.contact, p, c, k.radius, k.dt, partners)
     bx, bz = body_forces(k, p, fluid)
-    bottom = _total(k, jnp.sum(jnp.where(p.fixed, bx, -res.fx)))
-    return ((res.fx + bx) * k.inv_mass, (res.fz + bz) * k.inv_mass, res.torque * k.inv_inertia,
-            res, bottom)
+    return res, bx, bz
+
+
+def _divide(k: StepConstants, res, bx, bz):
+    """(a_x, a_z, α) = ((F_contact + F_body)/m_eff, τ/I)."""
+    return (res.fx + bx) * k.inv_mass, (res.fz + bz) * k.inv_mass, res.torque * k.inv_inertia
+
+
+def accelerations(k: StepConstants, p: Particles, c, fluid: FluidColumn | None = None):
+    """(a_x, a_z, α, contact result) of all forces at p's positions and velocities."""
+    res, bx, bz = _forces(k, p, c, fluid)
+    return (*_divide(k, res, bx, bz), res)
 
 
 def _drift(p: Particles, dt, vx, vz):
@@ -173,37 +179,54 @@ def _largest(k: StepConstants, x):
     return sharding.largest(x) if k.shards > 1 else x
 
 
-def _error_codes(state: SimState, k: StepConstants, p: Particles, overlap):
-    """int32 [N] ErrorCode bits of each grain after a step (0 = healthy)."""
+class StepEnd(eqx.Module):
+    """The end of a step: the final half kick and what the step reduces over its grains."""
+
+    vx: jax.Array
+    vz: jax.Array
+    omega: jax.Array
+    ax: jax.Array
+    az: jax.Array
+    alpha: jax.Array
+    raised: jax.Array
+    """int32 OR of the grains' ErrorCode bits (0 = healthy)."""
+    culprit: jax.Array
+    """int32 index of the first grain with a bit (0 when none)."""
+    speed2: jax.Array
+    """Largest |v½|² (the distance the Verlet list's skin has used up this step / Δt)."""
+    overlap: jax.Array
+    """Largest overlap."""
+    bottom: jax.Array
+    """float64 horizontal force on the immovable bodies: minus the contact force on the mobile
+    grains (their mutual contacts cancel), plus the non-contact force on the glued grains."""
+
+
+def _error_codes(k: StepConstants, p: Particles, overlap, top):
+    """int32 [N] ErrorCode bits of each grain after a step (0 = healthy); `top` is the fluid
+    grid's top (None without a fluid)."""
     codes = (jnp.where(~(jnp.isfinite(p.z) & jnp.isfinite(p.x_local) & jnp.isfinite(p.vx)
                          & jnp.isfinite(p.vz)), ErrorCode.NON_FINITE, 0)
              | jnp.where(overlap > k.max_overlap, ErrorCode.OVERLAP, 0)
              | jnp.where((p.z < 0.0) & ~p.fixed, ErrorCode.BELOW_WALL, 0))
-    if k.fluid is not None:
-        codes = codes | jnp.where(p.z + k.radius > state.fluid.grid.top, ErrorCode.FLUID_TOP, 0)
+    if top is not None:
+        codes = codes | jnp.where(p.z + k.radius > top, ErrorCode.FLUID_TOP, 0)
     return codes.astype(jnp.int32)
 
 
-def _check(state: SimState, k: StepConstants, p: Particles, overlap, t):
-    """OR the error bits raised by this step into the state; remember the first culprit.
-
-    The codes are only sorted out (bits OR-ed, culprit found) when some grain has one: one
-    reduction per healthy step instead of three passes (coupled float32 run, 15 004 grains,
-    8 alternations: 1.204 against 1.235 ms per step at best, 1.399 against 1.502 median)."""
-    any_raised = jnp.max(_error_codes(state, k, p, overlap), initial=0) != 0
+def _raised(k: StepConstants, p: Particles, overlap, top):
+    """(OR of the error bits, first grain with one). The codes are only sorted out when some
+    grain has one: one reduction per healthy step instead of three passes (XLA; coupled float32
+    run, 15 004 grains, 8 alternations: 1.204 against 1.235 ms per step at best, 1.399 against
+    1.502 median)."""
+    any_raised = jnp.max(_error_codes(k, p, overlap, top), initial=0) != 0
 
     def sort_out(_):
-        codes = _error_codes(state, k, p, overlap)
+        codes = _error_codes(k, p, overlap, top)
         return (jax.lax.reduce(codes, jnp.int32(0), jax.lax.bitwise_or, (0,)),
                 _first_nonzero(codes))
 
     zero = jnp.zeros((), jnp.int32)
-    raised, culprit = jax.lax.cond(any_raised, sort_out, lambda _: (zero, zero), None)
-    if k.shards > 1:
-        raised, culprit = sharding.first_error(raised, culprit + sharding.first_row(p.count))
-    first = (state.error == 0) & (raised != 0)
-    return (state.error | raised, jnp.where(first, culprit, state.error_particle),
-            jnp.where(first, t, state.error_time))
+    return jax.lax.cond(any_raised, sort_out, lambda _: (zero, zero), None)
 
 
 def _first_nonzero(codes):
@@ -215,37 +238,94 @@ def _first_nonzero(codes):
     return jnp.where(first < n, first, 0).astype(jnp.int32)
 
 
+def _step_end_xla(k: StepConstants, p: Particles, half_kicked, res, bx, bz, top) -> StepEnd:
+    """The end of a step in XLA, the reference of `_step_end_native`: accelerations from the
+    forces at the moved grains `p`, the final half kick of the velocities `half_kicked` (v½,
+    ω½), the error bits of the kicked grains and the step's reductions."""
+    ax, az, alpha = _divide(k, res, bx, bz)
+    vx_half, vz_half, omega_half = half_kicked
+    half = 0.5 * k.dt
+    vx, vz = vx_half + half * ax, vz_half + half * az
+    kicked = eqx.tree_at(lambda q: (q.vx, q.vz), p, (vx, vz))
+    raised, culprit = _raised(k, kicked, res.overlap, top)
+    bottom = jnp.sum(jnp.where(p.fixed, bx, -res.fx).astype(jnp.float64))
+    return StepEnd(vx=vx, vz=vz, omega=omega_half + half * alpha, ax=ax, az=az, alpha=alpha,
+                   raised=raised, culprit=culprit,
+                   speed2=jnp.max(vx_half * vx_half + vz_half * vz_half),
+                   overlap=jnp.max(res.overlap, initial=0.0), bottom=bottom)
+
+
+@jax.custom_jvp
+def _step_end_native(k: StepConstants, p: Particles, half_kicked, res, bx, bz,
+                     top) -> StepEnd:
+    """`_step_end_xla` as the CPU custom call of `jaxsed/native/step_end.cc`: one pass over the
+    grains instead of a dozen fusions and four reductions. Derivatives: the XLA formulation's
+    (custom JVP)."""
+    native.load()
+    dtype = p.z.dtype
+    vector = jax.ShapeDtypeStruct(p.z.shape, dtype)
+    scalar = jax.ShapeDtypeStruct((), dtype)
+    int_scalar = jax.ShapeDtypeStruct((), jnp.int32)
+    call = jax.ffi.ffi_call(native.STEP_END[jnp.dtype(dtype).name],
+                            (vector,) * 6 + (int_scalar, int_scalar, scalar, scalar,
+                                             jax.ShapeDtypeStruct((), jnp.float64)),
+                            vmap_method="sequential")
+    scalars = jnp.stack([jnp.asarray(v, dtype) for v in (
+        0.5 * k.dt, k.max_overlap, jnp.inf if top is None else top)])
+    out = call(*half_kicked, res.fx, res.fz, res.torque, res.overlap, bx, bz,
+               k.inv_mass.astype(dtype), k.inv_inertia.astype(dtype), p.z, p.x_local,
+               k.radius.astype(dtype), p.fixed, scalars,
+               non_finite=np.int64(ErrorCode.NON_FINITE), too_deep=np.int64(ErrorCode.OVERLAP),
+               below_wall=np.int64(ErrorCode.BELOW_WALL),
+               fluid_top=np.int64(ErrorCode.FLUID_TOP), check_top=top is not None)
+    return StepEnd(*out)
+
+
+@_step_end_native.defjvp
+def _step_end_native_jvp(primals, tangents):
+    return jax.jvp(_step_end_xla, primals, tangents)
+
+
+def _step_end(k: StepConstants, p: Particles, half_kicked, res, bx, bz, top) -> StepEnd:
+    """`StepEnd` by XLA or by the native kernel (`ContactParams.kernel`)."""
+    end = _step_end_native if k.contact.kernel == "native" else _step_end_xla
+    return end(k, p, half_kicked, res, bx, bz, top)
+
+
 def step(k: StepConstants, state: SimState) -> SimState:
     """Advance one velocity-Verlet step."""
     p, c, dt = state.particles, state.contacts, k.dt
     half = 0.5 * dt
-    vx = vx_half = p.vx + half * p.ax
-    vz = vz_half = p.vz + half * p.az
-    omega = p.omega + half * p.alpha
-    cell, x_local, z = _drift(p, dt, vx, vz)
+    vx_half = p.vx + half * p.ax
+    vz_half = p.vz + half * p.az
+    omega_half = p.omega + half * p.alpha
+    cell, x_local, z = _drift(p, dt, vx_half, vz_half)
     # velocity-dependent forces see the velocity predicted at the new time, v½ + a_old Δt/2:
     # second order in Δt (the half-step velocity alone biases e by O(Δt), 4 % at e = 0.3)
     moved = eqx.tree_at(lambda q: (q.cell, q.x_local, q.z, q.vx, q.vz, q.omega), p,
-                        (cell, x_local, z, vx + half * p.ax, vz + half * p.az,
-                         omega + half * p.alpha))
-    ax, az, alpha, res, bottom = accelerations(k, moved, c, state.fluid)
-    vx = vx + half * ax
-    vz = vz + half * az
-    omega = omega + half * alpha
+                        (cell, x_local, z, vx_half + half * p.ax, vz_half + half * p.az,
+                         omega_half + half * p.alpha))
+    res, bx, bz = _forces(k, moved, c, state.fluid)
+    top = None if k.fluid is None else state.fluid.grid.top
+    end = _step_end(k, moved, (vx_half, vz_half, omega_half), res, bx, bz, top)
     t = state.t + dt.astype(state.t.dtype)
 
     particles = eqx.tree_at(lambda q: (q.vx, q.vz, q.omega, q.ax, q.az, q.alpha), moved,
-                            (vx, vz, omega, ax, az, alpha))
-    error, culprit, when = _check(state, k, particles, res.overlap, t)
-    travel = c.travel + dt * jnp.sqrt(_largest(k, jnp.max(vx_half * vx_half
-                                                           + vz_half * vz_half)))
+                            (end.vx, end.vz, end.omega, end.ax, end.az, end.alpha))
+    raised, culprit = end.raised, end.culprit
+    if k.shards > 1:
+        raised, culprit = sharding.first_error(raised, culprit + sharding.first_row(p.count))
+    first = (state.error == 0) & (raised != 0)
+    travel = c.travel + dt * jnp.sqrt(_largest(k, end.speed2))
     contacts = eqx.tree_at(lambda q: (q.xi, q.xi_wall, q.travel), c, (res.xi, res.xi_wall, travel))
     state = eqx.tree_at(
         lambda s: (s.particles, s.contacts, s.t, s.error, s.error_particle, s.error_time,
                    s.max_overlap, s.bottom_impulse),
-        state, (particles, contacts, t, error, culprit, when,
-                jnp.maximum(state.max_overlap, _largest(k, jnp.max(res.overlap, initial=0.0))),
-                state.bottom_impulse + dt.astype(jnp.float64) * bottom))
+        state, (particles, contacts, t, state.error | raised,
+                jnp.where(first, culprit, state.error_particle),
+                jnp.where(first, t, state.error_time),
+                jnp.maximum(state.max_overlap, _largest(k, end.overlap)),
+                state.bottom_impulse + dt.astype(jnp.float64) * _total(k, end.bottom)))
     if k.fluid is not None:
         state = eqx.tree_at(lambda s: s.fluid.since_update, state, state.fluid.since_update + 1)
     return state

@@ -110,6 +110,66 @@ def test_native_forces_in_float32(dry_bed):
         np.testing.assert_allclose(y, x, rtol=0, atol=3e-5 * np.max(np.abs(x)), err_msg=name)
 
 
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_native_step_end_equals_xla_step_end(dtype):
+    """The final kick, the error bits with the first culprit, and the step's reductions of the
+    native call against `_step_end_xla`: healthy, then with one grain of each error kind planted
+    in different thread blocks; its JVP is the XLA one's (same dtypes)."""
+    from jaxsed.contacts import ContactResult
+    from jaxsed.step import _step_end_native, _step_end_xla
+
+    n, columns = 10_000, 100  # a lattice of grains: three thread blocks of the kernel
+    scene, numerics = js.Scene(fluid=False, length=1.1 * columns), js.Numerics(dtype=dtype)
+    i = np.arange(n)
+    p = js.init_particles(scene, numerics, x=1.1 * (i % columns) + 0.55,
+                          z=1.1 * (i // columns) + 0.6, diameter=np.ones(n),
+                          fixed=i < columns).particles
+    k = make_constants(scene_arrays(scene, dtype), numerics, p, jnp.asarray(1e-3, dtype))
+    rng = np.random.default_rng(5)
+
+    def rows(scale=1.0):
+        return jnp.asarray(rng.normal(0.0, scale, n), dtype)
+
+    res = ContactResult(fx=rows(), fz=rows(), torque=rows(), xi=None, xi_wall=None,
+                        overlap=jnp.asarray(rng.uniform(0.0, 0.01, n), dtype), n_contacts=None)
+    half_kicked, bx, bz = (rows(), rows(), rows()), rows(0.1), rows(0.1) - k.mass
+    top = float(jnp.max(p.z)) + 1.0
+
+    def both(p, res, half_kicked, top):
+        ends = [jax.jit(end, static_argnums=6)(k, p, half_kicked, res, bx, bz, top)
+                for end in (_step_end_xla, _step_end_native)]
+        for name in ("vx", "vz", "omega", "ax", "az", "alpha", "raised", "culprit", "speed2",
+                     "overlap"):
+            x, y = (np.asarray(getattr(end, name)) for end in ends)
+            assert x.dtype == y.dtype, name  # a custom JVP needs the same dtypes
+            np.testing.assert_array_equal(y, x, err_msg=name)
+        np.testing.assert_allclose(ends[1].bottom, ends[0].bottom, rtol=1e-12)
+        return ends[1]
+
+    healthy = both(p, res, half_kicked, top)
+    assert int(healthy.raised) == 0 and int(healthy.culprit) == 0
+    assert float(healthy.bottom) != 0.0 and float(healthy.overlap) > 0.009
+
+    mobile = np.flatnonzero(~np.asarray(p.fixed))
+    nan_at, deep_at, below_at, high_at = mobile[[9000, 8500, 5000, 4500]]  # last blocks first
+    vx = half_kicked[0].at[nan_at].set(jnp.nan)
+    overlap = res.overlap.at[deep_at].set(1.0)
+    z = p.z.at[below_at].set(-0.01).at[high_at].set(top)
+    ill = both(eqx.tree_at(lambda q: q.z, p, z), eqx.tree_at(lambda r: r.overlap, res, overlap),
+               (vx, *half_kicked[1:]), top)
+    codes = js.ErrorCode
+    assert int(ill.raised) == (codes.NON_FINITE | codes.OVERLAP | codes.BELOW_WALL
+                               | codes.FLUID_TOP)
+    assert int(ill.culprit) == min(nan_at, deep_at, below_at, high_at)
+    no_top = jax.jit(_step_end_native, static_argnums=6)(k, p, half_kicked, res, bx, bz, None)
+    assert int(no_top.raised) == 0  # without a fluid the top is not checked
+
+    tangent = jax.tree.map(jnp.ones_like, bx)
+    for end in (_step_end_xla, _step_end_native):
+        primal, t = jax.jvp(lambda b: end(k, p, half_kicked, res, b, bz, top), (bx,), (tangent,))
+        np.testing.assert_allclose(t.ax, tangent * k.inv_mass, rtol=1e-6)
+
+
 def _ends_of_both_kernels(scene, numerics, state, n_steps, atol):
     """The states after `n_steps` with each kernel; asserts their grains agree within atol."""
     ends = [trajectory(scene, numerics.replace(kernel=kernel), state, n_steps)[0]

@@ -6,6 +6,7 @@ contact law and of the fluid forces; the native calls' derivatives, vmap and thr
 checked too, and so are the fallbacks.
 """
 
+import functools
 import warnings
 
 import equinox as eqx
@@ -120,11 +121,11 @@ def test_native_step_end_equals_xla_step_end(dtype):
 
     n, columns = 10_000, 100  # a lattice of grains: three thread blocks of the kernel
     scene, numerics = js.Scene(fluid=False, length=1.1 * columns), js.Numerics(dtype=dtype)
-    i = np.arange(n)
-    p = js.init_particles(scene, numerics, x=1.1 * (i % columns) + 0.55,
-                          z=1.1 * (i // columns) + 0.6, diameter=np.ones(n),
-                          fixed=i < columns).particles
-    k = make_constants(scene_arrays(scene, dtype), numerics, p, jnp.asarray(1e-3, dtype))
+    i, zero = np.arange(n), jnp.zeros(n, dtype)
+    p = js.Particles(cell=jnp.asarray(i % columns, jnp.int32), x_local=zero + 0.55,
+                     z=jnp.asarray(1.1 * (i // columns) + 0.6, dtype), vx=zero, vz=zero,
+                     omega=zero, ax=zero, az=zero, alpha=zero, diameter=zero + 1.0,
+                     fixed=jnp.asarray(i < columns), cell_width=1.1, n_cells=columns)
     rng = np.random.default_rng(5)
 
     def rows(scale=1.0):
@@ -132,12 +133,21 @@ def test_native_step_end_equals_xla_step_end(dtype):
 
     res = ContactResult(fx=rows(), fz=rows(), torque=rows(), xi=None, xi_wall=None,
                         overlap=jnp.asarray(rng.uniform(0.0, 0.01, n), dtype), n_contacts=None)
-    half_kicked, bx, bz = (rows(), rows(), rows()), rows(0.1), rows(0.1) - k.mass
+    half_kicked, bx, bz = (rows(), rows(), rows()), rows(0.1), rows(0.1) - 0.5
     top = float(jnp.max(p.z)) + 1.0
 
+    @functools.partial(jax.jit, static_argnums=(0, 5, 6))
+    def end(kernel, p, half_kicked, res, bx, top, jvp=False):
+        k = make_constants(scene_arrays(scene, dtype), numerics, p, jnp.asarray(1e-3, dtype))
+        f = _step_end_native if kernel == "native" else _step_end_xla
+        if jvp:  # the derivative in bx: a_x changes by 1/m_eff
+            _, t = jax.jvp(lambda b: f(k, p, half_kicked, res, b, bz, top), (bx,),
+                           (jnp.ones_like(bx),))
+            return t.ax, k.inv_mass
+        return f(k, p, half_kicked, res, bx, bz, top)
+
     def both(p, res, half_kicked, top):
-        ends = [jax.jit(end, static_argnums=6)(k, p, half_kicked, res, bx, bz, top)
-                for end in (_step_end_xla, _step_end_native)]
+        ends = [end(kernel, p, half_kicked, res, bx, top) for kernel in ("xla", "native")]
         for name in ("vx", "vz", "omega", "ax", "az", "alpha", "raised", "culprit", "speed2",
                      "overlap"):
             x, y = (np.asarray(getattr(end, name)) for end in ends)
@@ -161,13 +171,10 @@ def test_native_step_end_equals_xla_step_end(dtype):
     assert int(ill.raised) == (codes.NON_FINITE | codes.OVERLAP | codes.BELOW_WALL
                                | codes.FLUID_TOP)
     assert int(ill.culprit) == min(nan_at, deep_at, below_at, high_at)
-    no_top = jax.jit(_step_end_native, static_argnums=6)(k, p, half_kicked, res, bx, bz, None)
-    assert int(no_top.raised) == 0  # without a fluid the top is not checked
-
-    tangent = jax.tree.map(jnp.ones_like, bx)
-    for end in (_step_end_xla, _step_end_native):
-        primal, t = jax.jvp(lambda b: end(k, p, half_kicked, res, b, bz, top), (bx,), (tangent,))
-        np.testing.assert_allclose(t.ax, tangent * k.inv_mass, rtol=1e-6)
+    assert int(end("native", p, half_kicked, res, bx, None).raised) == 0  # no fluid: no top
+    for kernel in ("xla", "native"):
+        t_ax, inv_mass = end(kernel, p, half_kicked, res, bx, top, jvp=True)
+        np.testing.assert_allclose(t_ax, inv_mass, rtol=1e-6)
 
 
 def _ends_of_both_kernels(scene, numerics, state, n_steps, atol):
@@ -272,8 +279,24 @@ def _fluid_forces(scene, numerics, state, kernel, vx, vz):
 
 def _lifted(dry_bed, dtype, stretch, added_mass=True):
     """(scene, numerics, state, vx, vz): a bed under a relaxed turbulent column, every 7th grain
-    lifted to a random height up to the column's top, random velocities."""
-    scene = js.presets.get("turbulent-bedload", length=BED_LENGTH, added_mass=added_mass)
+    lifted to a random height up to the column's top, random velocities. Built once per
+    (dtype, stretch) for the module's tests (the relaxation is most of a test's time)."""
+    scene, numerics, state, vx, vz = _lifted_bed(dry_bed, dtype, stretch)
+    return scene.replace(added_mass=added_mass), numerics, state, vx, vz
+
+
+_LIFTED = {}
+
+
+def _lifted_bed(dry_bed, dtype, stretch):
+    key = (id(dry_bed), dtype, stretch)
+    if key not in _LIFTED:
+        _LIFTED[key] = _build_lifted(dry_bed, dtype, stretch)
+    return _LIFTED[key]
+
+
+def _build_lifted(dry_bed, dtype, stretch):
+    scene = js.presets.get("turbulent-bedload", length=BED_LENGTH)
     numerics = XLA.replace(dtype=dtype, fluid_stretch=stretch, fluid_height=12.0)
     state = with_fluid(scene, numerics, cast(dry_bed, numerics), bed_surface(dry_bed, BED_LENGTH),
                        relax=True)
@@ -369,11 +392,14 @@ def test_native_grid_fields_equal_xla_fields(dtype, stretch):
     assert float(jnp.max(xla[0])) > 0.3 and float(jnp.min(xla[2])) < 0.0  # not trivial
 
     probe = jnp.asarray(rng.normal(0, 1, xla.shape), dtype)
-    for argnum in (0, 1, 2):
-        def loss(kernel, *args):
-            return jnp.sum(probe * grid_fields(grid, *args, 40.0, kernel))
-        g_x, g_n = (jax.grad(loss, argnums=1 + argnum)(kernel, z, radius, weights)
-                    for kernel in ("xla", "native"))
+
+    def loss(kernel, *args):
+        return jnp.sum(probe * grid_fields(grid, *args, 40.0, kernel))
+
+    grads = [jax.jit(jax.grad(loss, argnums=(1, 2, 3)), static_argnums=0)(kernel, z, radius,
+                                                                          weights)
+             for kernel in ("xla", "native")]
+    for g_x, g_n in zip(*grads):  # with respect to the heights, the radii and the weights
         # the same function, compiled in two programs: rounding (float64 cubics cancel to ≈ 1e-10)
         tolerance = (1e-8 if dtype == "float64" else 1e-5) * float(jnp.max(jnp.abs(g_x)))
         np.testing.assert_allclose(g_n, g_x, rtol=0, atol=tolerance)

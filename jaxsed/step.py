@@ -9,7 +9,9 @@ one rebuilds it. Leaving the inner loop for a rebuild is cheaper on CPU than a `
 
 Forces that are not contacts come from `body_forces` (buoyant weight; drag, ∂τ_f/∂z and added
 mass from `coupling.fluid_forces`) and the effective mass from `make_constants`. With a fluid, the
-inner loop also stops every `Numerics.fluid_every` steps for one implicit fluid update.
+inner loop also stops every `Numerics.fluid_every` steps for one implicit fluid update. The end
+of a step — accelerations, final kick, error bits, the step's reductions — is `StepEnd`, by XLA
+(`_step_end_xla`) or in one native pass (`native/step_end.cc`).
 """
 
 from __future__ import annotations

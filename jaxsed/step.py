@@ -275,8 +275,7 @@ def _step_end_native(k: StepConstants, p: Particles, half_kicked, res, bx, bz,
     scalars = jnp.stack([jnp.asarray(v, dtype) for v in (
         0.5 * k.dt, k.max_overlap, jnp.inf if top is None else top)])
     out = call(*half_kicked, res.fx, res.fz, res.torque, res.overlap, bx, bz,
-               k.inv_mass.astype(dtype), k.inv_inertia.astype(dtype), p.z, p.x_local,
-               k.radius.astype(dtype), p.fixed, scalars,
+               k.inv_mass, k.inv_inertia, p.z, p.x_local, k.radius, p.fixed, scalars,
                non_finite=np.int64(ErrorCode.NON_FINITE), too_deep=np.int64(ErrorCode.OVERLAP),
                below_wall=np.int64(ErrorCode.BELOW_WALL),
                fluid_top=np.int64(ErrorCode.FLUID_TOP), check_top=top is not None)

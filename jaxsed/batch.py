@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from . import native
 from .bed import default_kick_speed, fluid_grid_for, kick, settled_bed, with_fluid
 from .coupling import extend_column
 from .diagnostics import BagnoldInterface, Profiles, ProfileSums, bagnold, new_sums, profiles
@@ -125,7 +126,7 @@ def _equal_shapes(states: list[SimState], numerics: Numerics,
         c = s.contacts
         if (c.window, c.capacity) != (window, capacity):
             c = new_contacts(s.particles, c.cell_height, c.skin, 1.0, previous=c,
-                             at_least=(window, capacity))
+                             at_least=(window, capacity), kernel=native.resolve(numerics.kernel))
             s = eqx.tree_at(lambda q: q.contacts, s, c)
         out.append(s)
     return out
@@ -208,7 +209,9 @@ def _grow(scene: Scene, numerics: Numerics, state: SimState, failed: SimState,
     window, capacity = members[0].contacts.window, members[0].contacts.capacity
     if np.any(codes & (ErrorCode.NEIGHBOR_OVERFLOW | ErrorCode.WINDOW_OVERFLOW)):
         c = members[0].contacts
-        need = [required_capacity(f.particles, c.cell_height, c.skin) for f in failed_members]
+        kernel = native.resolve(numerics.kernel)
+        need = [required_capacity(f.particles, c.cell_height, c.skin, kernel)
+                for f in failed_members]
         grow_window = np.any(codes & ErrorCode.WINDOW_OVERFLOW)
         grow_slots = np.any(codes & ErrorCode.NEIGHBOR_OVERFLOW)
         window = max(math.ceil(max(w for w, _ in need) * 1.5), window + 1) if grow_window \

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import native
 from .coupling import new_column
 from .fields import bed_surface
 from .fluid import FluidGrid
@@ -103,7 +104,7 @@ def init_particles(scene: Scene, numerics: Numerics | None = None, x=None, z=Non
                           fixed=jnp.asarray(fixed), cell_width=grid.cell_width,
                           n_cells=grid.n_cells)
     contacts = new_contacts(particles, grid.cell_height, numerics.skin,
-                            numerics.capacity_safety)
+                            numerics.capacity_safety, kernel=native.resolve(numerics.kernel))
     state = SimState(particles=particles, contacts=contacts, fluid=None,
                      t=jnp.zeros((), jnp.float64), key=jax.random.key(seed),
                      error=jnp.zeros((), jnp.int32), error_particle=jnp.full((), -1, jnp.int32),
@@ -273,7 +274,7 @@ def settled_bed(scene: Scene, numerics: Numerics, seed: int = 0, max_settle_time
     c = state.contacts
     state = eqx.tree_at(lambda s: s.contacts, state, new_contacts(
         state.particles, c.cell_height, c.skin, numerics.capacity_safety, previous=c,
-        at_least=DENSE_CAPACITY))
+        at_least=DENSE_CAPACITY, kernel=native.resolve(numerics.kernel)))
     # frictionless grains pack densely but then creep like a liquid; friction stops the creep
     state = settle(scene, numerics, state, max_settle_time, friction=settle_friction,
                    until=DENSE_KINETIC_ENERGY)
@@ -345,7 +346,7 @@ def tile(scene: Scene, numerics: Numerics, state: SimState, copies: int) -> SimS
                            (jnp.asarray(mapped, jnp.int32), jnp.tile(c.xi, (1, copies)),
                             jnp.tile(c.xi_wall, copies)))
     contacts = new_contacts(tiled.particles, c.cell_height, c.skin, numerics.capacity_safety,
-                            previous=previous)
+                            previous=previous, kernel=native.resolve(numerics.kernel))
     # the column is per unit bed area: the tiled bed has the same one
     tiled = eqx.tree_at(lambda s: (s.contacts, s.fluid), tiled, (contacts, state.fluid),
                         is_leaf=lambda x: x is None)

@@ -145,11 +145,11 @@ def partners_of(cp: ContactParams, p: Particles, radius) -> Partners:
                     spin=radius * p.omega if cp.rotation else None)
 
 
-def _slot(cp: ContactParams, p: Particles, c: Contacts, k: int, spin, sqrt_k, dt,
+def _slot(cp: ContactParams, p: Particles, c: Contacts, k: int | slice, spin, sqrt_k, dt,
           q: Partners):
-    """Slot `k` of every particle of `p`, partners read from `q`: (f_n, f_t, n_x, n_z, updated
-    ξ, overlap, touching, dx, dz); the force on the particle is −f_n n + f_t t with
-    t = (n_z, −n_x)."""
+    """Slot `k` of every particle of `p` (all slots as [K, N] arrays for k = slice(None)),
+    partners read from `q`: (f_n, f_t, n_x, n_z, updated ξ, overlap, touching, dx, dz); the
+    force on the particle is −f_n n + f_t t with t = (n_z, −n_x)."""
     j = c.nbr[k]  # an empty slot (index N) gathers a clamped neighbour but has reach 0
     dx, dz = branch(p.cell, p.x_local, p.z, q.cell[j], q.x_local[j], q.z[j], p.cell_width,
                     p.n_cells)
@@ -284,13 +284,10 @@ def pair_forces(cp: ContactParams, p: Particles, c: Contacts, radius) -> PairFor
     spin = q.spin
     sqrt_k = jnp.sqrt(cp.k_n)
     zero = jnp.zeros((), p.z.dtype)
-    fx, fz, dx, dz = [], [], [], []
-    for k in range(c.capacity):
-        f_n, f_t, nx, nz, _, _, _, bx, bz = _slot(cp, p, c, k, spin, sqrt_k, zero, q)
-        fx.append(-f_n * nx + f_t * nz)
-        fz.append(-f_n * nz - f_t * nx)
-        dx.append(bx)
-        dz.append(bz)
+    # all slots at once ([K, N] arrays, [N] ones broadcast): the same elementwise arithmetic as
+    # the step's slot-by-slot loop in a program a K-th the size (this runs inside every averaged
+    # chunk, whose compilation it dominated)
+    f_n, f_t, nx, nz, _, _, _, bx, bz = _slot(cp, p, c, slice(None), spin, sqrt_k, zero, q)
     f_n_w, f_t_w, *_ = _wall(cp, p, c, radius, spin, zero)
-    return PairForces(fx=jnp.stack(fx), fz=jnp.stack(fz), dx=jnp.stack(dx), dz=jnp.stack(dz),
+    return PairForces(fx=-f_n * nx + f_t * nz, fz=-f_n * nz - f_t * nx, dx=bx, dz=bz,
                       partner=c.nbr, wall_fx=-f_t_w, wall_fz=f_n_w)

@@ -119,6 +119,7 @@ def _mixing_slope(ell, u, nu):
     return KAPPA * (1.0 - jnp.exp(-jnp.sqrt(jnp.abs(u) * ell / (R_C * nu))))
 
 
+@jax.jit  # called eagerly too (extend_column): one compiled scan per shape, not one per call
 def mixing_length(faces, u_faces, nu):
     """ℓ at the faces from (5.4) integrated upward with Heun's method, u given at the faces."""
     widths = jnp.diff(faces)
@@ -140,6 +141,7 @@ def velocity_gradient(tau, ell, nu, rho_f):
     return 2.0 * tau / (rho_f * (nu + jnp.sqrt(nu**2 + 4.0 * ell**2 * jnp.abs(tau) / rho_f)))
 
 
+@functools.partial(jax.jit, static_argnames="turbulence")  # eager callers: compiled once per shape
 def particle_free_profile(faces, tau, nu, rho_f, turbulence: bool = True):
     """Steady u at the faces over a smooth wall with τ_f = τ everywhere (MODEL.md 5.5, 5.6a):
     (u, ℓ) integrated together upward with the classical RK4 on the grid."""

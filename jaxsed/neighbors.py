@@ -138,23 +138,34 @@ def _table_xla(p: Particles, c: Contacts):
             largest_count.astype(jnp.int32))
 
 
-@jax.custom_jvp
-def _table_native(p: Particles, c: Contacts):
-    """`_table_xla` as the CPU custom call of `jaxsed/native/neighbor_table.cc`: the same
-    table slot for slot, from one sort and one pass over the grains. Derivatives (of the
-    carried springs; the table is integer): the XLA formulation's (custom JVP)."""
+def _native_table(p: Particles, old_nbr, old_xi, cell_height: float, skin: float, window: int,
+                  capacity: int):
+    """(table [capacity, N], springs carried from (old_nbr, old_xi), largest window, largest
+    count) by the CPU custom call of `jaxsed/native/neighbor_table.cc`: `build_table` and
+    `_remap_history`, slot for slot."""
     native.load()
     dtype = p.z.dtype
-    n, capacity = p.count, c.capacity
+    n = p.count
     call = jax.ffi.ffi_call(native.NEIGHBOR_TABLE[jnp.dtype(dtype).name],
                             (jax.ShapeDtypeStruct((capacity, n), jnp.int32),
                              jax.ShapeDtypeStruct((capacity, n), dtype),
                              jax.ShapeDtypeStruct((), jnp.int32),
                              jax.ShapeDtypeStruct((), jnp.int32)),
                             vmap_method="sequential")
-    return call(p.cell, p.x_local, p.z, p.diameter, p.fixed, c.nbr, c.xi.astype(dtype),
-                cell_height=float(c.cell_height), cell_width=float(p.cell_width),
-                skin=float(c.skin), window=int(c.window), n_cells=int(p.n_cells))
+    return call(p.cell, p.x_local, p.z, p.diameter, p.fixed, old_nbr, old_xi.astype(dtype),
+                cell_height=float(cell_height), cell_width=float(p.cell_width),
+                skin=float(skin), window=int(window), n_cells=int(p.n_cells))
+
+
+_native_table_jit = jax.jit(_native_table, static_argnums=(3, 4, 5, 6))
+
+
+@jax.custom_jvp
+def _table_native(p: Particles, c: Contacts):
+    """`_table_xla` as the CPU custom call of `jaxsed/native/neighbor_table.cc`: the same
+    table slot for slot, from one sort and one pass over the grains. Derivatives (of the
+    carried springs; the table is integer): the XLA formulation's (custom JVP)."""
+    return _native_table(p, c.nbr, c.xi, c.cell_height, c.skin, c.window, c.capacity)
 
 
 @_table_native.defjvp
@@ -190,33 +201,50 @@ def needs_rebuild(c: Contacts):
     return c.travel > 0.5 * c.skin
 
 
-def required_capacity(p: Particles, cell_height: float, skin: float) -> tuple[int, int]:
-    """(window, neighbours): the largest cell window and neighbour count of this configuration."""
+def required_capacity(p: Particles, cell_height: float, skin: float,
+                      kernel: str = "xla") -> tuple[int, int]:
+    """(window, neighbours): the largest cell window and neighbour count of this configuration.
+    `kernel` "native": one custom call (a window of N takes every candidate) instead of two XLA
+    programs, each compiled per shape and capacity (≈ 1.3 s apiece; 188 s of the test suite)."""
+    if kernel == "native":
+        empty = jnp.zeros((0, p.count), jnp.int32)
+        _, _, window, count = _native_table_jit(p, empty, empty.astype(p.z.dtype), cell_height,
+                                                skin, max(p.count, 1), 1)
+        return max(int(window), 1), int(count)
     window = max(int(_largest_window(p, cell_height)), 1)
     _, _, count = _build_table(p, cell_height, skin, window, 3 * window)
     return window, int(count)
 
 
 def new_contacts(p: Particles, cell_height: float, skin: float, safety: float,
-                 previous: Contacts | None = None, at_least: tuple[int, int] = (0, 0)) -> Contacts:
-    """Contacts sized for `p` with headroom `safety` (and at least `at_least` = (window, K)).
+                 previous: Contacts | None = None, at_least: tuple[int, int] = (0, 0),
+                 kernel: str = "xla") -> Contacts:
+    """Contacts sized for `p` with headroom `safety` (and at least `at_least` = (window, K)),
+    the table built by XLA or by the native call (`kernel`, as `Numerics.kernel` resolves).
 
     The springs of `previous` are carried over, so growing the buffers keeps the contact history.
     """
     n = p.count
-    window, count = required_capacity(p, cell_height, skin) if n else (0, 0)
+    window, count = required_capacity(p, cell_height, skin, kernel) if n else (0, 0)
     window = max(int(math.ceil(window * safety)) + 1, at_least[0])
     capacity = max(int(math.ceil(count * safety)) + 1, at_least[1])
-    if n:
-        nbr, _, _ = _build_table(p, cell_height, skin, window, capacity)
-    else:
+    xi = None
+    if not n:
         nbr = jnp.zeros((capacity, 0), jnp.int32)
+    elif kernel == "native":
+        old_nbr = jnp.zeros((0, n), jnp.int32) if previous is None else previous.nbr
+        old_xi = jnp.zeros((0, n), p.z.dtype) if previous is None else previous.xi
+        nbr, xi, _, _ = _native_table_jit(p, old_nbr, old_xi, cell_height, skin, window,
+                                          capacity)
+    else:
+        nbr, _, _ = _build_table(p, cell_height, skin, window, capacity)
     if previous is None:
         xi = jnp.zeros(nbr.shape, p.z.dtype)
         xi_wall = jnp.zeros((n,), p.z.dtype)
         n_rebuilds = jnp.zeros((), jnp.int32)
     else:
-        xi = _remap_history(previous.nbr, previous.xi, nbr, n)
+        if xi is None:
+            xi = _remap_history(previous.nbr, previous.xi, nbr, n)
         xi_wall, n_rebuilds = previous.xi_wall, previous.n_rebuilds
     return jax.jit(_contacts, static_argnums=(5, 6, 7))(p, nbr, xi, xi_wall, n_rebuilds, window,
                                                         cell_height, skin)

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from . import sharding
+from . import native, sharding
 from .contacts import contact_forces
 from .coupling import extend_column
 from .diagnostics import Profiles, ProfileSums, accumulate, new_sums, profiles
@@ -171,13 +171,14 @@ def grow_capacity(state: SimState, numerics: Numerics, code: int,
     c = state.contacts
     window, count = c.window, c.capacity
     if failed is not None:
-        window, count = required_capacity(failed.particles, c.cell_height, c.skin)
+        window, count = required_capacity(failed.particles, c.cell_height, c.skin,
+                                          native.resolve(numerics.kernel))
     at_least = (max(math.ceil(window * 1.5), c.window + 1) if code & ErrorCode.WINDOW_OVERFLOW
                 else c.window,
                 max(count + 2, c.capacity + 1) if code & ErrorCode.NEIGHBOR_OVERFLOW
                 else c.capacity)
     contacts = new_contacts(state.particles, c.cell_height, c.skin, numerics.capacity_safety,
-                            previous=c, at_least=at_least)
+                            previous=c, at_least=at_least, kernel=native.resolve(numerics.kernel))
     log.info("jaxsed: neighbour buffers grown from (window %d, slots %d) to (%d, %d); chunk re-run",
              c.window, c.capacity, contacts.window, contacts.capacity)
     return eqx.tree_at(lambda s: s.contacts, state, contacts)

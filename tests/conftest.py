@@ -7,6 +7,26 @@ import jaxsed as js
 BED_LENGTH = 40.0
 
 
+GROUPS = {
+    # the CLI's tiny run and sweep and the notebooks at smoke size have the same shapes: in one
+    # process each program is compiled once (the notebooks: 206 s in separate workers, 46 s
+    # after the CLI tests)
+    "test_cli.py": "tiny-run-shapes", "test_notebooks.py": "tiny-run-shapes",
+    # modules whose module-scoped fixtures or per-module caches (settled beds, relaxed columns,
+    # a spun-up bed: 20–35 s each) both workers built when their tests were spread over them
+    "test_native.py": "test_native", "test_diagnostics.py": "test_diagnostics",
+    "test_sweep.py": "test_sweep", "test_sensitivity.py": "test_sensitivity",
+}
+"""xdist groups (`--dist loadgroup`, pyproject.toml): the tests of a group run in one worker."""
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        group = GROUPS.get(item.path.name)
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
+
+
 @pytest.fixture(scope="session")
 def dry_bed():
     """A settled bed (float64, default layers and polydispersity) of length BED_LENGTH."""

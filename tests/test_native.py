@@ -41,8 +41,22 @@ XLA = js.Numerics(kernel="xla")
 
 
 def _stirred(bed, dtype="float64", **law):
-    """A dry L = 40 d bed shaken and run 150 steps: contacts sticking, sliding, opening."""
+    """(scene with `law`, numerics, state): a dry L = 40 d bed shaken and run 150 steps with the
+    default law, contacts sticking, sliding, opening. The stirring is done once per dtype for
+    the module (a law only changes how the kernels read the state, not what it holds)."""
     scene = js.Scene(fluid=False, length=BED_LENGTH, **law)
+    key = (id(bed), dtype)
+    if key not in _STIRRED:
+        _STIRRED[key] = _stir(bed, dtype)
+    numerics, state = _STIRRED[key]
+    return scene, numerics, state
+
+
+_STIRRED = {}
+
+
+def _stir(bed, dtype):
+    scene = js.Scene(fluid=False, length=BED_LENGTH)
     p = bed.particles
     rng = np.random.default_rng(3)
     mobile = ~np.asarray(p.fixed)
@@ -51,8 +65,8 @@ def _stirred(bed, dtype="float64", **law):
                               vx=np.where(mobile, rng.normal(0.0, 0.5, p.count), 0.0),
                               vz=np.where(mobile, rng.uniform(0.0, 1.0, p.count), 0.0),
                               diameter=np.asarray(p.diameter), fixed=np.asarray(p.fixed))
-    state, _, _ = trajectory(scene, numerics, state, 150)
-    return scene, numerics, state
+    state, _, _ = trajectory(scene, numerics.replace(kernel="native"), state, 150)
+    return numerics, state
 
 
 def _forces(scene, numerics, state, kernel):

@@ -84,25 +84,36 @@ def overlap_duration(zeta, clamped: bool = True):
 def damping_ratio(e, clamped: bool = True):
     """Damping ratio ζ whose binary collision has restitution `e` (0 < e ≤ 1); differentiable."""
     e = jnp.asarray(e)
-    log_e = jnp.log(e)
     if not clamped:
+        log_e = jnp.log(e)
         return -log_e / jnp.sqrt(jnp.pi**2 + log_e**2)
+    return _clamped_damping_ratio(e)
 
-    def log_restitution(log_zeta):
-        return jnp.log(restitution(jnp.exp(log_zeta), clamped=True))
 
-    # e(ζ) decreases monotonically from 1 (ζ = 0) to 0 (ζ → ∞): bisect in log ζ, then one Newton
-    # step whose derivative carries the implicit-function gradient d ζ / d e.
+@jax.custom_jvp
+def _clamped_damping_ratio(e):
+    """ζ(e) of the clamped law: e(ζ) decreases monotonically from 1 (ζ = 0) to 0 (ζ → ∞), so
+    bisect in log ζ (80 halvings of [1e-9, 1e6]: to the last bit). The derivative is the
+    implicit function's, dζ/de = 1/(de/dζ), traced only when differentiating: every chunk
+    program holds this function, and a Newton step carrying the gradient doubled its size
+    (compile 0.40 s alone)."""
+    log_e = jnp.log(e)
+
     def bisect(_, bounds):
         lo, hi = bounds
         mid = 0.5 * (lo + hi)
-        too_elastic = log_restitution(mid) > log_e
+        too_elastic = jnp.log(restitution(jnp.exp(mid), clamped=True)) > log_e
         return jnp.where(too_elastic, mid, lo), jnp.where(too_elastic, hi, mid)
 
     lo = jnp.full_like(log_e, math.log(1e-9))
     hi = jnp.full_like(log_e, math.log(1e6))
     lo, hi = jax.lax.fori_loop(0, 80, bisect, (lo, hi))
-    u = jax.lax.stop_gradient(0.5 * (lo + hi))
-    residual, slope = jax.jvp(log_restitution, (u,), (jnp.ones_like(u),))
-    u = u - (residual - log_e) / slope
-    return jnp.where(e >= 1.0, 0.0, jnp.exp(u))
+    return jnp.where(e >= 1.0, 0.0, jnp.exp(0.5 * (lo + hi)))
+
+
+@_clamped_damping_ratio.defjvp
+def _clamped_damping_ratio_jvp(primals, tangents):
+    (e,), (de,) = primals, tangents
+    zeta = _clamped_damping_ratio(e)
+    _, slope = jax.jvp(lambda z: restitution(z, clamped=True), (zeta,), (jnp.ones_like(zeta),))
+    return zeta, jnp.where(e >= 1.0, 0.0, de / slope)

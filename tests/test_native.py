@@ -277,6 +277,27 @@ def test_native_neighbor_table_equals_xla_table(dry_bed, dtype):
     assert np.count_nonzero(np.asarray(tables[0][1])) > 100  # springs followed their pairs
 
 
+def test_native_sizing_and_new_buffers_equal_xla_ones(dry_bed):
+    """`required_capacity` and `new_contacts` (fresh, and grown with the springs carried over)
+    by the native call equal XLA's: the same window and count, table and springs."""
+    scene, numerics, state = _stirred(dry_bed)
+    p, c = state.particles, state.contacts
+    lifted = np.array(p.z)
+    lifted[::9] += np.random.default_rng(6).uniform(0.0, 20.0, lifted[::9].size)
+    p = eqx.tree_at(lambda q: q.z, p, jnp.asarray(lifted))
+    sizes = [neighbors.required_capacity(p, c.cell_height, c.skin, kernel)
+             for kernel in ("xla", "native")]
+    assert sizes[0] == sizes[1] and sizes[0][1] > 3
+    for previous, at_least in ((None, (0, 0)), (c, (c.window + 2, c.capacity + 3))):
+        made = [neighbors.new_contacts(p, c.cell_height, c.skin, 1.3, previous, at_least, kernel)
+                for kernel in ("xla", "native")]
+        assert (made[0].window, made[0].capacity) == (made[1].window, made[1].capacity)
+        for name in ("nbr", "xi", "reach", "sqrt_m_red"):
+            np.testing.assert_array_equal(getattr(made[1], name), getattr(made[0], name),
+                                          err_msg=name)
+    assert np.count_nonzero(np.asarray(made[1].xi)) > 100  # the springs were carried over
+
+
 def _fluid_forces(scene, numerics, state, kernel, vx, vz):
     numerics = numerics.replace(kernel=kernel)
     dt = jnp.asarray(dt_of(scene, numerics, state), numerics.dtype)

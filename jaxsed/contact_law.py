@@ -95,8 +95,8 @@ def _clamped_damping_ratio(e):
     """ζ(e) of the clamped law: e(ζ) decreases monotonically from 1 (ζ = 0) to 0 (ζ → ∞), so
     bisect in log ζ (80 halvings of [1e-9, 1e6]: to the last bit). The derivative is the
     implicit function's, dζ/de = 1/(de/dζ), traced only when differentiating: every chunk
-    program holds this function, and a Newton step carrying the gradient doubled its size
-    (compile 0.40 s alone)."""
+    program holds this function, and a Newton step carrying the gradient made it 344 lines of
+    StableHLO instead of 109 (compiled alone: 0.40 s instead of 0.20 s)."""
     log_e = jnp.log(e)
 
     def bisect(_, bounds):

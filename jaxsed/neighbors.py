@@ -228,23 +228,22 @@ def new_contacts(p: Particles, cell_height: float, skin: float, safety: float,
     window, count = required_capacity(p, cell_height, skin, kernel) if n else (0, 0)
     window = max(int(math.ceil(window * safety)) + 1, at_least[0])
     capacity = max(int(math.ceil(count * safety)) + 1, at_least[1])
-    xi = None
+    # without `previous` the old table is empty and every spring starts at 0
+    old_nbr = jnp.zeros((0, n), jnp.int32) if previous is None else previous.nbr
+    old_xi = jnp.zeros((0, n), p.z.dtype) if previous is None else previous.xi
     if not n:
         nbr = jnp.zeros((capacity, 0), jnp.int32)
+        xi = jnp.zeros(nbr.shape, p.z.dtype)
     elif kernel == "native":
-        old_nbr = jnp.zeros((0, n), jnp.int32) if previous is None else previous.nbr
-        old_xi = jnp.zeros((0, n), p.z.dtype) if previous is None else previous.xi
         nbr, xi, _, _ = _native_table_jit(p, old_nbr, old_xi, cell_height, skin, window,
                                           capacity)
     else:
         nbr, _, _ = _build_table(p, cell_height, skin, window, capacity)
+        xi = _remap_history(old_nbr, old_xi, nbr, n)
     if previous is None:
-        xi = jnp.zeros(nbr.shape, p.z.dtype)
         xi_wall = jnp.zeros((n,), p.z.dtype)
         n_rebuilds = jnp.zeros((), jnp.int32)
     else:
-        if xi is None:
-            xi = _remap_history(previous.nbr, previous.xi, nbr, n)
         xi_wall, n_rebuilds = previous.xi_wall, previous.n_rebuilds
     return jax.jit(_contacts, static_argnums=(5, 6, 7))(p, nbr, xi, xi_wall, n_rebuilds, window,
                                                         cell_height, skin)

@@ -40,21 +40,30 @@ LAWS = {
 XLA = js.Numerics(kernel="xla")
 
 
+def _once_per_bed(build):
+    """`build(bed, *args)` computed once per (bed, args) for the module's tests: the set-ups (a
+    stirred bed, a relaxed column) are most of a test's time."""
+    done = {}
+
+    @functools.wraps(build)
+    def cached(bed, *args):
+        key = (id(bed), *args)
+        if key not in done:
+            done[key] = build(bed, *args)
+        return done[key]
+
+    return cached
+
+
 def _stirred(bed, dtype="float64", **law):
     """(scene with `law`, numerics, state): a dry L = 40 d bed shaken and run 150 steps with the
-    default law, contacts sticking, sliding, opening. The stirring is done once per dtype for
-    the module (a law only changes how the kernels read the state, not what it holds)."""
-    scene = js.Scene(fluid=False, length=BED_LENGTH, **law)
-    key = (id(bed), dtype)
-    if key not in _STIRRED:
-        _STIRRED[key] = _stir(bed, dtype)
-    numerics, state = _STIRRED[key]
-    return scene, numerics, state
+    default law, contacts sticking, sliding, opening. Stirred once per dtype (a law only changes
+    how the kernels read the state, not what it holds)."""
+    numerics, state = _stir(bed, dtype)
+    return js.Scene(fluid=False, length=BED_LENGTH, **law), numerics, state
 
 
-_STIRRED = {}
-
-
+@_once_per_bed
 def _stir(bed, dtype):
     scene = js.Scene(fluid=False, length=BED_LENGTH)
     p = bed.particles
@@ -316,20 +325,11 @@ def _lifted(dry_bed, dtype, stretch, added_mass=True):
     """(scene, numerics, state, vx, vz): a bed under a relaxed turbulent column, every 7th grain
     lifted to a random height up to the column's top, random velocities. Built once per
     (dtype, stretch) for the module's tests (the relaxation is most of a test's time)."""
-    scene, numerics, state, vx, vz = _lifted_bed(dry_bed, dtype, stretch)
+    scene, numerics, state, vx, vz = _build_lifted(dry_bed, dtype, stretch)
     return scene.replace(added_mass=added_mass), numerics, state, vx, vz
 
 
-_LIFTED = {}
-
-
-def _lifted_bed(dry_bed, dtype, stretch):
-    key = (id(dry_bed), dtype, stretch)
-    if key not in _LIFTED:
-        _LIFTED[key] = _build_lifted(dry_bed, dtype, stretch)
-    return _LIFTED[key]
-
-
+@_once_per_bed
 def _build_lifted(dry_bed, dtype, stretch):
     scene = js.presets.get("turbulent-bedload", length=BED_LENGTH)
     numerics = XLA.replace(dtype=dtype, fluid_stretch=stretch, fluid_height=12.0)

@@ -148,14 +148,16 @@ int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
   const T* __restrict__ radius = a.radius;
   const T* __restrict__ skw = a.sqrt_k_m_wall;
   const T* __restrict__ xw = a.xi_wall;
-  const bool* __restrict__ fixed = a.fixed;
+  // `fixed` read as bytes and the count in 32 bits: with bool loads, `&&` or a 64-bit count
+  // GCC leaves this loop scalar
+  const uint8_t* __restrict__ fixed = reinterpret_cast<const uint8_t*>(a.fixed);
   T* __restrict__ xwo = a.xi_wall_out;
-  int64_t wall_contacts = 0;
-#pragma GCC ivdep
+  int32_t wall_contacts = 0;
+#pragma omp simd reduction(+: wall_contacts)
   for (int64_t i = lo; i < hi; ++i) {
     const T r = radius[i];
     const T delta = r - zi[i];
-    const bool touching = !fixed[i] && delta > T(0);
+    const bool touching = (fixed[i] == 0) & (delta > T(0));
     T v_t = vxi[i];
     if constexpr (Rotation) v_t = v_t - spi[i];
     const T gamma = GammaConst ? zg : T(2) * zg * skw[i];
@@ -170,7 +172,7 @@ int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
     ov[i] = ov[i] > o ? ov[i] : o;
     wall_contacts += touching ? 1 : 0;
   }
-  return touching_slots + (wall_contacts << 32);
+  return touching_slots + (int64_t(wall_contacts) << 32);
 }
 
 template <typename T, bool Rotation, bool Clamp, bool Spring, bool GammaConst>

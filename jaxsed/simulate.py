@@ -169,16 +169,16 @@ def grow_capacity(state: SimState, numerics: Numerics, code: int,
     """`state` with neighbour buffers large enough for the configuration `failed` where the
     overflow `code` was raised (history kept), with one slot and 50 % window to spare."""
     c = state.contacts
+    kernel = native.resolve(numerics.kernel)
     window, count = c.window, c.capacity
     if failed is not None:
-        window, count = required_capacity(failed.particles, c.cell_height, c.skin,
-                                          native.resolve(numerics.kernel))
+        window, count = required_capacity(failed.particles, c.cell_height, c.skin, kernel)
     at_least = (max(math.ceil(window * 1.5), c.window + 1) if code & ErrorCode.WINDOW_OVERFLOW
                 else c.window,
                 max(count + 2, c.capacity + 1) if code & ErrorCode.NEIGHBOR_OVERFLOW
                 else c.capacity)
     contacts = new_contacts(state.particles, c.cell_height, c.skin, numerics.capacity_safety,
-                            previous=c, at_least=at_least, kernel=native.resolve(numerics.kernel))
+                            previous=c, at_least=at_least, kernel=kernel)
     log.info("jaxsed: neighbour buffers grown from (window %d, slots %d) to (%d, %d); chunk re-run",
              c.window, c.capacity, contacts.window, contacts.capacity)
     return eqx.tree_at(lambda s: s.contacts, state, contacts)

@@ -68,7 +68,7 @@ def _parser() -> argparse.ArgumentParser:
                           "checkpoint; ends with the same result as an uninterrupted run")
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--out", default=None, help="output folder (default runs/<time stamp>)")
-    run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _process_options(run)
     _sweep_parser(sub)
     return parser
 
@@ -106,7 +106,15 @@ def _sweep_parser(sub) -> None:
     sweep.add_argument("--save-every", type=float, default=1.0, help="sampling interval")
     sweep.add_argument("--dtype", default=None, help="float32 or float64 (default: the numerics preset's, float64 but for fast)")
     sweep.add_argument("--out", default=None, help="output folder (default sweeps/<time>)")
-    sweep.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _process_options(sweep)
+
+
+def _process_options(command) -> None:
+    command.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    command.add_argument("--no-compile-cache", action="store_true",
+                         help="compile every program afresh: by default compiled programs are "
+                              "kept in $JAX_COMPILATION_CACHE_DIR or ~/.cache/jaxsed/xla-<cpu> "
+                              "and a later run loads them (jaxsed.compile_cache)")
 
 
 PHYSICAL = ("d", "rho_p", "rho_f", "nu", "g", "u_star", "tau")
@@ -476,6 +484,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.dtype not in (None, "float32", "float64"):
         print(f"jaxsed: error: --dtype {args.dtype!r}: choose float32 or float64", file=sys.stderr)
         return 2
+    if not args.no_compile_cache:
+        from jaxsed import compile_cache
+
+        compile_cache.enable()
     devices = getattr(args, "numerics_devices", None)
     if devices is not None and devices > 1:  # host devices on CPU, before JAX starts
         from jaxsed.sharding import host_devices

@@ -89,14 +89,15 @@ def _compiler() -> str | None:
     return None
 
 
-def _cache_dir() -> Path:
+def cache_dir() -> Path:
+    """jaxsed's cache folder: $JAXSED_CACHE, else $XDG_CACHE_HOME/jaxsed or ~/.cache/jaxsed."""
     if os.environ.get("JAXSED_CACHE"):
         return Path(os.environ["JAXSED_CACHE"])
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "jaxsed"
 
 
-def _cpu_signature() -> str:
+def cpu_signature() -> str:
     """Model and feature flags of this CPU (the library is built with -march=native)."""
     try:
         lines = Path("/proc/cpuinfo").read_text().splitlines()
@@ -119,8 +120,8 @@ def build() -> Path:
     flags = FLAGS + (GCC_FLAGS if "Free Software Foundation" in version else ())
     texts = [(SOURCE_DIR / name).read_text() for name in SOURCES + HEADERS]
     key = hashlib.sha256("\0".join([*texts, " ".join(flags),
-                                    version, jaxlib.__version__, _cpu_signature()]).encode())
-    cache = _cache_dir()
+                                    version, jaxlib.__version__, cpu_signature()]).encode())
+    cache = cache_dir()
     target = cache / f"kernels-{key.hexdigest()[:16]}.so"
     if target.exists():
         return target

@@ -1,8 +1,24 @@
-"""Shared fixtures: one settled dry bed of L = 40 d that the fluid tests dress with a column."""
+"""Shared fixtures: one settled dry bed of L = 40 d that the fluid tests dress with a column;
+one compilation cache for the run."""
+
+import os
+import shutil
+import tempfile
 
 import pytest
 
 import jaxsed as js
+from jaxsed import compile_cache
+
+# One fresh persistent compilation cache per test run, shared by the xdist workers (spawned after
+# this module is imported in the controller, they inherit the variables) and by the processes the
+# tests start (the CLI's killed run, the split run, the two-device sweep): a program compiled
+# once in the run is loaded, not compiled, by any other process. Nothing is kept from an earlier
+# run (pytest_unconfigure removes the folder).
+if "JAXSED_TEST_COMPILE_CACHE" not in os.environ:
+    os.environ["JAXSED_TEST_COMPILE_CACHE"] = tempfile.mkdtemp(prefix="jaxsed-test-xla-")
+os.environ.update(compile_cache.environment(os.environ["JAXSED_TEST_COMPILE_CACHE"]))
+compile_cache.enable(os.environ["JAXSED_TEST_COMPILE_CACHE"])
 
 BED_LENGTH = 40.0
 
@@ -18,6 +34,11 @@ GROUPS = {
     "test_sweep.py": "test_sweep", "test_sensitivity.py": "test_sensitivity",
 }
 """xdist groups (`--dist loadgroup`, pyproject.toml): the tests of a group run in one worker."""
+
+
+def pytest_unconfigure(config):
+    if not hasattr(config, "workerinput"):  # the controller, or a run without workers
+        shutil.rmtree(os.environ["JAXSED_TEST_COMPILE_CACHE"], ignore_errors=True)
 
 
 def pytest_collection_modifyitems(items):

@@ -1,0 +1,49 @@
+"""The persistent compilation cache (jaxsed.compile_cache): a fresh process loads the programs
+another one compiled, native kernel calls included, and computes the same numbers."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from jaxsed import compile_cache
+
+RUN = """
+import json, jax, numpy as np
+import jaxsed as js
+events = []
+jax.monitoring.register_event_listener(lambda name, **kw: events.append(name))
+scene = js.Scene(fluid=False, length=6.0)
+state = js.init_particles(scene, x=np.arange(6.0) + 0.5, z=0.5 + 0.1 * np.arange(6.0),
+                          vx=np.linspace(-1.0, 1.0, 6), vz=np.zeros(6))
+sol = js.simulate(scene, state, 0.3, progress=False)
+print(json.dumps({"requests": events.count("/jax/compilation_cache/compile_requests_use_cache"),
+                  "hits": events.count("/jax/compilation_cache/cache_hits"),
+                  "z": np.asarray(sol.state.particles.z).tolist()}))
+"""
+
+
+def _run_fresh(folder):
+    env = {**os.environ, **compile_cache.environment(folder)}
+    done = subprocess.run([sys.executable, "-c", RUN], capture_output=True, text=True, env=env,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return json.loads(done.stdout.splitlines()[-1])
+
+
+def test_a_fresh_process_loads_the_programs_another_compiled(tmp_path):
+    first = _run_fresh(tmp_path / "xla")
+    entries = sorted(p.name for p in (tmp_path / "xla").glob("*-cache"))
+    second = _run_fresh(tmp_path / "xla")
+    # the first process compiles nearly all (a program it compiles twice is loaded the second time)
+    assert first["requests"] > 10 * first["hits"] and entries
+    assert second["hits"] == second["requests"] == first["requests"]
+    assert sorted(p.name for p in (tmp_path / "xla").glob("*-cache")) == entries
+    assert second["z"] == first["z"]  # bit for bit
+
+
+def test_max_bytes_out_of_range_is_named():
+    with pytest.raises(ValueError, match="max_bytes"):
+        compile_cache.environment("unused", max_bytes=1000)

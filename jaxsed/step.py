@@ -253,8 +253,14 @@ def _step_end_xla(k: StepConstants, p: Particles, half_kicked, res, bx, bz, top)
     bottom = jnp.sum(jnp.where(p.fixed, bx, -res.fx).astype(jnp.float64))
     return StepEnd(vx=vx, vz=vz, omega=omega_half + half * alpha, ax=ax, az=az, alpha=alpha,
                    raised=raised, culprit=culprit,
-                   speed2=jnp.max(vx_half * vx_half + vz_half * vz_half),
-                   overlap=jnp.max(res.overlap, initial=0.0), bottom=bottom)
+                   speed2=_max_skipping_nan(vx_half * vx_half + vz_half * vz_half),
+                   overlap=_max_skipping_nan(res.overlap), bottom=bottom)
+
+
+def _max_skipping_nan(values):
+    """max(0, the largest non-NaN value): a NaN raises NON_FINITE, and the maxima of the step
+    stay the same whatever order a reduction takes (as in native/step_end.cc)."""
+    return jnp.max(jnp.where(values > 0, values, 0), initial=0)
 
 
 @jax.custom_jvp

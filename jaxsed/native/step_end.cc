@@ -82,7 +82,9 @@ void Block(const Grains<T>& g, int64_t lo, int64_t hi, Partial<T>* out) {
   T* __restrict__ alpha = g.alpha;
   const T half = g.half;
   int32_t raised = 0;
-  T speed2 = T(0), deepest = T(0);  // maxima as comparisons: a NaN raises NON_FINITE instead
+  // maxima that skip a NaN (it raises NON_FINITE): the comparison is false for it, so the result
+  // is the largest of the other values whatever the order of the lanes
+  T speed2 = T(0), deepest = T(0);
   double bottom = 0.0;
 #pragma omp simd reduction(|: raised) reduction(max: speed2, deepest) reduction(+: bottom)
   for (int64_t i = lo; i < hi; ++i) {
@@ -98,8 +100,8 @@ void Block(const Grains<T>& g, int64_t lo, int64_t hi, Partial<T>* out) {
     raised |= CodeOf<T, CheckTop>(z[i], x_local[i], v_x, v_z, overlap[i], fixed[i], radius[i],
                                   g);
     const T s = vx_half[i] * vx_half[i] + vz_half[i] * vz_half[i];
-    speed2 = speed2 > s ? speed2 : s;
-    deepest = deepest > overlap[i] ? deepest : overlap[i];
+    speed2 = s > speed2 ? s : speed2;
+    deepest = overlap[i] > deepest ? overlap[i] : deepest;
     const T f = fixed[i] != 0 ? bx[i] : -fx[i];
     bottom += double(f);
   }

@@ -44,6 +44,17 @@ def test_a_fresh_process_loads_the_programs_another_compiled(tmp_path):
     assert second["z"] == first["z"]  # bit for bit
 
 
+def test_prune_deletes_the_least_recently_used_entries_first(tmp_path):
+    for age, name in enumerate("edcba"):  # a is the oldest
+        entry = tmp_path / f"{name}-cache"
+        entry.write_bytes(bytes(1000))
+        os.utime(entry, (1e9 - 1e5 * age, 1e9 - 1e5 * age))
+    (tmp_path / "notes.txt").write_bytes(bytes(5000))  # not an entry: left alone
+    assert compile_cache.prune(tmp_path, 2500) == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d-cache", "e-cache", "notes.txt"]
+    assert compile_cache.prune(tmp_path, 2500) == 0
+
+
 def test_max_bytes_out_of_range_is_named():
     with pytest.raises(ValueError, match="max_bytes"):
-        compile_cache.environment("unused", max_bytes=1000)
+        compile_cache.enable("unused", max_bytes=1000)

@@ -64,13 +64,15 @@ inline void PairLaw(T k_n, T k_t, T mu_c, T gtr, T dt, T delta, T delta_dot, T v
   *f_t_out = f_t;
 }
 
-constexpr int64_t kTile = 64;  // rows whose slot k is skipped together when all are empty
+constexpr int64_t kTile = 64;  // rows that skip their trailing empty slots together
 
-// Rows [lo, hi) (at most kTile) of every slot, then of the wall; returns the number of touching
-// slots plus 2^32 × the number of wall contacts. A slot
-// that is empty for every row of the tile is skipped (its springs set as the law would: 0, or
-// unchanged for viscous friction): the table is filled from slot 0, so the last slots of most
-// tiles are empty (≈ 25 % of the tile-slots of a bed).
+// Rows [lo, hi) (at most kTile), then their wall contacts; returns the number of touching
+// slots plus 2^32 × the number of wall contacts. The rows are the vector lanes and each row
+// runs through its slots with its sums in registers (slots outer and the sums in memory took
+// 6–12 % longer on the Zen 2 host; benchmarks/RESULTS.md); the slots after the last one filled
+// for some row of the tile are skipped (their springs set as the law would: 0, or unchanged for
+// viscous friction): the table is filled from slot 0, so most tiles end in empty slots (≈ 25 %
+// of the tile-slots of a bed). A row's slots are summed in slot order, as before and as XLA.
 template <typename T, bool Rotation, bool Clamp, bool Spring, bool GammaConst>
 int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
   const int64_t n = a.n;
@@ -93,36 +95,38 @@ int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
   T* __restrict__ ov = a.overlap;
   const T k_n = a.k_n, zg = a.zeta_or_gamma, k_t = a.k_t, mu_c = a.mu_c;
   const T gtr = a.gamma_t_ratio, dt = a.dt, cw = a.cell_width, sqrt_k = a.sqrt_k;
-  for (int64_t i = lo; i < hi; ++i) {
-    fx[i] = T(0);
-    fz[i] = T(0);
-    ft[i] = T(0);
-    ov[i] = T(0);
-  }
-  int64_t touching_slots = 0;
-  for (int64_t k = 0; k < a.capacity; ++k) {
-    const int32_t* __restrict__ nb = a.nbr + k * n;
-    const T* __restrict__ rc = a.reach + k * n;
-    const T* __restrict__ sm = a.sqrt_m_red + k * n;
-    const T* xk = a.xi + k * n;  // xi_out may alias xi (in place): same element read, then written
-    T* xo = a.xi_out + k * n;
+  // the slots up to the last one filled for some row of the tile
+  int64_t used = a.capacity;
+  for (; used > 0; --used) {
+    const int32_t* __restrict__ nb = a.nbr + (used - 1) * n;
     bool filled = false;
     for (int64_t i = lo; i < hi; ++i) filled |= nb[i] <= last;
-    if (!filled) {
-      for (int64_t i = lo; i < hi; ++i) xo[i] = Spring ? T(0) : xk[i];
-      continue;
-    }
-    int32_t count = 0;
-#pragma GCC ivdep
-    for (int64_t i = lo; i < hi; ++i) {
-      const int32_t j = nb[i] < last ? nb[i] : last;  // an empty slot (index N) has reach 0
+    if (filled) break;
+  }
+  for (int64_t k = used; k < a.capacity; ++k) {  // the others: springs as the law leaves them
+    const T* xk = a.xi + k * n;
+    T* xo = a.xi_out + k * n;
+    for (int64_t i = lo; i < hi; ++i) xo[i] = Spring ? T(0) : xk[i];
+  }
+  const int32_t* __restrict__ nbr = a.nbr;
+  const T* __restrict__ reach = a.reach;
+  const T* __restrict__ smr = a.sqrt_m_red;
+  const T* xin = a.xi;  // xi_out may alias xi (in place): same element read, then written
+  T* xout = a.xi_out;
+  int32_t count = 0;
+#pragma omp simd reduction(+: count)
+  for (int64_t i = lo; i < hi; ++i) {
+    T fxa = T(0), fza = T(0), fta = T(0), ova = T(0);
+    for (int64_t k = 0; k < used; ++k) {
+      const int64_t at = k * n + i;
+      const int32_t j = nbr[at] < last ? nbr[at] : last;  // an empty slot (index N) has reach 0
       int32_t dc = cj[j] - ci[i];                     // minimum image of the column offset
       dc = dc >= nc - half ? dc - nc : dc;
       dc = dc < -half ? dc + nc : dc;
       const T dx = T(dc) * cw + (xlj[j] - xli[i]);
       const T dz = zj[j] - zi[i];
       const T dist = std::sqrt(dx * dx + dz * dz);
-      const T delta = rc[i] - dist;
+      const T delta = reach[at] - dist;
       const bool touching = delta > T(0);
       const T inv_dist = T(1) / (touching ? dist : T(1));
       const T nx = dx * inv_dist, nz = dz * inv_dist;
@@ -130,20 +134,24 @@ int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
       T v_t = dvx * nz - dvz * nx;
       if constexpr (Rotation) v_t = v_t - (spi[i] + spj[j]);
       const T delta_dot = -(dvx * nx + dvz * nz);
-      const T gamma = GammaConst ? zg : T(2) * zg * (sqrt_k * sm[i]);
-      T f_n, f_t, x = xk[i];
+      const T gamma = GammaConst ? zg : T(2) * zg * (sqrt_k * smr[at]);
+      T f_n, f_t, x = xin[at];
       PairLaw<T, Clamp, Spring>(k_n, k_t, mu_c, gtr, dt, delta, delta_dot, v_t, gamma, touching,
                                 &f_n, &f_t, &x);
-      xo[i] = x;
-      fx[i] = fx[i] - f_n * nx + f_t * nz;
-      fz[i] = fz[i] - f_n * nz - f_t * nx;
-      ft[i] = ft[i] + f_t;
+      xout[at] = x;
+      fxa = fxa - f_n * nx + f_t * nz;
+      fza = fza - f_n * nz - f_t * nx;
+      fta = fta + f_t;
       const T o = touching ? delta : T(0);
-      ov[i] = ov[i] > o ? ov[i] : o;
+      ova = ova > o ? ova : o;
       count += touching ? 1 : 0;
     }
-    touching_slots += count;
+    fx[i] = fxa;
+    fz[i] = fza;
+    ft[i] = fta;
+    ov[i] = ova;
   }
+  int64_t touching_slots = count;
   // the bottom wall: partner at rest below, n = (0, −1), t = (−1, 0) (contacts._wall)
   const T* __restrict__ radius = a.radius;
   const T* __restrict__ skw = a.sqrt_k_m_wall;

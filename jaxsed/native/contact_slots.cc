@@ -16,6 +16,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <limits>
 
 #include "parallel.h"
 #include "xla/ffi/api/ffi.h"
@@ -128,7 +129,13 @@ int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
       const T dist = std::sqrt(dx * dx + dz * dz);
       const T delta = reach[at] - dist;
       const bool touching = delta > T(0);
-      const T inv_dist = T(1) / (touching ? dist : T(1));
+      // 1/dist for every slot, as XLA's 1/(touching ? dist : 1) for the touching ones: a slot
+      // that does not touch gets f_n = f_t = +0 and a spring of 0 whatever its n (the same
+      // signs of n, so the same signed zeros), and the select was a branch around the division,
+      // mispredicted along the row (−4 to −5 % per contact call on the Zen 2 host). The floor
+      // keeps n finite for an empty slot whose clamped partner is the grain itself (dist 0);
+      // only grains at one point, which XLA gives a NaN, differ.
+      const T inv_dist = T(1) / std::max(dist, std::numeric_limits<T>::min());
       const T nx = dx * inv_dist, nz = dz * inv_dist;
       const T dvx = vxj[j] - vxi[i], dvz = vzj[j] - vzi[i];
       T v_t = dvx * nz - dvz * nx;

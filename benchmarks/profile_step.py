@@ -33,6 +33,7 @@ def main():
     import jaxsed as js
     import jaxsed.step as step_module
     from jaxsed.contacts import ContactResult
+    from jaxsed.native import resolve
     from jaxsed.neighbors import rebuild
     from throughput import coupled_bed, settled_bed, shaken
 
@@ -89,9 +90,10 @@ def main():
     if args.case == "coupled":
         print(f"fluid forces share: {1 - fluid_free / full:.1%}")
 
-    build = jax.jit(lambda s: rebuild(s.particles, s.contacts)[0])
+    kernel = resolve(numerics.kernel)  # the table builder the run uses
+    build = jax.jit(lambda s: rebuild(s.particles, s.contacts, kernel=kernel)[0])
     best = best_of(build, 10)
-    print(f"{'one neighbour rebuild':44s} {best * 1e3:7.3f} ms  = {best / full:.2f} steps")
+    print(f"{'one neighbour rebuild (' + kernel + ')':44s} {best * 1e3:7.3f} ms  = {best / full:.2f} steps")
     if args.case == "coupled":
         def update(s):
             k = step_module.make_constants(arr, numerics, s.particles, dt)

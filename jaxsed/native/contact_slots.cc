@@ -9,8 +9,8 @@
 // pairs, each once, plus wall contacts): contacts._contact_forces_xla's ContactResult.
 //
 // Why a custom call: XLA's CPU backend evaluates the slot arithmetic once per consumer (five
-// loop fusions) with scalar gathers; this loop is vectorised by the compiler (AVX gathers) and
-// its rows are split over XLA's intra-op thread pool (benchmarks/RESULTS.md, "A native contact
+// loop fusions) with scalar gathers; this loop computes each slot once, keeps each row's sums in
+// registers and splits its rows over XLA's intra-op thread pool (benchmarks/RESULTS.md, "A native contact
 // kernel"). Built on first use by jaxsed/native.py; the XLA formulation stays the reference and
 // supplies the derivatives.
 #include <algorithm>
@@ -68,9 +68,11 @@ inline void PairLaw(T k_n, T k_t, T mu_c, T gtr, T dt, T delta, T delta_dot, T v
 constexpr int64_t kTile = 64;  // rows that skip their trailing empty slots together
 
 // Rows [lo, hi) (at most kTile), then their wall contacts; returns the number of touching
-// slots plus 2^32 × the number of wall contacts. The rows are the vector lanes and each row
-// runs through its slots with its sums in registers (slots outer and the sums in memory took
-// 6–12 % longer on the Zen 2 host; benchmarks/RESULTS.md); the slots after the last one filled
+// slots plus 2^32 × the number of wall contacts. Each row runs through its slots with its sums
+// in registers (slots outer and the sums in memory took 8–12 % longer on the Zen 2 host;
+// benchmarks/RESULTS.md); the rows' loop is `omp simd`, which GCC 12 vectorises for the
+// viscous-friction laws only (the spring laws stay scalar: vectorised with -fno-trapping-math
+// they ran 5–13 % slower on that host); the slots after the last one filled
 // for some row of the tile are skipped (their springs set as the law would: 0, or unchanged for
 // viscous friction): the table is filled from slot 0, so most tiles end in empty slots (≈ 25 %
 // of the tile-slots of a bed). A row's slots are summed in slot order, as before and as XLA.

@@ -43,15 +43,18 @@ def enable(path: str | os.PathLike | None = None, *, max_bytes: int = MAX_BYTES)
     `path` None: the folder already configured (`$JAX_COMPILATION_CACHE_DIR` or
     `jax.config`), else `default_dir()`. Programs of any compile time and size are kept (JAX's
     defaults keep only those over 1 s: the tiny run's fresh process then takes 13 s, not 7 s).
-    The folder is first trimmed to `max_bytes` (`prune`). Programs compiled before the call are
-    not kept. Returns the folder.
+    The folder is first trimmed to `max_bytes` (`prune`), unless it is one configured outside
+    this call (the user's, perhaps shared with other work: left as it is). Programs compiled
+    before the call are not kept. Returns the folder.
 
     Raises ValueError for a `max_bytes` below 1 MiB."""
     if max_bytes < 1 << 20:
         raise ValueError(f"max_bytes = {max_bytes}: choose at least 1 MiB (1048576)")
+    configured = path is None and jax.config.jax_compilation_cache_dir
     folder, values = _settings(path)
     folder.mkdir(parents=True, exist_ok=True)
-    prune(folder, max_bytes)
+    if not configured:
+        prune(folder, max_bytes)
     for name, value in values.items():
         jax.config.update(name, value)
     compilation_cache.reset_cache()  # JAX reads these settings at its first compilation

@@ -10,8 +10,8 @@
 //
 // Why a custom call: XLA's CPU backend evaluates the slot arithmetic once per consumer (five
 // loop fusions) with scalar gathers; this loop computes each slot once, keeps each row's sums in
-// registers and splits its rows over XLA's intra-op thread pool (benchmarks/RESULTS.md, "A native contact
-// kernel"). Built on first use by jaxsed/native.py; the XLA formulation stays the reference and
+// registers and splits its rows over XLA's intra-op thread pool (benchmarks/RESULTS.md, "Native
+// kernels"). Built on first use by jaxsed/native.py; the XLA formulation stays the reference and
 // supplies the derivatives.
 #include <algorithm>
 #include <cmath>
@@ -132,9 +132,9 @@ int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
       const T delta = reach[at] - dist;
       const bool touching = delta > T(0);
       // 1/dist for every slot, as XLA's 1/(touching ? dist : 1) for the touching ones: a slot
-      // that does not touch gets f_n = f_t = +0 and a spring of 0 whatever its n (the same
-      // signs of n, so the same signed zeros), and the select was a branch around the division,
-      // mispredicted along the row (−4 to −5 % per contact call on the Zen 2 host). The floor
+      // that does not touch gets f_n = f_t = +0 and the spring of an open contact whatever its
+      // n (the same signs of n, so the same signed zeros); the select was a branch around the
+      // division, mispredicted along the row (−4 to −5 % per contact call on the Zen 2 host). The floor
       // keeps n finite for an empty slot whose clamped partner is the grain itself (dist 0);
       // only grains at one point, which XLA gives a NaN, differ.
       const T inv_dist = T(1) / std::max(dist, std::numeric_limits<T>::min());

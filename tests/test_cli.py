@@ -42,6 +42,19 @@ def test_invalid_option_exits_nonzero_naming_it(tmp_path, capsys):
     assert "--dtype" in capsys.readouterr().err
 
 
+def test_compile_cache_is_enabled_unless_asked_not_to(tmp_path, monkeypatch, capsys):
+    from jaxsed import compile_cache
+
+    calls = []
+    monkeypatch.setattr(compile_cache, "enable", lambda *a, **k: calls.append(a))
+    bad = ["run", "--e", "1.5", "--out", str(tmp_path)]  # rejected before anything compiles
+    assert main(bad) == 2 and len(calls) == 1
+    assert main([*bad, "--no-compile-cache"]) == 2 and len(calls) == 1
+    assert main(["sweep", "--theta", "0.1", "--e", "1.5", "--no-compile-cache",
+                 "--out", str(tmp_path)]) == 2 and len(calls) == 1
+    capsys.readouterr()
+
+
 TINY = ["--length", "12", "--bed-layers", "3", "--spinup", "0.2", "--duration", "1.0",
         "--checkpoint-every", "0.25", "--save-every", "0.05", "--no-progress"]
 

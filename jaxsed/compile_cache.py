@@ -44,16 +44,19 @@ def enable(path: str | os.PathLike | None = None, *, max_bytes: int = MAX_BYTES)
     `jax.config`), else `default_dir()`. Programs of any compile time and size are kept (JAX's
     defaults keep only those over 1 s: the tiny run's fresh process then takes 13 s, not 7 s).
     The folder is first trimmed to `max_bytes` (`prune`), unless it is one configured outside
-    this call (the user's, perhaps shared with other work: left as it is). Programs compiled
-    before the call are not kept. Returns the folder.
+    this call: that one is the user's, perhaps shared with other work, and keeps its own bound
+    (`jax_compilation_cache_max_size`) and contents. Programs compiled before the call are not
+    kept. Returns the folder.
 
     Raises ValueError for a `max_bytes` below 1 MiB."""
     if max_bytes < 1 << 20:
         raise ValueError(f"max_bytes = {max_bytes}: choose at least 1 MiB (1048576)")
-    configured = path is None and jax.config.jax_compilation_cache_dir
+    configured = path is None and bool(jax.config.jax_compilation_cache_dir)
     folder, values = _settings(path)
     folder.mkdir(parents=True, exist_ok=True)
-    if not configured:
+    if configured:
+        del values["jax_compilation_cache_max_size"]
+    else:
         prune(folder, max_bytes)
     for name, value in values.items():
         jax.config.update(name, value)

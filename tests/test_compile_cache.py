@@ -55,6 +55,22 @@ def test_prune_deletes_the_least_recently_used_entries_first(tmp_path):
     assert compile_cache.prune(tmp_path, 2500) == 0
 
 
+def test_a_folder_the_user_configured_keeps_its_entries_and_its_bound(tmp_path):
+    """enable() in a process started with $JAX_COMPILATION_CACHE_DIR and JAX's own size bound:
+    that folder is used, nothing in it is deleted, and the bound stays."""
+    (tmp_path / "old-cache").write_bytes(bytes(2 << 20))
+    script = ("import jax\nfrom jaxsed import compile_cache\n"
+              "print(compile_cache.enable(max_bytes=1 << 20), "
+              "jax.config.jax_compilation_cache_max_size)")
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path),
+           "JAX_COMPILATION_CACHE_MAX_SIZE": str(5 << 30)}
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          env=env, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split() == [str(tmp_path), str(5 << 30)]
+    assert (tmp_path / "old-cache").exists()
+
+
 def test_max_bytes_out_of_range_is_named():
     with pytest.raises(ValueError, match="max_bytes"):
         compile_cache.enable("unused", max_bytes=1000)

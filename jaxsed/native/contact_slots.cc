@@ -70,12 +70,17 @@ constexpr int64_t kTile = 64;  // rows that skip their trailing empty slots toge
 // Rows [lo, hi) (at most kTile), then their wall contacts; returns the number of touching
 // slots plus 2^32 × the number of wall contacts. Each row runs through its slots with its sums
 // in registers (slots outer and the sums in memory took 9–11 % longer on the Zen 2 host in the
-// quieter of two runs, no longer in the other; benchmarks/RESULTS.md); the rows' loop is `omp simd`, which GCC 12 vectorises for the
-// viscous-friction laws only (the spring laws stay scalar: vectorised with -fno-trapping-math
-// they ran 5–13 % slower on that host); the slots after the last one filled
-// for some row of the tile are skipped (their springs set as the law would: 0, or unchanged for
-// viscous friction): the table is filled from slot 0, so most tiles end in empty slots (≈ 25 %
-// of the tile-slots of a bed). A row's slots are summed in slot order, as before and as XLA.
+// quieter of two runs, no longer in the other; benchmarks/RESULTS.md). The rows' loop is
+// `omp simd`, which GCC 12 vectorises for the viscous-friction laws only (the spring laws stay
+// scalar: vectorised with -fno-trapping-math they ran 5–13 % slower on that host). The slots
+// after the last one filled for some row of the tile are skipped (their springs set as the law
+// would: 0, or unchanged for viscous friction): the table is filled from slot 0, so most tiles
+// end in empty slots (≈ 25 % of the tile-slots of a bed). The spring laws, scalar, also skip
+// each empty slot and each slot whose grains do not touch: the slot's +0 forces leave the
+// sums, which start at +0 and never become −0, as they were, bit for bit, and its spring is 0.
+// Of the 5.9 slots per grain the tiles computed in the coupled bed, 4.6 are filled and 3.6
+// touch: −20 % per contact call on the Zen 2 host (benchmarks/RESULTS.md, session 15). A row's
+// slots are summed in slot order, as XLA does.
 template <typename T, bool Rotation, bool Clamp, bool Spring, bool GammaConst>
 int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
   const int64_t n = a.n;
@@ -122,6 +127,9 @@ int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
     T fxa = T(0), fza = T(0), fta = T(0), ova = T(0);
     for (int64_t k = 0; k < used; ++k) {
       const int64_t at = k * n + i;
+      if constexpr (Spring) {  // the scalar loop skips an empty slot (see above)
+        if (nbr[at] > last) { xout[at] = T(0); continue; }
+      }
       const int32_t j = nbr[at] < last ? nbr[at] : last;  // an empty slot (index N) has reach 0
       int32_t dc = cj[j] - ci[i];                     // minimum image of the column offset
       dc = dc >= nc - half ? dc - nc : dc;
@@ -131,6 +139,9 @@ int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
       const T dist = std::sqrt(dx * dx + dz * dz);
       const T delta = reach[at] - dist;
       const bool touching = delta > T(0);
+      if constexpr (Spring) {  // and a slot whose grains do not touch
+        if (!touching) { xout[at] = T(0); continue; }
+      }
       // 1/dist for every slot, as XLA's 1/(touching ? dist : 1) for the touching ones: a slot
       // that does not touch gets f_n = f_t = +0 and the spring of an open contact whatever its
       // n (the same signs of n, so the same signed zeros); the select was a branch around the

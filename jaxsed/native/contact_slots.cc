@@ -79,8 +79,9 @@ constexpr int64_t kTile = 64;  // rows that skip their trailing empty slots toge
 // each empty slot and each slot whose grains do not touch: the slot's +0 forces leave the
 // sums, which start at +0 and never become −0, as they were, bit for bit, and its spring is 0.
 // Of the 5.9 slots per grain the tiles computed in the coupled bed, 4.6 are filled and 3.6
-// touch: −20 % per contact call on the Zen 2 host (benchmarks/RESULTS.md, session 15). A row's
-// slots are summed in slot order, as XLA does.
+// touch: −20 % per contact call on the Zen 2 host; deciding "not touching" on |r_ij|², before
+// the square root, instead of on the overlap: −4 % per step more (benchmarks/RESULTS.md,
+// session 15). A row's slots are summed in slot order, as XLA does.
 template <typename T, bool Rotation, bool Clamp, bool Spring, bool GammaConst>
 int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
   const int64_t n = a.n;
@@ -136,12 +137,14 @@ int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
       dc = dc < -half ? dc + nc : dc;
       const T dx = T(dc) * cw + (xlj[j] - xli[i]);
       const T dz = zj[j] - zi[i];
-      const T dist = std::sqrt(dx * dx + dz * dz);
+      const T d2 = dx * dx + dz * dz;
+      if constexpr (Spring) {  // and a slot whose grains do not touch, decided before the root
+        const T r = reach[at];  // (a margin of 1e-3 keeps every slot with reach − |r_ij| > 0)
+        if (!(d2 < r * r * T(1.001))) { xout[at] = T(0); continue; }
+      }
+      const T dist = std::sqrt(d2);
       const T delta = reach[at] - dist;
       const bool touching = delta > T(0);
-      if constexpr (Spring) {  // and a slot whose grains do not touch
-        if (!touching) { xout[at] = T(0); continue; }
-      }
       // 1/dist for every slot, as XLA's 1/(touching ? dist : 1) for the touching ones: a slot
       // that does not touch gets f_n = f_t = +0 and the spring of an open contact whatever its
       // n (the same signs of n, so the same signed zeros); the select was a branch around the

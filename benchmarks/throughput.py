@@ -20,7 +20,8 @@ the fluid relaxed over them and 2 time units of spin-up, fluid updated every 10 
 update's share of the step time is measured by running the same chunk with the update switched
 off (fluid_every larger than the chunk: the grains still feel the frozen fluid every step), and
 the cost of the profile sampling (issue 4, every Numerics.profile_every steps) by the same chunk
-with it on.
+with it on. The four chunks run in interleaved rounds and each share is the median of the
+rounds' paired differences, so that the host's drift between minutes does not bias it.
 """
 
 from __future__ import annotations
@@ -142,53 +143,73 @@ def program_memory_mib(arr, numerics, state, n, dt, sums=None) -> float:
             + m.temp_size_in_bytes) / 2**20
 
 
-def _timed(arr, numerics, state, n, dt, repeats, sums=None):
-    """(median particle-steps/s, first-call seconds, rebuilds per run) of chunks from `state`
-    (with `sums`: the profiles sampled every Numerics.profile_every steps)."""
-    tic = time.perf_counter()
-    out, *_ = run_chunk(arr, numerics, state, n, dt, None, sums)
-    jax.block_until_ready(out)
-    first_call = time.perf_counter() - tic
-    rates = []
-    for _ in range(repeats):
-        tic = time.perf_counter()
-        out, *_ = run_chunk(arr, numerics, state, n, dt, None, sums)
+def _interleaved(variants: dict, state, n, repeats: int) -> dict:
+    """Seconds per chunk of each variant {name: (scene arrays, numerics, state, dt, sums)}, timed
+    in rounds that run every variant once (alternate rounds in reverse order), so that a drift
+    of the host's speed falls on all of them alike; a variant's first call (compilation
+    included) comes before the rounds. Returns {name: [seconds per round]}, the first calls
+    under "first_call" and the rebuilds of the first variant's chunk under "rebuilds"."""
+    def chunk(name):
+        arr, numerics, start, dt, sums = variants[name]
+        out, *_ = run_chunk(arr, numerics, start, n, dt, None, sums)
         jax.block_until_ready(out)
-        rates.append(state.particles.count * int(n) / (time.perf_counter() - tic))
         assert int(out.error) == 0, js.state.describe_error(int(out.error))
-    rebuilds = int(out.contacts.n_rebuilds) - int(state.contacts.n_rebuilds)
-    return statistics.median(rates), first_call, rebuilds
+        return out
+
+    first_call, seconds = {}, {name: [] for name in variants}
+    for name in variants:
+        tic = time.perf_counter()
+        out = chunk(name)
+        first_call[name] = time.perf_counter() - tic
+        if name == next(iter(variants)):
+            rebuilds = int(out.contacts.n_rebuilds) - int(state.contacts.n_rebuilds)
+    for r in range(repeats):
+        for name in (list(variants) if r % 2 == 0 else list(variants)[::-1]):
+            tic = time.perf_counter()
+            chunk(name)
+            seconds[name].append(time.perf_counter() - tic)
+    return dict(seconds, first_call=first_call, rebuilds=rebuilds)
 
 
 def measure_coupled(size: str, dtype: str, steps: int, repeats: int, devices: int = 1,
                     kernel: str = "auto") -> dict:
+    """The coupled bed's rate, and the shares of the step that go to the fluid update (the same
+    chunk with `fluid_every` beyond its end: the grains still feel the frozen fluid) and to the
+    fluid's forces (the dry scene on the same bed), each the median over the rounds of the
+    paired difference (`_interleaved`), and the cost of the profile sampling."""
     length, copies = SIZES[size]
     numerics = js.Numerics(dtype=dtype, fluid_every=10, devices=devices, kernel=kernel)
     dry_scene, scene, state, build = coupled_bed(size, dtype)
     dt = jnp.asarray(time_step(scene, numerics, float(jnp.min(state.particles.diameter))), dtype)
     n = jnp.asarray(steps, jnp.int32)
-    rate, first_call, rebuilds = _timed(scene_arrays(scene, dtype), numerics, state, n, dt,
-                                        repeats)
-    frozen = numerics.replace(fluid_every=steps + 1)
-    rate_frozen, _, _ = _timed(scene_arrays(scene, dtype), frozen, state, n, dt, repeats)
-    rate_dry, _, _ = _timed(scene_arrays(dry_scene.replace(length=length), dtype), numerics,
-                            eqx.tree_at(lambda s: s.fluid, state, None), n, dt, repeats)
-    rate_profiles, _, _ = _timed(scene_arrays(scene, dtype), numerics, state, n, dt, repeats,
-                                 new_sums(scene, numerics, state))
-    step, step_frozen, step_dry = 1 / rate, 1 / rate_frozen, 1 / rate_dry
+    arr = scene_arrays(scene, dtype)
+    t = _interleaved({
+        "coupled": (arr, numerics, state, dt, None),
+        "frozen": (arr, numerics.replace(fluid_every=steps + 1), state, dt, None),
+        "dry": (scene_arrays(dry_scene.replace(length=length), dtype), numerics,
+                eqx.tree_at(lambda s: s.fluid, state, None), dt, None),
+        "profiles": (arr, numerics, state, dt, new_sums(scene, numerics, state)),
+    }, state, n, repeats)
+    full, frozen, dry, profiles = (np.asarray(t[k]) for k in ("coupled", "frozen", "dry",
+                                                              "profiles"))
+    rates = state.particles.count * steps / full
+    rate = float(np.median(rates))
     return dict(size=size, dtype=dtype, devices=devices, case="coupled",
                 particles=state.particles.count, kernel=resolve(kernel),
-                program_memory_mib=program_memory_mib(scene_arrays(scene, dtype), numerics,
-                                                      state, n, dt),
+                program_memory_mib=program_memory_mib(arr, numerics, state, n, dt),
                 length=length, steps=steps, dt=float(dt), fluid_every=10,
                 fluid_cells=state.fluid.grid.n_cells, particle_steps_per_second=rate,
-                frozen_fluid_particle_steps_per_second=rate_frozen,
-                dry_particle_steps_per_second=rate_dry,
-                fluid_update_share=(step - step_frozen) / step,
-                fluid_forces_share=(step_frozen - step_dry) / step,
-                profiles_particle_steps_per_second=rate_profiles,
-                profiles_overhead=rate / rate_profiles - 1.0,
-                rebuilds_per_run=[rebuilds], compile_seconds=first_call - steps / rate,
+                all_rates=rates.tolist(),
+                frozen_fluid_particle_steps_per_second=float(
+                    np.median(state.particles.count * steps / frozen)),
+                dry_particle_steps_per_second=float(np.median(state.particles.count * steps / dry)),
+                fluid_update_share=float(np.median((full - frozen) / full)),
+                fluid_forces_share=float(np.median((frozen - dry) / full)),
+                profiles_particle_steps_per_second=float(
+                    np.median(state.particles.count * steps / profiles)),
+                profiles_overhead=float(np.median(profiles / full - 1.0)),
+                rebuilds_per_run=[t["rebuilds"]],
+                compile_seconds=t["first_call"]["coupled"] - float(np.median(full)),
                 bed_build_seconds=build, neighbour_slots=state.contacts.capacity,
                 window=state.contacts.window,
                 peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
@@ -254,8 +275,25 @@ def measure_batch(members: int, length: float, copies: int, dtype: str, steps: i
                 peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 
 
+def cpu_model() -> str:
+    """The CPU's model name with its family and model numbers (/proc/cpuinfo on Linux, where a
+    virtual machine may name only the vendor; `platform.processor()` elsewhere, often empty):
+    figures compare only on the same CPU."""
+    try:
+        fields = {}
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if not key.strip():
+                break  # the first processor's block is enough
+            fields.setdefault(key.strip(), value.strip())
+        return (f"{fields['model name']} (family {fields.get('cpu family', '?')}, "
+                f"model {fields.get('model', '?')})")
+    except (OSError, KeyError):
+        return platform.processor()
+
+
 def machine() -> dict:
-    return dict(platform=platform.platform(), processor=platform.processor(),
+    return dict(platform=platform.platform(), processor=platform.processor(), cpu=cpu_model(),
                 cpus=os.cpu_count(), python=platform.python_version(), jax=jax.__version__,
                 jaxlib=jax.lib.__version__ if hasattr(jax, "lib") else None,
                 jaxsed=js.__version__, device=str(jax.devices()[0]),

@@ -47,6 +47,8 @@ from jaxsed.batch import _batch_bagnold, _batch_profiles, _stack, member
 from jaxsed.bed import cast
 from jaxsed.scene import NUMERICS_PRESETS
 
+from throughput import machine  # noqa: E402  (benchmarks/ is the working directory's sibling)
+
 ROOT = Path(__file__).resolve().parent
 METRICS = ("mu_b", "Q", "M", "z_r")
 ABSOLUTE = {"z_r"}  # errors in d; the others relative to the reference
@@ -449,13 +451,6 @@ def table(out: dict) -> str:
                     f"{c['particle_steps_per_second']:.3g} | " + " | ".join(cells)
                     + f" | {notes} |")
     return head + "\n" + "\n".join(rows) + "\n"
-
-
-def machine() -> dict:
-    import platform
-    return dict(platform=platform.platform(), cpus=__import__("os").cpu_count(),
-                python=platform.python_version(), jax=jax.__version__, jaxsed=js.__version__,
-                device=str(jax.devices()[0]))
 
 
 def plot(out: dict, stem: str):

@@ -232,9 +232,9 @@ def _contact_forces_xla(cp: ContactParams, p: Particles, c: Contacts, radius, dt
 def _contact_forces_native(cp: ContactParams, p: Particles, c: Contacts, radius, dt,
                            q: Partners) -> ContactResult:
     """`_contact_forces_xla` as the CPU custom call of `jaxsed/native/contact_slots.cc` (same
-    law, same order of operations; vectorised and split over XLA's threads): the slot loop and
-    the wall contact of each grain in one pass. Its derivatives are those of the XLA
-    formulation (custom JVP), so `grad` and `jvp` see the same function."""
+    law, same order of operations, the slots that do not touch skipped; split over XLA's
+    threads): the slot loop and the wall contact of each grain in one pass. Its derivatives
+    are those of the XLA formulation (custom JVP), so `grad` and `jvp` see the same function."""
     native.load()
     dtype = p.z.dtype
     name = native.CONTACT_SLOTS[jnp.dtype(dtype).name]

@@ -9,10 +9,10 @@
 // pairs, each once, plus wall contacts): contacts._contact_forces_xla's ContactResult.
 //
 // Why a custom call: XLA's CPU backend evaluates the slot arithmetic once per consumer (five
-// loop fusions) with scalar gathers; this loop computes each slot once, keeps each row's sums in
-// registers and splits its rows over XLA's intra-op thread pool (benchmarks/RESULTS.md, "Native
-// kernels"). Built on first use by jaxsed/native.py; the XLA formulation stays the reference and
-// supplies the derivatives.
+// loop fusions) with scalar gathers; this loop computes each slot once (with the spring laws
+// only the slots that touch), keeps each row's sums in registers and splits its rows over XLA's
+// intra-op thread pool (benchmarks/RESULTS.md, "Native kernels"). Built on first use by
+// jaxsed/native.py; the XLA formulation stays the reference and supplies the derivatives.
 #include <algorithm>
 #include <cmath>
 #include <cstdint>

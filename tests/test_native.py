@@ -135,6 +135,41 @@ def test_native_forces_in_float32(dry_bed):
 
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_native_forces_at_the_edge_of_touching(dtype):
+    """Pairs of grains (d = 0.9 and 1.4: reach 1.15) whose centres are (reach ∓ ε) apart, ε from
+    1e-6 to 3e-2, with sliding velocities, spins and carried springs: the native kernel decides
+    "not touching" on |r_ij|² before the square root (contact_slots.cc), so a pair just inside
+    must still touch, with XLA's forces and springs, and one just outside must not."""
+    scene = js.Scene(fluid=False, length=BED_LENGTH)
+    numerics = XLA.replace(dtype=dtype)
+    eps = np.array([1e-6, 1e-5, 1e-4, 1e-3, 3e-2])
+    gaps = np.concatenate([-eps, eps])  # separation − reach: inside, then outside
+    diameter = np.tile([0.9, 1.4], gaps.size)
+    left = 2.0 + 3.5 * np.arange(gaps.size)
+    x = np.stack([left, left + 1.15 + gaps], axis=1).ravel()
+    rng = np.random.default_rng(5)
+    state = js.init_particles(scene, numerics, x=x, z=np.full(x.size, 5.0), diameter=diameter,
+                              vx=rng.normal(0.0, 0.3, x.size), vz=rng.normal(0.0, 0.3, x.size),
+                              omega=rng.normal(0.0, 1.0, x.size))
+    filled = np.asarray(state.contacts.nbr) < x.size
+    assert filled.sum() == 2 * gaps.size  # every pair is in the table, once in each row
+    xi = np.where(filled, rng.normal(0.0, 1e-3, filled.shape), 0.0)
+    state = eqx.tree_at(lambda s: s.contacts.xi, state, jnp.asarray(xi, state.contacts.xi.dtype))
+    a = _forces(scene, numerics, state, "xla")
+    b = _forces(scene, numerics, state, "native")
+    assert int(a.n_contacts) == eps.size and int(b.n_contacts) == eps.size
+    inside = np.repeat(gaps < 0, 2)
+    assert np.all(np.asarray(b.overlap)[inside] > 0)
+    assert np.all(np.asarray(b.overlap)[~inside] == 0)
+    assert np.all(np.asarray(b.xi)[:, ~inside] == 0)  # an open contact's spring is 0
+    assert np.all(np.asarray(b.xi)[filled & inside] != 0)
+    tol = 1e-12 if dtype == "float64" else 1e-5
+    for name in ("fx", "fz", "torque", "xi", "overlap"):
+        x_, y_ = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        np.testing.assert_allclose(y_, x_, rtol=0, atol=tol * np.max(np.abs(x_)), err_msg=name)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_native_step_end_equals_xla_step_end(dtype):
     """The final kick, the error bits with the first culprit, and the step's reductions of the
     native call against `_step_end_xla`: healthy, then with one grain of each error kind planted

@@ -143,12 +143,12 @@ def program_memory_mib(arr, numerics, state, n, dt, sums=None) -> float:
             + m.temp_size_in_bytes) / 2**20
 
 
-def _interleaved(variants: dict, state, n, repeats: int) -> dict:
+def _interleaved(variants: dict, state, n, repeats: int):
     """Seconds per chunk of each variant {name: (scene arrays, numerics, state, dt, sums)}, timed
     in rounds that run every variant once (alternate rounds in reverse order), so that a drift
     of the host's speed falls on all of them alike; a variant's first call (compilation
-    included) comes before the rounds. Returns {name: [seconds per round]}, the first calls
-    under "first_call" and the rebuilds of the first variant's chunk under "rebuilds"."""
+    included) comes before the rounds. Returns ({name: [seconds per round]}, {name: seconds of
+    its first call}, rebuilds in the first variant's chunk)."""
     def chunk(name):
         arr, numerics, start, dt, sums = variants[name]
         out, *_ = run_chunk(arr, numerics, start, n, dt, None, sums)
@@ -156,19 +156,19 @@ def _interleaved(variants: dict, state, n, repeats: int) -> dict:
         assert int(out.error) == 0, js.state.describe_error(int(out.error))
         return out
 
-    first_call, seconds = {}, {name: [] for name in variants}
+    first_call, seconds, outs = {}, {name: [] for name in variants}, {}
     for name in variants:
         tic = time.perf_counter()
-        out = chunk(name)
+        outs[name] = chunk(name)
         first_call[name] = time.perf_counter() - tic
-        if name == next(iter(variants)):
-            rebuilds = int(out.contacts.n_rebuilds) - int(state.contacts.n_rebuilds)
+    first = outs[next(iter(variants))]
+    rebuilds = int(first.contacts.n_rebuilds) - int(state.contacts.n_rebuilds)
     for r in range(repeats):
         for name in (list(variants) if r % 2 == 0 else list(variants)[::-1]):
             tic = time.perf_counter()
             chunk(name)
             seconds[name].append(time.perf_counter() - tic)
-    return dict(seconds, first_call=first_call, rebuilds=rebuilds)
+    return seconds, first_call, rebuilds
 
 
 def measure_coupled(size: str, dtype: str, steps: int, repeats: int, devices: int = 1,
@@ -183,7 +183,7 @@ def measure_coupled(size: str, dtype: str, steps: int, repeats: int, devices: in
     dt = jnp.asarray(time_step(scene, numerics, float(jnp.min(state.particles.diameter))), dtype)
     n = jnp.asarray(steps, jnp.int32)
     arr = scene_arrays(scene, dtype)
-    t = _interleaved({
+    t, first_call, rebuilds = _interleaved({
         "coupled": (arr, numerics, state, dt, None),
         "frozen": (arr, numerics.replace(fluid_every=steps + 1), state, dt, None),
         "dry": (scene_arrays(dry_scene.replace(length=length), dtype), numerics,
@@ -208,8 +208,8 @@ def measure_coupled(size: str, dtype: str, steps: int, repeats: int, devices: in
                 profiles_particle_steps_per_second=float(
                     np.median(state.particles.count * steps / profiles)),
                 profiles_overhead=float(np.median(profiles / full - 1.0)),
-                rebuilds_per_run=[t["rebuilds"]],
-                compile_seconds=t["first_call"]["coupled"] - float(np.median(full)),
+                rebuilds_per_run=[rebuilds],
+                compile_seconds=first_call["coupled"] - float(np.median(full)),
                 bed_build_seconds=build, neighbour_slots=state.contacts.capacity,
                 window=state.contacts.window,
                 peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)

@@ -51,12 +51,9 @@ def enable(path: str | os.PathLike | None = None, *, max_bytes: int = MAX_BYTES)
     Raises ValueError for a `max_bytes` below 1 MiB."""
     if max_bytes < 1 << 20:
         raise ValueError(f"max_bytes = {max_bytes}: choose at least 1 MiB (1048576)")
-    configured = path is None and bool(jax.config.jax_compilation_cache_dir)
-    folder, values = _settings(path)
+    folder, values, configured = _settings(path)
     folder.mkdir(parents=True, exist_ok=True)
-    if configured:
-        del values["jax_compilation_cache_max_size"]
-    else:
+    if not configured:
         prune(folder, max_bytes)
     for name, value in values.items():
         jax.config.update(name, value)
@@ -67,7 +64,7 @@ def enable(path: str | os.PathLike | None = None, *, max_bytes: int = MAX_BYTES)
 def environment(path: str | os.PathLike | None = None) -> dict[str, str]:
     """The environment variables that make a child process start with the cache `enable(path)`
     sets up here (JAX reads `JAX_<SETTING>` when it is imported); the child does not trim it."""
-    _, values = _settings(path)
+    _, values, _ = _settings(path)
     return {name.upper(): str(value) for name, value in values.items()}
 
 
@@ -92,14 +89,19 @@ def prune(folder: str | os.PathLike, max_bytes: int) -> int:
     return deleted
 
 
-def _settings(path) -> tuple[Path, dict[str, object]]:
+def _settings(path) -> tuple[Path, dict[str, object], bool]:
+    """(folder, JAX settings, whether the folder was configured outside jaxsed): a configured
+    folder keeps its own size bound, so the settings leave it out."""
+    configured = path is None and bool(jax.config.jax_compilation_cache_dir)
     if path is None:
         path = jax.config.jax_compilation_cache_dir or default_dir()
     folder = Path(path).expanduser()
-    return folder, {
+    values = {
         "jax_enable_compilation_cache": True,
         "jax_compilation_cache_dir": str(folder),
         "jax_persistent_cache_min_compile_time_secs": 0.0,
         "jax_persistent_cache_min_entry_size_bytes": -1,
-        "jax_compilation_cache_max_size": -1,  # no lock and scan at every write (see above)
     }
+    if not configured:
+        values["jax_compilation_cache_max_size"] = -1  # no lock and scan at every write (above)
+    return folder, values, configured

@@ -57,17 +57,20 @@ def test_prune_deletes_the_least_recently_used_entries_first(tmp_path):
 
 def test_a_folder_the_user_configured_keeps_its_entries_and_its_bound(tmp_path):
     """enable() in a process started with $JAX_COMPILATION_CACHE_DIR and JAX's own size bound:
-    that folder is used, nothing in it is deleted, and the bound stays."""
+    that folder is used, nothing in it is deleted, and the bound stays, also in the environment
+    given to a child process."""
     (tmp_path / "old-cache").write_bytes(bytes(2 << 20))
     script = ("import jax\nfrom jaxsed import compile_cache\n"
+              "child = compile_cache.environment()\n"
               "print(compile_cache.enable(max_bytes=1 << 20), "
-              "jax.config.jax_compilation_cache_max_size)")
+              "jax.config.jax_compilation_cache_max_size, "
+              "child['JAX_COMPILATION_CACHE_DIR'], 'JAX_COMPILATION_CACHE_MAX_SIZE' in child)")
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path),
            "JAX_COMPILATION_CACHE_MAX_SIZE": str(5 << 30)}
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                           env=env, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
-    assert done.stdout.split() == [str(tmp_path), str(5 << 30)]
+    assert done.stdout.split() == [str(tmp_path), str(5 << 30), str(tmp_path), "False"]
     assert (tmp_path / "old-cache").exists()
 
 

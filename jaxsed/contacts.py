@@ -76,6 +76,11 @@ def _pair_law(cp: ContactParams, dt, delta, delta_dot, v_t, xi, sqrt_k_m_red, to
         gamma = 2.0 * cp.zeta * sqrt_k_m_red
     else:
         gamma = cp.gamma_const
+    # a dashpot switched on between two steps: the kicks apply the force at t_{n+1} over
+    # [t_{n+½}, t_{n+3/2}], the contact began at t_{n+1} − δ/δ̇; scale the dashpot to the part of
+    # that span after the onset (second-order restitution, docs/model-notes.md 2)
+    onset = (delta > 0) & (delta < delta_dot * dt)
+    gamma = jnp.where(onset, gamma * (0.5 + delta / jnp.where(onset, delta_dot * dt, 1.0)), gamma)
     f_n = cp.k_n * delta + gamma * delta_dot
     if cp.clamp_normal:
         f_n = jnp.maximum(f_n, 0.0)

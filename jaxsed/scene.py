@@ -104,8 +104,10 @@ class Scene(eqx.Module):
     """Contact (Coulomb) friction coefficient (≥ 0)."""
     k_t_ratio: float = 2.0 / 7.0
     """Tangential over normal stiffness k_t/k_n of the Cundall–Strack spring (> 0)."""
-    gamma_t_ratio: float = 1.0
-    """Tangential damping over the pair's normal damping, γ_t/γ_n (≥ 0; both laws)."""
+    gamma_t_ratio: float = 2.0 / 7.0
+    """Tangential damping over the pair's normal damping, γ_t/γ_n (≥ 0; both laws). The default
+    2/7 gives a sticking contact's tangential oscillation (stiffness k_t = 2/7 k_n, contact-point
+    mass 2/7 m_red with rotation) the damping ratio ζ of the normal one (docs/model-notes.md 3)."""
     length: float = eqx.field(static=True, default=1181.0)
     """Periodic domain length L_x in d (paper: 1181)."""
     bed_layers: float = eqx.field(static=True, default=12.7)

@@ -63,10 +63,18 @@ def scene_arrays(scene: Scene, dtype) -> Scene:
     return jax.tree.map(lambda leaf: jnp.asarray(leaf, dtype), scene)
 
 
+DASHPOT_STEPS = 10.0
+"""Contact-time units per relaxation time 1/λ of the fastest dashpot mode (see `time_step`)."""
+
+
 def time_step(scene: Scene, numerics: Numerics, min_diameter: float) -> float:
     """Δt = t_c,min / dt_fraction (or Numerics.dt): t_c,min is the force-contact duration of the
     two smallest grains (MODEL.md 6) — π sqrt(m_red/k_n) for e → 1, shorter for strongly damped
-    clamped contacts (0.30 of it at e = 0.01, where the dashpot sets the time scale)."""
+    clamped contacts (0.30 of it at e = 0.01, where the dashpot sets the time scale) — and at most
+    DASHPOT_STEPS / λ, λ the relaxation rate of the pair's stiffest dashpot: γ_n/m_red normally,
+    (1/m_red + Σ R²/I) γ_t = 3.5 γ_t/m_red for the tangential one with rotation. The explicit
+    dashpot is unstable in a packing once λ Δt ≳ 0.5 (docs/model-notes.md 1: with γ_t = γ_n an
+    e = 0.01 bed never settled at Δt = t_c/50, λ Δt = 0.64)."""
     if numerics.dt is not None:
         return float(numerics.dt)
     k_n = numerics.stiffness * MEAN_MASS
@@ -75,7 +83,10 @@ def time_step(scene: Scene, numerics: Numerics, min_diameter: float) -> float:
         zeta = DURAN_DAMPING / (2.0 * math.sqrt(k_n * m_red))
     else:
         zeta = float(damping_ratio(float(scene.e), scene.clamp_normal))
-    t_c = min(math.pi, float(force_duration(zeta, scene.clamp_normal))) * math.sqrt(m_red / k_n)
+    tangential = float(scene.gamma_t_ratio) * (3.5 if scene.rotation else 1.0)
+    rate = 2.0 * zeta * max(1.0, tangential)  # λ in units ω0 = sqrt(k_n/m_red)
+    t_c = min(math.pi, float(force_duration(zeta, scene.clamp_normal)),
+              DASHPOT_STEPS / max(rate, 1e-300)) * math.sqrt(m_red / k_n)
     dt = t_c / numerics.dt_fraction
     if scene.fluid:
         dt = min(dt, 0.1 * drag_time(scene, min_diameter))

@@ -78,3 +78,23 @@ def test_float32_bed_at_rest_stays_at_rest_along_1181_d():
     near = np.sqrt(speed2[mobile & (x < 200)].mean())
     assert far < 1.5 * near and near < 1.5 * far
     assert far < 1e-2
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("e", [0.01, 0.05])
+@pytest.mark.parametrize("s, Ga", [(2.65, 20.0), (1.1, 0.1), (2000.0, 5.0)])
+def test_init_builds_strongly_damped_beds(s, Ga, e, dtype):
+    """`js.init` itself at e = 0.01 and 0.05 (not a bed of another e switched afterwards): with
+    γ_t = γ_n the explicit tangential dashpot was unstable in the packing and no e = 0.01 bed
+    settled (docs/model-notes.md 1, 3). The bed is at rest, dense and under its relaxed fluid."""
+    scene = js.Scene(s=s, Ga=Ga, e=e, theta=0.1, length=20.0)
+    numerics = js.Numerics(dtype=dtype)
+    state = js.init(scene, numerics, seed=1)
+    p = state.particles
+    sol = js.simulate(scene.replace(theta=0.0), state, 0.5, numerics, average=0)
+    assert sol.samples["kinetic_energy"][-1] < 10 * SETTLED_KINETIC_ENERGY
+    z, phi = volume_fraction(state, scene.length, dz=0.05)
+    z, phi = np.asarray(z), np.asarray(phi)
+    interior = (z > 2.0) & (z < 0.75 * float(np.max(np.asarray(p.z))))
+    assert 0.54 < phi[interior].mean() < 0.61
+    assert float(np.max(np.asarray(state.fluid.u))) > 0  # the column over the bed is flowing

@@ -179,3 +179,28 @@ def test_static_friction_survives_neighbour_rebuilds():
     end, tr, _ = trajectory(scene, numerics, state, 4000, every=100)
     assert int(end.contacts.n_rebuilds) - before > 200
     assert abs(tr["x"][-1, 1] - x3) < 1e-3
+
+
+def _head_on(e, numerics, offset):
+    """Free head-on pair (d 1.0 and 0.8) at relative speed 1.2, gravity off: measured e."""
+    scene = js.Scene(fluid=False, gravity=False, length=50.0, e=e, mu_c=0.0)
+    state = js.init_particles(scene, numerics, x=[10.0, 10.91 + offset], z=[10.0, 10.0],
+                              vx=[0.6, -0.6], diameter=[1.0, 0.8])
+    n = int(0.2 / dt_of(scene, numerics, state))
+    _, tr, _ = trajectory(scene, numerics, state, n, every=n)
+    return (tr["vx"][-1, 1] - tr["vx"][-1, 0]) / 1.2
+
+
+@pytest.mark.parametrize("e", [0.01, 0.05, 0.3, 0.9])
+def test_single_collision_restitution_at_every_phase(e):
+    """Each single collision (not the average over phases): within 1 % of e under the
+    "accurate" preset and within 0.01 at the default step, whatever the phase at which the
+    contact starts within a step. Without the dashpot's onset correction (contacts._pair_law)
+    the accurate preset is off by 2.7 % at e = 0.05 and 4.4 % at e = 0.01."""
+    for numerics, tolerance in ((js.Numerics.preset("accurate"), 0.01 * e),
+                                (js.Numerics(), 0.01)):
+        dt = dt_of(js.Scene(fluid=False, gravity=False, length=50.0, e=e), numerics,
+                   js.init_particles(js.Scene(fluid=False, length=50.0), numerics, x=[1.0],
+                                     z=[5.0], diameter=[0.8]))
+        measured = [_head_on(e, numerics, 1.2 * dt * k / 5) for k in range(5)]
+        assert max(abs(m - e) for m in measured) < tolerance, measured

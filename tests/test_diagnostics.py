@@ -123,9 +123,10 @@ def test_bin_size_must_divide():
 
 @pytest.fixture(scope="module")
 def transport(dry_bed):
-    """Turbulent bedload (Θ = 0.1) on L = 40 d: 5 time units of spin-up after a kick, then 15
-    averaged. Returns (scene, solution)."""
-    scene = js.presets.get("turbulent-bedload", theta=0.1, length=BED_LENGTH)
+    """Turbulent bedload (Θ = 0.2, well above the threshold: at Θ = 0.1 this short bed's
+    transport can die) on L = 40 d: 5 time units of spin-up after a kick, then 15 averaged.
+    Returns (scene, solution)."""
+    scene = js.presets.get("turbulent-bedload", theta=0.2, length=BED_LENGTH)
     state = with_fluid(scene, NUM, dry_bed, bed_surface(dry_bed, scene.length), relax=True)
     state = kick(state, fraction=0.05, speed=1.0, seed=0)
     sol = js.simulate(scene, state, 5.0, NUM, average=0)

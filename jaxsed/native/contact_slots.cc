@@ -44,6 +44,9 @@ struct Slots {
 template <typename T, bool Clamp, bool Spring>
 inline void PairLaw(T k_n, T k_t, T mu_c, T gtr, T dt, T delta, T delta_dot, T v_t, T gamma,
                     bool touching, T* f_n_out, T* f_t_out, T* xi) {
+  // a dashpot switched on between two steps acts over the part of the kicks' span after the
+  // contact's onset (contacts._pair_law)
+  if (delta > T(0) && delta < delta_dot * dt) gamma *= T(0.5) + delta / (delta_dot * dt);
   T f_n = k_n * delta + gamma * delta_dot;
   if constexpr (Clamp) f_n = f_n > T(0) ? f_n : T(0);
   f_n = touching ? f_n : T(0);

@@ -57,14 +57,17 @@ def _as_1d(name: str, value, n: int | None, default: float | None = None) -> np.
 
 def init_particles(scene: Scene, numerics: Numerics | None = None, x=None, z=None, vx=None,
                    vz=None, omega=None, diameter=None, fixed=None, seed: int = 0,
-                   fluid_surface: float | None = None,
+                   fluid_surface: float | str | None = "auto",
                    grid_diameter: float | None = None) -> SimState:
     """A `SimState` from explicit particles (any count, zero included; no bed is built).
 
     Arrays are 1-D of equal length (in d, sqrt(g̃ d), sqrt(g̃/d)); velocities and ω default to 0,
     diameters to 1, `fixed` (glued) to False. x is wrapped into [0, length).
-    With `scene.fluid` the column starts at rest, or, given `fluid_surface`, with u = 0 below it
-    and the particle-free profile of τ = Θ over a smooth wall at that height above it.
+    With `scene.fluid` the column starts with u = 0 below `fluid_surface` and the particle-free
+    steady profile of τ = Θ over a smooth wall at that height above it (MODEL.md 2.2): "auto"
+    (default) puts it at the top of the highest glued grain, or at the wall z = 0 without glued
+    grains; None starts the column at rest (it then takes hundreds of time units to become
+    turbulent near the wall: docs/model-notes.md 12).
     The neighbour grid is sized for the largest diameter, or for `grid_diameter` when given (a
     batch of beds shares one grid: `sweep`).
     """
@@ -111,6 +114,15 @@ def init_particles(scene: Scene, numerics: Numerics | None = None, x=None, z=Non
                      error_time=jnp.full((), jnp.nan, jnp.float64),
                      max_overlap=jnp.zeros((), dtype), bottom_impulse=jnp.zeros((), jnp.float64))
     if scene.fluid:
+        if isinstance(fluid_surface, str):
+            if fluid_surface != "auto":
+                raise ValueError(f"init_particles: fluid_surface = {fluid_surface!r} is invalid: "
+                                 "allowed are 'auto', None (at rest) or a height >= 0")
+            fluid_surface = float(np.max(z[fixed] + 0.5 * diameter[fixed])) if fixed.any() else 0.0
+        elif fluid_surface is not None and not (math.isfinite(fluid_surface)
+                                                and fluid_surface >= 0):
+            raise ValueError(f"init_particles: fluid_surface = {fluid_surface!r} is invalid: "
+                             "allowed are 'auto', None (at rest) or a height >= 0")
         return with_fluid(scene, numerics, state, fluid_surface)
     return with_accelerations(scene, numerics, state)
 

@@ -1,6 +1,8 @@
 """Grains in the fluid column (MODEL.md 4, 5): settling, added mass, the log profile over a static
 bed, the pure column, and the grid that grows when a grain reaches its top."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -50,8 +52,9 @@ def test_pure_column_relaxes_to_the_laminar_profile():
     (viscous limit) within 1e-3 near the wall, and τ_f = Θ at every face."""
     scene = js.Scene(s=2.65, Ga=0.1, theta=0.2, turbulence=False, length=10.0)
     numerics = js.Numerics(fluid_height=20.0, fluid_dz=0.1)
-    state = js.init_particles(scene, numerics)
+    state = js.init_particles(scene, numerics, fluid_surface=None)
     assert state.fluid.grid.top == pytest.approx(20.0, abs=2.0)
+    assert not np.any(np.asarray(state.fluid.u))
     sol = js.simulate(scene, state, 400.0, numerics, average=0)
     z, u = js.fluid_profile(sol.state)
     laminar = 0.2 * z / (scene.rho_f * scene.nu)
@@ -198,3 +201,20 @@ def test_momentum_of_grains_and_fluid_balances_the_stress_on_the_bottom(dry_bed)
           f"τLΔt {driving:.3f}")
     assert transmitted == pytest.approx(driving, rel=0.25)  # most of τ reaches the bottom
     assert change == pytest.approx(driving - transmitted, abs=0.01 * driving)
+
+
+def test_a_column_without_grains_starts_on_the_law_of_the_wall():
+    """`init_particles` with Θ > 0 and no `fluid_surface`: the column starts on the
+    particle-free profile over the wall and stays on it (from rest it is still laminar near the
+    wall after 400 time units: u⁺ = 1.9 at z⁺ = 5); u⁺(z⁺) of MODEL.md 5.6(a) within 1 %."""
+    from test_fluid import TABLE
+
+    scene = js.Scene(s=2.65, Ga=12.0, theta=1.0, length=10.0)
+    numerics = js.Numerics()
+    sol = js.simulate(scene, js.init_particles(scene, numerics), 20.0, numerics, average=0)
+    z, u = js.fluid_profile(sol.state)
+    u_star = math.sqrt(float(scene.theta) / float(scene.rho_f))
+    z_plus, u_plus = z * u_star / float(scene.nu), u / u_star
+    for zp in (2, 5, 10, 30, 100, 300):
+        assert np.interp(zp, z_plus, u_plus) == pytest.approx(TABLE[zp], rel=0.01), zp
+    assert np.allclose(np.asarray(sol.state.fluid.tau), 1.0, rtol=1e-3)

@@ -18,6 +18,7 @@ from .diagnostics import BagnoldInterface, Profiles, ProfileSums, bagnold, profi
 from .scene import Numerics, Scene  # noqa: E402
 from .simulate import SimulationError, Solution, simulate  # noqa: E402
 from .state import Contacts, ErrorCode, Particles, SimState  # noqa: E402
+from .steady import SteadyCriteria, SteadyRun, SteadyVerdict, run_to_steady  # noqa: E402
 from .batch import SweepResult, sweep  # noqa: E402
 from .threshold import ThresholdFit, threshold  # noqa: E402
 from .sensitivity import Sensitivity, sensitivity  # noqa: E402
@@ -39,4 +40,5 @@ __all__ = ["Scene", "Numerics", "presets", "plot", "init", "init_particles", "si
            "SimulationError", "SimState", "fluid_profile", "profiles", "bagnold", "Profiles",
            "ProfileSums", "BagnoldInterface", "save_checkpoint", "load_checkpoint", "Particles",
            "Contacts", "ErrorCode", "sweep", "SweepResult", "threshold", "ThresholdFit",
-           "sensitivity", "Sensitivity"]
+           "sensitivity", "Sensitivity", "run_to_steady", "SteadyCriteria", "SteadyRun",
+           "SteadyVerdict"]

@@ -30,12 +30,20 @@ from .scene import Numerics, Scene
 from .state import ErrorCode, SimState, describe_error
 from .step import kinetic_energy, make_constants, run_steps, scene_arrays, time_step
 
-__all__ = ["simulate", "Solution", "SimulationError", "run_chunk", "chunk"]
+__all__ = ["simulate", "Solution", "SimulationError", "TransportWatch", "run_chunk", "chunk",
+           "DEAD_KINETIC_ENERGY", "DEAD_Q"]
 
 log = logging.getLogger("jaxsed")
 
 SAMPLE_FIELDS = ("t", "Q", "kinetic_energy", "max_overlap", "n_contacts", "n_rebuilds",
-                 "bottom_impulse")
+                 "bottom_impulse", "fluid_momentum")
+
+DEAD_KINETIC_ENERGY = 1e-5
+"""Kinetic energy per mobile grain (m̄ g̃ d) below which transport counts as stopped. A grain
+in transport alone carries ≈ 1 m̄ g̃ d (hops at ≈ √(g̃ d)): even one mover among 10⁴ grains is
+above it; a dead bed ends at 1e-8 (docs/model-notes.md 18)."""
+DEAD_Q = 1e-3
+"""|Q| (ρ_p d √(g̃ d)) below which transport counts as stopped (with DEAD_KINETIC_ENERGY)."""
 
 
 class SimulationError(RuntimeError):
@@ -62,8 +70,10 @@ class Solution:
     samples: dict[str, np.ndarray]
     """Time series, one entry per save: t, Q (ρ_p d sqrt(g̃ d)), kinetic_energy (per mobile particle,
     in m̄ g̃ d), max_overlap (largest since the previous sample, in d), n_contacts, n_rebuilds,
-    bottom_impulse (SimState.bottom_impulse) and bottom_stress (its rate per bed length over the
-    interval since the previous sample, in ρ_p g̃ d: Θ in a steady state)."""
+    bottom_impulse (SimState.bottom_impulse), fluid_momentum (∫ ρ_f u_x dz over the column,
+    per unit bed area; 0 without fluid), bottom_stress (the bottom impulse's rate per bed length
+    over the interval since the previous sample, in ρ_p g̃ d: Θ in a steady state) and dead
+    (1 from the time transport died on, see `died_at`)."""
     status: int
     """ErrorCode bits of the final state; 0 = completed."""
     n_steps: int
@@ -71,6 +81,11 @@ class Solution:
     wall_time: float
     """Seconds spent in the run, compilation included."""
     particle_steps_per_second: float
+    died_at: float | None = None
+    """Time at which transport died (`simulate(dead_after=…)`): the kinetic energy per grain
+    fell below DEAD_KINETIC_ENERGY and |Q| below DEAD_Q for good. The run stopped
+    `dead_after` later, its status has ErrorCode.TRANSPORT_DIED, and nothing after `died_at`
+    was averaged. None: alive, or not watched."""
     profiles: Profiles | None = None
     """Time-averaged `Profiles` on 0.05 d bins (None when nothing was averaged)."""
     sums: ProfileSums | None = None
@@ -140,10 +155,16 @@ def _sample(k, scene: Scene, state: SimState) -> dict:
         n_contacts = contact_forces(k.contact, p, state.contacts, k.radius, k.dt).n_contacts
     else:
         n_contacts = jnp.zeros((), jnp.int32)
+    if state.fluid is None:
+        fluid_momentum = jnp.zeros((), jnp.float64)
+    else:
+        h = jnp.asarray(np.diff(state.fluid.grid.faces), jnp.float64)
+        fluid_momentum = scene.rho_f * jnp.sum(state.fluid.u.astype(jnp.float64) * h)
     return dict(t=state.t, Q=jnp.sum(jnp.where(mobile, p.mass * p.vx, 0.0)) / scene.length,
                 kinetic_energy=kinetic_energy(p) / (n_mobile * jnp.pi / 6.0),
                 max_overlap=state.max_overlap, n_contacts=n_contacts,
-                n_rebuilds=state.contacts.n_rebuilds, bottom_impulse=state.bottom_impulse)
+                n_rebuilds=state.contacts.n_rebuilds, bottom_impulse=state.bottom_impulse,
+                fluid_momentum=fluid_momentum)
 
 
 def _check_state(state: SimState, numerics: Numerics):
@@ -212,7 +233,8 @@ def run_checked(scene_arr: Scene, numerics: Numerics, state: SimState, n: int, d
 def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics | None = None,
              save_every: float | None = None, progress: bool | None = None,
              throw: bool = True, average: float | None = None,
-             sums: ProfileSums | None = None) -> Solution:
+             sums: ProfileSums | None = None,
+             dead_after: "float | TransportWatch | None" = None) -> Solution:
     """Integrate `state` for `duration` (in sqrt(d/g̃)), sampling every `save_every`.
 
     The profiles are time-averaged over the last `average` time units (None = the whole run,
@@ -220,6 +242,12 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
     (bins of 0.05 d) and, as raw sums, in `Solution.sums`; pass `sums` to continue an average.
     Raises `SimulationError` on instability unless ``throw=False``; grows the neighbour buffers
     and re-runs the chunk by itself on overflow. `progress` None shows a bar on a terminal.
+
+    With `dead_after` (a time, e.g. a few hop times) the run watches for transport death: when
+    every sample over `dead_after` has kinetic energy per grain < DEAD_KINETIC_ENERGY and
+    |Q| < DEAD_Q, it stops with ErrorCode.TRANSPORT_DIED in `status` (not raised),
+    `Solution.died_at` set to the last live sample's time, and the profiles averaged up to then.
+    A `TransportWatch` instead of a time carries the watch over consecutive calls.
     """
     numerics = Numerics() if numerics is None else numerics
     _check_state(state, numerics)
@@ -229,6 +257,8 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
         raise ValueError(f"save_every = {save_every!r} is invalid: allowed is save_every > 0")
     if average is not None and not (math.isfinite(average) and average >= 0):
         raise ValueError(f"average = {average!r} is invalid: allowed is None or average >= 0")
+    if dead_after is not None and not isinstance(dead_after, TransportWatch):
+        dead_after = TransportWatch(dead_after)
     if scene.fluid and state.fluid is None:
         raise ValueError("Scene.fluid = True but the state has no fluid column: build the state "
                          "with js.init / js.init_particles from a scene with fluid=True")
@@ -250,6 +280,9 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
     average_from = n_total - averaged  # a chunk boundary falls here
     samples, code, done = [], 0, 0
     t0, impulse0 = jax.device_get((state.t, state.bottom_impulse))
+    watch = dead_after if p.count else None
+    if watch is not None:
+        watch.start(float(t0))
     start = time.perf_counter()
     with bar:
         while done < n_total:
@@ -257,12 +290,16 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
             if done < average_from:
                 n = min(n, average_from - done)
             tic = time.perf_counter()
+            before = sums
             state, sample, sums, code = run_checked(scene_arr, numerics, state, n, dt,
                                                     sums=sums, sampling=done >= average_from)
             samples.append(jax.device_get(sample))
             if code:
                 break
             done += n
+            if watch is not None and watch.dead(samples[-1], before):
+                sums = watch.sums
+                break
             bar.update(n * dt)
             bar.set_postfix_str(f"{p.count * n / (time.perf_counter() - tic):.3g} particle-steps/s")
     wall = time.perf_counter() - start
@@ -271,8 +308,15 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
     elapsed = np.diff(np.concatenate([[float(t0)], stacked["t"]]))
     stacked["bottom_stress"] = (stacked["bottom_impulse"] - previous) / np.where(
         elapsed > 0, elapsed, np.nan) / scene.length
+    died_at = None if watch is None or watch.died_at is None else watch.died_at
+    stacked["dead"] = (np.zeros_like(stacked["t"]) if died_at is None
+                       else (stacked["t"] > died_at).astype(np.float64))
     if code and throw:
         raise SimulationError.from_state(state)
+    if died_at is not None:
+        code |= ErrorCode.TRANSPORT_DIED
+        log.info("jaxsed: transport died at t = %.4g (stopped at t = %.4g)", died_at,
+                 float(stacked["t"][-1]))
     prof = None
     if sums is not None and float(sums.n_samples) > 0:
         try:  # MODEL.md 7.1's 0.05 d when the base bins divide it, else the base bins
@@ -281,5 +325,41 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
             prof = profiles(sums, scene_arr, None)
     return Solution(state=state, samples=stacked, status=code, n_steps=done, dt=dt,
                     wall_time=wall, particle_steps_per_second=p.count * done / max(wall, 1e-12),
-                    profiles=prof, sums=sums)
+                    died_at=died_at, profiles=prof, sums=sums)
+
+
+class TransportWatch:
+    """Host-side watch for transport death over the samples of a run (`simulate(dead_after=)`):
+    remembers the last live sample's time and the profile sums before the chunk that followed
+    it, so that a death excludes its dead span from the average. One watch passed to
+    consecutive `simulate` calls sees a death that spans them (the sums it restores are then
+    those of the call where the quiet span began: the caller drops later windows itself)."""
+
+    def __init__(self, dead_after: float):
+        if not (math.isfinite(dead_after) and dead_after > 0):
+            raise ValueError(f"dead_after = {dead_after!r} is invalid: allowed is None or a "
+                             f"time > 0")
+        self.dead_after, self.last_live, self.sums, self.died_at = dead_after, None, None, None
+        self.quiet = False
+
+    def start(self, t0: float):
+        """A call begins at t0 (the first call's start counts as live)."""
+        if self.last_live is None:
+            self.last_live = t0
+
+    def dead(self, sample: dict, sums_before) -> bool:
+        """Feed the sample that ends a chunk (with the sums before the chunk); True once dead."""
+        t = float(sample["t"])
+        still = (float(sample["kinetic_energy"]) < DEAD_KINETIC_ENERGY
+                 and abs(float(sample["Q"])) < DEAD_Q)
+        if not still:
+            self.quiet = False
+            self.last_live = t
+            return False
+        if not self.quiet:
+            self.quiet, self.sums = True, sums_before
+        if t - self.last_live >= self.dead_after:
+            self.died_at = self.last_live
+            return True
+        return False
 

@@ -33,6 +33,10 @@ class ErrorCode:
     FLUID_TOP = 32
     """A particle reached the top of the fluid grid."""
 
+    TRANSPORT_DIED = 64
+    """Not an error: transport stopped for good (`simulate(dead_after=…)`, `Solution.died_at`);
+    only ever set in `Solution.status`, never in `SimState.error`."""
+
     CAPACITY = NEIGHBOR_OVERFLOW | WINDOW_OVERFLOW | FLUID_TOP
     """Bits the driver repairs by itself: grow the buffers / the fluid grid, re-run the chunk."""
 
@@ -48,6 +52,8 @@ _ERROR_TEXT = {
                            "the stiffness or the step; raise Numerics.stiffness or dt_fraction"),
     ErrorCode.FLUID_TOP: "a particle reached the top of the fluid grid (grown and retried "
                          "automatically)",
+    ErrorCode.TRANSPORT_DIED: "transport died: the bed came to rest (not an error; the run "
+                              "stopped and the dead span was not averaged)",
 }
 
 

@@ -1,0 +1,372 @@
+"""Steady transport: spin a run up until it is statistically steady, prove it, then average the
+Bagnold fields with error bars (`js.run_to_steady`).
+
+A run is steady (docs/model-notes.md 18) when, over the last `SteadyCriteria.windows` windows of
+`SteadyCriteria.window` time units each,
+
+(a) the mean stress reaching the bottom (bottom impulse over the span / (L · span)) is Θ within
+    `stress_tol` — the column carries the imposed stress down to the bed;
+(b) the window means of Q, of the transported mass M (the Bagnold M of each window's own profile
+    sums) and of the fluid's momentum ∫ ρ_f u dz show no linear trend beyond their noise: the
+    fitted slope times the span is within the Student-t 95 % bound of its standard error (from
+    the residuals), and within `drift_tol` of the quantity's mean, for each of them;
+(c) transport is alive (no `simulate(dead_after=…)` death).
+
+Spin-up uses a light fluid (Numerics.fluid_inertia × `spinup_inertia`: the column reaches a new
+steady state ~1/spinup_inertia times sooner, model notes 12), the averaged phase the numerics
+given. The averaged phase runs in windows whose sums are kept apart; after it, the integrated
+autocorrelation time τ_Q of the Q samples is measured and consecutive windows are merged into
+batches of at least BATCH_CORRELATION_TIMES · τ_Q; the standard error of each Bagnold field is
+the batch means' standard deviation / sqrt(batches).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+
+import jax
+import numpy as np
+
+from .diagnostics import BagnoldInterface, ProfileSums, bagnold, profiles
+from .scene import Numerics, Scene
+from .simulate import Solution, TransportWatch, simulate
+from .state import SimState
+
+__all__ = ["SteadyCriteria", "SteadyVerdict", "SteadyRun", "run_to_steady", "steady_verdict",
+           "correlation_time", "batch_stderr", "merge_sums", "BATCH_CORRELATION_TIMES"]
+
+log = logging.getLogger("jaxsed")
+
+BATCH_CORRELATION_TIMES = 4.0
+"""A batch of the error bars spans at least this many integrated correlation times of Q."""
+
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
+"""Two-sided 95 % Student-t quantiles for 1 … 10 degrees of freedom."""
+
+
+def _t975(dof: int) -> float:
+    if dof < 1:
+        return math.inf
+    return _T975[dof - 1] if dof <= len(_T975) else 1.96 + 2.4 / dof
+
+
+@dataclasses.dataclass(frozen=True)
+class SteadyCriteria:
+    """When `run_to_steady` calls a run steady (module docstring) and how long it may try."""
+
+    window: float = 5.0
+    """Time units per window (one Q, M, momentum mean each; also the batch granularity)."""
+    windows: int = 6
+    """Windows the trend test and the stress criterion span (≥ 3)."""
+    stress_tol: float = 0.02
+    """Allowed |⟨bottom stress⟩/Θ − 1| over the span."""
+    drift_tol: float = 0.2
+    """Allowed |slope · span| / |mean| of Q, M and the fluid momentum (besides the noise test)."""
+    max_time: float = 400.0
+    """Spin-up time after which `run_to_steady` gives up and reports 'not steady'."""
+    dead_after: float = 5.0
+    """Time with the bed at rest after which transport counts as dead (a few hop times)."""
+
+    def __post_init__(self):
+        checks = (("window", self.window > 0, "window > 0"),
+                  ("windows", isinstance(self.windows, int) and self.windows >= 3,
+                   "an integer >= 3"),
+                  ("stress_tol", 0 < self.stress_tol < 1, "0 < stress_tol < 1"),
+                  ("drift_tol", self.drift_tol > 0, "drift_tol > 0"),
+                  ("max_time", self.max_time >= 0, "max_time >= 0"),
+                  ("dead_after", self.dead_after > 0, "dead_after > 0"))
+        for name, ok, allowed in checks:
+            if not ok:
+                raise ValueError(f"SteadyCriteria.{name} = {getattr(self, name)!r} is invalid: "
+                                 f"allowed is {allowed}")
+
+    @property
+    def span(self) -> float:
+        return self.window * self.windows
+
+
+@dataclasses.dataclass
+class Window:
+    """One window of a run: its time span, the means the criteria test, and its profile sums."""
+
+    t0: float
+    t1: float
+    Q: float
+    M: float
+    fluid_momentum: float
+    bottom_impulse: float
+    """Impulse reaching the bottom during the window (per bed length: divide by the duration)."""
+    sums: ProfileSums | None
+
+    @property
+    def bottom_stress(self) -> float:
+        return self.bottom_impulse / (self.t1 - self.t0)
+
+
+@dataclasses.dataclass
+class SteadyVerdict:
+    """Whether a run is steady, and the values of every criterion (module docstring)."""
+
+    reached: bool
+    time: float | None
+    """Start of the span over which the criteria first held (None: not reached)."""
+    checked_at: float
+    """End of the last span tested."""
+    bottom_stress_ratio: float
+    """⟨bottom stress⟩ / Θ over the last span tested."""
+    trends: dict
+    """{Q, M, fluid_momentum: {mean, drift (slope · span), drift_bound (95 % noise bound)}}."""
+    died_at: float | None
+    reason: str
+    """'steady', or what failed."""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _trend(t: np.ndarray, y: np.ndarray, span: float) -> dict:
+    """Least-squares slope of y(t) × span and its 95 % bound from the residuals."""
+    t = t - t.mean()
+    slope = float(np.dot(t, y - y.mean()) / np.dot(t, t))
+    resid = y - y.mean() - slope * t
+    dof = len(y) - 2
+    stderr = math.sqrt(float(np.dot(resid, resid)) / max(dof, 1) / float(np.dot(t, t)))
+    return dict(mean=float(y.mean()), drift=slope * span, drift_bound=_t975(dof) * stderr * span)
+
+
+def steady_verdict(windows: list[Window], theta: float, criteria: SteadyCriteria,
+                   died_at: float | None = None) -> SteadyVerdict:
+    """The verdict on the last `criteria.windows` of `windows` (module docstring)."""
+    checked = windows[-1].t1 if windows else math.nan
+    if died_at is not None:
+        return SteadyVerdict(False, None, checked, math.nan, {}, died_at,
+                             f"transport died at t = {died_at:.4g}")
+    if len(windows) < criteria.windows:
+        return SteadyVerdict(False, None, checked, math.nan, {}, None,
+                             f"{len(windows)} of {criteria.windows} windows run")
+    last = windows[-criteria.windows:]
+    span = last[-1].t1 - last[0].t0
+    ratio = sum(w.bottom_impulse for w in last) / span / theta if theta > 0 else math.nan
+    mid = np.asarray([0.5 * (w.t0 + w.t1) for w in last])
+    trends = {name: _trend(mid, np.asarray([getattr(w, name) for w in last], float), span)
+              for name in ("Q", "M", "fluid_momentum")}
+    failed = []
+    if not abs(ratio - 1.0) <= criteria.stress_tol:
+        failed.append(f"bottom stress {ratio:.4f} Θ (allowed 1 ± {criteria.stress_tol:g})")
+    for name, tr in trends.items():
+        if not abs(tr["drift"]) <= tr["drift_bound"]:
+            failed.append(f"{name} drifts by {tr['drift']:.3g} over {span:g} (noise bound "
+                          f"{tr['drift_bound']:.3g})")
+        elif not abs(tr["drift"]) <= criteria.drift_tol * abs(tr["mean"]):
+            failed.append(f"{name} drifts by {tr['drift']:.3g} over {span:g} "
+                          f"(> {criteria.drift_tol:g} × its mean {tr['mean']:.3g})")
+    reached = not failed
+    return SteadyVerdict(reached, last[0].t0 if reached else None, checked, ratio, trends, None,
+                         "steady" if reached else "; ".join(failed))
+
+
+def merge_sums(parts) -> ProfileSums | None:
+    """The sums of consecutive windows as one (ProfileSums are plain sums on a shared grid)."""
+    parts = [p for p in parts if p is not None]
+    if not parts:
+        return None
+    total = parts[0]
+    for part in parts[1:]:
+        total = jax.tree.map(lambda a, b: a + b, total, part)
+    return total
+
+
+def correlation_time(values: np.ndarray, spacing: float) -> float:
+    """Integrated autocorrelation time of a series sampled every `spacing`: spacing · (1/2 +
+    Σ_k ρ_k), the sum cut at the first k where ρ_k < 0 (initial-positive-sequence window)."""
+    x = np.asarray(values, float) - np.mean(values)
+    n = len(x)
+    if n < 4 or not np.any(x):
+        return math.nan
+    var = float(np.dot(x, x)) / n
+    total = 0.5
+    for k in range(1, n // 2):
+        rho = float(np.dot(x[:-k], x[k:])) / (n - k) / var
+        if rho < 0:
+            break
+        total += rho
+    return spacing * total
+
+
+def batch_stderr(values: np.ndarray) -> float:
+    """Standard error of the mean of independent batch means (nan with fewer than 2)."""
+    values = np.asarray(values, float)
+    if len(values) < 2:
+        return math.nan
+    return float(np.std(values, ddof=1) / math.sqrt(len(values)))
+
+
+@dataclasses.dataclass
+class SteadyRun:
+    """What `run_to_steady` returns."""
+
+    state: SimState
+    """Final state."""
+    verdict: SteadyVerdict
+    """The spin-up's verdict (reached or why not)."""
+    averaged_verdict: SteadyVerdict | None
+    """The criteria tested over the averaged phase itself (None when nothing was averaged)."""
+    bagnold: BagnoldInterface | None
+    """Bagnold fields of the whole averaged phase."""
+    bagnold_stderr: dict
+    """Standard error of every Bagnold field from the batch means (same keys as `bagnold`)."""
+    batches: int
+    batch_length: float
+    correlation_time: float
+    """Integrated autocorrelation time of Q over the averaged phase."""
+    samples: dict[str, np.ndarray]
+    """Time series of the whole run (`Solution.samples` fields, plus phase: 0 spin-up,
+    1 averaged)."""
+    sums: ProfileSums | None
+    spinup_time: float
+    averaged_time: float
+    died_at: float | None
+    wall_time: float
+    particle_steps_per_second: float
+
+    @property
+    def steady(self) -> bool:
+        """Reached by the spin-up, held over the averaged phase, and alive."""
+        return bool(self.verdict.reached and self.died_at is None and (
+            self.averaged_verdict is None or self.averaged_verdict.reached))
+
+    def profiles(self, scene: Scene, dz: float | None = 0.05):
+        return None if self.sums is None else profiles(self.sums, scene, dz)
+
+    def summary(self) -> dict:
+        """JSON-ready: {"steady": {...}, "bagnold": {...}, "bagnold_stderr": {...}, ...}."""
+        fields = list(BagnoldInterface.__dataclass_fields__)
+        return dict(
+            steady=dict(reached=self.steady, spinup_reached=self.verdict.reached,
+                        time=self.verdict.time, spinup_time=self.spinup_time,
+                        reason=self.verdict.reason, criteria=self.verdict.to_dict(),
+                        averaged=(None if self.averaged_verdict is None
+                                  else self.averaged_verdict.to_dict()),
+                        died_at=self.died_at),
+            bagnold=(None if self.bagnold is None
+                     else {f: float(getattr(self.bagnold, f)) for f in fields}),
+            bagnold_stderr=self.bagnold_stderr, batches=self.batches,
+            batch_length=self.batch_length, correlation_time_Q=self.correlation_time,
+            averaged_time=self.averaged_time)
+
+
+def _window(scene: Scene, sol: Solution, t0: float, impulse0: float) -> Window:
+    s = sol.samples
+    M = math.nan
+    if sol.profiles is not None:
+        M = float(bagnold(sol.profiles, scene).M)
+    return Window(t0=t0, t1=float(s["t"][-1]), Q=float(np.mean(s["Q"])), M=M,
+                  fluid_momentum=float(np.mean(s["fluid_momentum"])),
+                  bottom_impulse=(float(s["bottom_impulse"][-1]) - impulse0) / scene.length,
+                  sums=sol.sums)
+
+
+def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = None, *,
+                  average: float = 50.0, criteria: SteadyCriteria | None = None,
+                  spinup_inertia: float = 0.01, average_inertia: float = 1.0,
+                  save_every: float = 0.5,
+                  progress: bool | None = None, on_window=None) -> SteadyRun:
+    """Spin `state` up (light fluid) until `steady_verdict` holds or `criteria.max_time` has
+    passed, then (when steady) average for `average` time units with `numerics`, in windows
+    whose sums give the batch-mean error bars (module docstring). Transport death stops the run
+    at once (`SteadyRun.died_at`). `on_window(phase, window, verdict)` is called after every
+    window (a progress line, a checkpoint). Does not raise when not steady: read `.steady` and
+    `.verdict.reason`."""
+    import time
+
+    numerics = Numerics() if numerics is None else numerics
+    criteria = SteadyCriteria() if criteria is None else criteria
+    if not (math.isfinite(average) and average >= 0):
+        raise ValueError(f"average = {average!r} is invalid: allowed is a time >= 0")
+    for name, value in (("spinup_inertia", spinup_inertia), ("average_inertia", average_inertia)):
+        if not 0 < value <= 1:
+            raise ValueError(f"{name} = {value!r} is invalid: allowed is 0 < {name} <= 1")
+    if not scene.fluid or float(scene.theta) <= 0:
+        raise ValueError("run_to_steady: needs a fluid-driven scene (Scene.fluid and theta > 0)")
+    light = numerics.replace(fluid_inertia=numerics.fluid_inertia * spinup_inertia)
+    averaging = numerics.replace(fluid_inertia=numerics.fluid_inertia * average_inertia)
+    tic = time.perf_counter()
+    steps = 0
+    series: list[dict] = []
+    watch = TransportWatch(criteria.dead_after)
+
+    def run(nums, length, averaged, phase):
+        nonlocal state, steps
+        t0, impulse0 = (float(v) for v in jax.device_get((state.t, state.bottom_impulse)))
+        sol = simulate(scene, state, length, nums, save_every=save_every, progress=progress,
+                       average=length, dead_after=watch)
+        state = sol.state
+        steps += sol.n_steps * state.particles.count
+        series.append({**sol.samples, "phase": np.full(len(sol.samples["t"]), phase, float)})
+        return _window(scene, sol, t0, impulse0), sol.died_at
+
+    spin: list[Window] = []
+    verdict = steady_verdict(spin, float(scene.theta), criteria)
+    died_at = None
+    elapsed = 0.0
+    for _ in range(math.ceil(criteria.max_time / criteria.window - 1e-9)):
+        window, died_at = run(light, min(criteria.window, criteria.max_time - elapsed), 0, 0)
+        spin.append(window)
+        elapsed = min(elapsed + criteria.window, criteria.max_time)
+        verdict = steady_verdict(spin, float(scene.theta), criteria, died_at)
+        if on_window is not None:
+            on_window("spinup", window, verdict)
+        if died_at is not None or verdict.reached:
+            break
+    if not verdict.reached and died_at is None:
+        verdict.reason = f"not steady after a spin-up of {elapsed:g}: {verdict.reason}"
+    log.info("jaxsed: spin-up %s", verdict.reason)
+    averaged: list[Window] = []
+    if verdict.reached and average > 0:
+        count = max(1, round(average / criteria.window))
+        for _ in range(count):
+            window, died_at = run(averaging, average / count, 1, 1)
+            averaged.append(window)
+            if on_window is not None:
+                on_window("average", window, None)
+            if died_at is not None:  # the windows that saw dead time are not averaged
+                averaged = [w for w in averaged if w.t1 <= died_at]
+                break
+    samples = {k: np.concatenate([s[k] for s in series]) for k in series[0]} if series else {}
+    return _summarise(scene, state, verdict, averaged, criteria, samples, elapsed, died_at,
+                      time.perf_counter() - tic, steps)
+
+
+def _summarise(scene, state, verdict, averaged, criteria, samples, spun, died_at, wall, steps):
+    fields = list(BagnoldInterface.__dataclass_fields__)
+    nan_errors = {f: math.nan for f in fields}
+    if not averaged:
+        return SteadyRun(state, verdict, None, None, nan_errors, 0, 0.0, math.nan, samples,
+                         None, spun, 0.0, died_at, wall, steps / max(wall, 1e-12))
+    theta = float(scene.theta)
+    held = steady_verdict(averaged, theta, dataclasses.replace(
+        criteria, windows=max(3, min(len(averaged), criteria.windows))), died_at)
+    main = samples["phase"] == 1
+    t_avg = samples["t"][main]
+    spacing = float(np.median(np.diff(t_avg))) if len(t_avg) > 1 else math.nan
+    tau = correlation_time(samples["Q"][main], spacing)
+    per_batch = max(1, math.ceil(BATCH_CORRELATION_TIMES * tau / criteria.window)
+                    if math.isfinite(tau) else 1)
+    groups = [averaged[i:i + per_batch] for i in range(0, len(averaged), per_batch)]
+    if len(groups) > 1 and len(groups[-1]) < per_batch:  # a short tail joins the batch before
+        groups[-2:] = [groups[-2] + groups[-1]]
+    values = []
+    for group in groups:
+        merged = merge_sums(w.sums for w in group)
+        bag = bagnold(profiles(merged, scene), scene)
+        values.append([float(getattr(bag, f)) for f in fields])
+    values = np.asarray(values)
+    errors = {f: batch_stderr(values[:, i]) for i, f in enumerate(fields)}
+    total = merge_sums(w.sums for w in averaged)
+    whole = bagnold(profiles(total, scene), scene)
+    length = averaged[-1].t1 - averaged[0].t0
+    return SteadyRun(state, verdict, held, whole, errors, len(groups),
+                     per_batch * criteria.window, tau, samples, total, spun, length, died_at,
+                     wall, steps / max(wall, 1e-12))

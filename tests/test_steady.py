@@ -1,0 +1,144 @@
+"""The steady-state detector, the error bars and transport death (jaxsed.steady, simulate's
+`dead_after`): synthetic series with known answers, then runs that must fail the detector."""
+
+import math
+
+import numpy as np
+import pytest
+
+import jaxsed as js
+from jaxsed.simulate import DEAD_KINETIC_ENERGY
+from jaxsed.state import ErrorCode
+from jaxsed.steady import (SteadyCriteria, Window, batch_stderr, correlation_time,
+                           steady_verdict)
+
+THETA = 0.1
+CRITERIA = SteadyCriteria(window=5.0, windows=6)
+
+
+def windows(Q, M=None, momentum=None, stress=THETA, width=5.0):
+    """Windows of `width` with the given means (arrays of one value per window)."""
+    n = len(Q)
+    M = np.full(n, 0.02) if M is None else M
+    momentum = np.full(n, 300.0) if momentum is None else momentum
+    stress = np.full(n, stress) if np.ndim(stress) == 0 else stress
+    return [Window(t0=i * width, t1=(i + 1) * width, Q=float(Q[i]), M=float(M[i]),
+                   fluid_momentum=float(momentum[i]), bottom_impulse=float(stress[i]) * width,
+                   sums=None) for i in range(n)]
+
+
+def test_noisy_flat_series_is_steady():
+    rng = np.random.default_rng(0)
+    verdict = steady_verdict(windows(0.05 + 0.003 * rng.standard_normal(6)), THETA, CRITERIA)
+    assert verdict.reached, verdict.reason
+    assert verdict.time == 0.0
+    assert verdict.bottom_stress_ratio == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("name", ["Q", "M", "momentum"])
+def test_a_trend_beyond_the_noise_is_not_steady(name):
+    """A 20 % ramp over the span with 1 % noise: the slope is tens of its standard errors."""
+    rng = np.random.default_rng(1)
+    ramp = 1.0 + np.linspace(0.0, 0.2, 6) + 0.01 * rng.standard_normal(6)
+    series = {"Q": 0.05 * ramp} if name == "Q" else {"Q": np.full(6, 0.05)}
+    if name == "M":
+        series["M"] = 0.02 * ramp
+    if name == "momentum":
+        series["momentum"] = 300.0 * ramp
+    verdict = steady_verdict(windows(**series), THETA, CRITERIA)
+    assert not verdict.reached
+    assert {"momentum": "fluid_momentum"}.get(name, name) in verdict.reason
+
+
+def test_the_bottom_stress_must_reach_theta():
+    verdict = steady_verdict(windows(np.full(6, 0.05), stress=0.97 * THETA), THETA, CRITERIA)
+    assert not verdict.reached and "bottom stress" in verdict.reason
+    assert verdict.bottom_stress_ratio == pytest.approx(0.97)
+    assert steady_verdict(windows(np.full(6, 0.05), stress=0.985 * THETA), THETA,
+                          CRITERIA).reached
+
+
+def test_too_few_windows_and_death_are_not_steady():
+    assert not steady_verdict(windows(np.full(5, 0.05)), THETA, CRITERIA).reached
+    dead = steady_verdict(windows(np.full(6, 0.05)), THETA, CRITERIA, died_at=12.0)
+    assert not dead.reached and "died" in dead.reason
+
+
+def test_correlation_time_of_an_ar1_series():
+    """x_k = ρ x_{k−1} + noise: τ_int = Δ (1 + ρ) / (2 (1 − ρ)) (= 4.5 Δ at ρ = 0.8)."""
+    rng = np.random.default_rng(2)
+    rho, n = 0.8, 200_000
+    noise = rng.standard_normal(n)
+    x = np.empty(n)
+    x[0] = 0.0
+    for k in range(1, n):
+        x[k] = rho * x[k - 1] + noise[k]
+    assert correlation_time(x, 0.5) == pytest.approx(0.5 * (1 + rho) / (2 * (1 - rho)), rel=0.05)
+    assert correlation_time(rng.standard_normal(10_000), 1.0) == pytest.approx(0.5, abs=0.05)
+
+
+def test_batch_stderr_is_that_of_independent_means():
+    rng = np.random.default_rng(3)
+    errors = [batch_stderr(rng.normal(1.0, 0.2, 8)) for _ in range(4000)]
+    assert np.mean(errors) == pytest.approx(0.2 / math.sqrt(8), rel=0.05)
+    assert math.isnan(batch_stderr([1.0]))
+
+
+def test_criteria_are_validated():
+    with pytest.raises(ValueError, match="windows"):
+        SteadyCriteria(windows=2)
+    with pytest.raises(ValueError, match="stress_tol"):
+        SteadyCriteria(stress_tol=0.0)
+
+
+@pytest.fixture(scope="module")
+def static_bed():
+    scene = js.Scene(s=2.65, Ga=20.0, theta=0.01, e=0.9, length=10.0)
+    numerics = js.Numerics(dtype="float32")
+    return scene, numerics, js.init(scene, numerics, seed=0)
+
+
+def test_simulate_reports_and_stops_at_transport_death(static_bed):
+    """Θ = 0.01, far below the threshold: the bed creeps under Θ switched on, then comes to
+    rest; with `dead_after` the run stops `dead_after` after the last live sample, says when
+    that was, and averages nothing after it."""
+    scene, numerics, state = static_bed
+    sol = js.simulate(scene, state, 40.0, numerics, save_every=0.5, dead_after=2.0)
+    assert sol.status & ErrorCode.TRANSPORT_DIED and sol.died_at is not None
+    t = sol.samples["t"]
+    assert float(t[-1]) - sol.died_at == pytest.approx(2.0, abs=0.01)
+    assert float(t[-1]) < 39.0  # stopped early
+    dead = sol.samples["dead"] == 1
+    assert dead[-1] and not dead[t <= sol.died_at].any()
+    assert np.all(sol.samples["kinetic_energy"][dead] < DEAD_KINETIC_ENERGY)
+    # averaged up to the death: ⌈steps per chunk / profile_every⌉ samples in each live chunk
+    steps = round(0.5 / sol.dt)
+    live_chunks = round(sol.died_at / 0.5)
+    assert sol.died_at > 0 and float(sol.sums.n_samples) == live_chunks * math.ceil(steps / numerics.profile_every)
+    alive = js.simulate(scene, state, 3.0, numerics, save_every=0.5)
+    assert alive.died_at is None and not alive.status
+
+
+def test_run_to_steady_says_not_steady_on_a_dead_bed(static_bed):
+    scene, numerics, state = static_bed
+    run = js.run_to_steady(scene, state, numerics, average=10.0,
+                           criteria=SteadyCriteria(window=2.0, windows=3, max_time=20.0,
+                                                   dead_after=2.0))
+    assert not run.steady and run.died_at is not None
+    assert "died" in run.verdict.reason
+    assert run.bagnold is None and run.averaged_time == 0.0
+
+
+def test_run_to_steady_says_not_steady_while_spinning_up():
+    """Θ switched on over a static bed well above threshold, a spin-up limit shorter than the
+    transient: the fluid column has not yet carried Θ to the bed, so the bottom stress is low
+    (or the transport still grows) and the detector must say 'not steady'."""
+    scene = js.Scene(s=2.65, Ga=20.0, theta=0.3, e=0.9, length=10.0)
+    numerics = js.Numerics(dtype="float32")
+    state = js.init(scene, numerics, seed=0, relax_fluid=False)
+    run = js.run_to_steady(scene, state, numerics, average=5.0,
+                           criteria=SteadyCriteria(window=1.0, windows=3, max_time=3.0),
+                           spinup_inertia=1.0)
+    assert not run.steady and not run.verdict.reached
+    assert "not steady after a spin-up of 3" in run.verdict.reason
+    assert run.bagnold is None

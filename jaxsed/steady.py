@@ -221,6 +221,9 @@ class SteadyRun:
     batch_length: float
     correlation_time: float
     """Integrated autocorrelation time of Q over the averaged phase."""
+    windows: list
+    """The averaged phase's `Window`s (their own profile sums: merge_sums of any run of them
+    gives that span's average)."""
     samples: dict[str, np.ndarray]
     """Time series of the whole run (`Solution.samples` fields, plus phase: 0 spin-up,
     1 averaged)."""
@@ -343,8 +346,8 @@ def _summarise(scene, state, verdict, averaged, criteria, samples, spun, died_at
     fields = list(BagnoldInterface.__dataclass_fields__)
     nan_errors = {f: math.nan for f in fields}
     if not averaged:
-        return SteadyRun(state, verdict, None, None, nan_errors, 0, 0.0, math.nan, samples,
-                         None, spun, 0.0, died_at, wall, steps / max(wall, 1e-12))
+        return SteadyRun(state, verdict, None, None, nan_errors, 0, 0.0, math.nan, [],
+                         samples, None, spun, 0.0, died_at, wall, steps / max(wall, 1e-12))
     theta = float(scene.theta)
     held = steady_verdict(averaged, theta, dataclasses.replace(
         criteria, windows=max(3, min(len(averaged), criteria.windows))), died_at)
@@ -368,5 +371,5 @@ def _summarise(scene, state, verdict, averaged, criteria, samples, spun, died_at
     whole = bagnold(profiles(total, scene), scene)
     length = averaged[-1].t1 - averaged[0].t0
     return SteadyRun(state, verdict, held, whole, errors, len(groups),
-                     per_batch * criteria.window, tau, samples, total, spun, length, died_at,
-                     wall, steps / max(wall, 1e-12))
+                     per_batch * criteria.window, tau, averaged, samples, total, spun, length,
+                     died_at, wall, steps / max(wall, 1e-12))

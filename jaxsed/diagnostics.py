@@ -444,6 +444,12 @@ INTERFACES = ("vertex", "centroid")
 """How `bagnold` places z_r on the shear power P_zz γ̇_s: "vertex" of the parabola through the
 5 bins around its discrete maximum (MODEL.md 7.5's sub-bin refinement), or "centroid" of the
 region where it exceeds `CENTROID_LEVEL` × its maximum (continuous in the profiles)."""
+INTERFACE_PHI_FLOOR = 1e-3
+"""z_r is searched where the volume fraction averaged over the smoothing height exceeds this: in a
+window holding a speck of grain volume the φ-weighted ⟨v_x⟩ is one grain's velocity, and its
+derivative times the deep bed's P_zz outweighed the transport layer (a float64 bed at rest put
+z_r = 0.81 d, beside the gap above the glued row, with φ_s = 6e-5 there; docs/model-notes.md
+14). A bin counts when it and the two neighbours of its central difference pass."""
 CENTROID_LEVEL = 0.5
 """Fraction of the maximum of P_zz γ̇_s above which bins weigh in the "centroid" z_r."""
 
@@ -465,12 +471,16 @@ def _interface_height(prof: Profiles, smooth: float, interface: str = "vertex"):
     continuous function of the profiles (two competing peaks are averaged, not chosen)."""
     check_interface(interface)
     power, volume = shear_power(prof, smooth)
+    holds = volume > INTERFACE_PHI_FLOOR * smooth
+    # γ̇_s of a bin is a central difference: its neighbours must hold grains too
+    holds = holds & jnp.concatenate([holds[:1], holds[:-1]]) & jnp.concatenate([holds[1:],
+                                                                                holds[-1:]])
     if interface == "centroid":
-        power = jnp.where(volume > 0.0, power, 0.0)
+        power = jnp.where(holds, power, 0.0)
         weight = jnp.maximum(power - CENTROID_LEVEL * jnp.max(power), 0.0) * prof.dz
         return jnp.sum(weight * prof.z) / jnp.maximum(jnp.sum(weight), jnp.finfo(power.dtype).tiny)
     n = power.shape[0]
-    i = jnp.argmax(jnp.where(volume > 0.0, power, -jnp.inf))
+    i = jnp.argmax(jnp.where(holds, power, -jnp.inf))
     window = jnp.clip(i + jnp.arange(-2, 3), 0, n - 1)
     x = prof.z[window] - prof.z[i]
     design = jnp.stack([jnp.ones_like(x), x, x * x], axis=1)

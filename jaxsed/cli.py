@@ -49,10 +49,27 @@ def _parser() -> argparse.ArgumentParser:
                        ("u-star", "shear velocity (m/s)"), ("tau", "fluid shear stress (Pa)")):
         run.add_argument(f"--{name}", type=float, default=None, help=text)
     _field_options(run)
-    run.add_argument("--spinup", type=float, default=10.0,
-                     help="spin-up time before the run, with the fluid inertia scaled by 0.01 "
-                          "so the column settles (Numerics.fluid_inertia); not averaged")
-    run.add_argument("--duration", type=float, default=20.0, help="simulated time (sqrt(d/g̃))")
+    run.add_argument("--spinup", type=_spinup, default=None,
+                     help="'auto' (default): spin up with the fluid inertia x 0.01 until the run "
+                          "is steady (js.run_to_steady: bottom stress = theta within 2 %%, no "
+                          "trend in Q, M, fluid momentum), then average with error bars; or a "
+                          "fixed time T (not checked for steadiness; --resume works then)")
+    run.add_argument("--max-spinup", type=float, default=300.0,
+                     help="with --spinup auto: give up (and say 'not steady') after this time")
+    run.add_argument("--window", type=float, default=5.0,
+                     help="with --spinup auto: window of the steady-state tests and the "
+                          "error bars' batches (time units)")
+    run.add_argument("--average-inertia", type=float, default=0.01,
+                     help="with --spinup auto: factor on the fluid inertia while averaging "
+                          "(0.01, default: the spin-up's quasi-steady column, which carries theta "
+                          "to the bed; 1: the model's, which lags a short bed's transport for "
+                          "hundreds of time units: docs/model-notes.md 18)")
+    run.add_argument("--quick", action="store_true",
+                     help="a quick demo: --spinup 10 --duration 20 on the default scene, not "
+                          "checked for steadiness (a draft, not a result)")
+    run.add_argument("--duration", type=float, default=None,
+                     help="simulated time after the spin-up (sqrt(d/g̃); default 50, 20 with "
+                          "--quick); with --spinup auto all of it is averaged")
     run.add_argument("--average", type=float, default=None,
                      help="average the profiles over the last T time units (default: all)")
     run.add_argument("--save-every", type=float, default=0.5, help="sampling interval")
@@ -71,6 +88,15 @@ def _parser() -> argparse.ArgumentParser:
     _process_options(run)
     _sweep_parser(sub)
     return parser
+
+
+def _spinup(text: str):
+    if text == "auto":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give 'auto' or a time")
 
 
 def _numbers(text: str) -> list[float]:
@@ -118,6 +144,8 @@ def _process_options(command) -> None:
 
 
 PHYSICAL = ("d", "rho_p", "rho_f", "nu", "g", "u_star", "tau")
+REPAIR_FIELDS = ("stiffness", "dt_fraction", "dt", "max_overlap")
+"""Numerics fields a resumed run may change: the fixes a SimulationError asks for."""
 SCENE_OPTIONS = ("s", "Ga", "theta", "e", "mu_c", "length", "bed_layers")
 """Scene fields with their own option above; every other field gets --scene-like flags below."""
 
@@ -233,9 +261,9 @@ def _start(args, js):
 
     scene = _scene(args)
     numerics = _numerics(args, js)
-    for option in ("spinup", "duration", "average", "checkpoint_every"):
+    for option in ("spinup", "duration", "average", "checkpoint_every", "max_spinup"):
         value = getattr(args, option)
-        if value is not None and not value >= 0:
+        if value is not None and value != "auto" and not value >= 0:
             raise ValueError(f"--{option.replace('_', '-')} {value}: allowed is a time >= 0")
     if not args.checkpoint_every > 0:
         raise ValueError(f"--checkpoint-every {args.checkpoint_every}: allowed is a time > 0")
@@ -274,12 +302,17 @@ def _resume(args, js, out: Path):
         if value is not None and float(getattr(ckpt.scene, name)) != value:
             raise ValueError(f"--resume: the run in {out} has {name} = "
                              f"{float(getattr(ckpt.scene, name)):g}, not {value:g}")
+    changeable = EXECUTION_FIELDS + REPAIR_FIELDS
     numerics = ckpt.numerics.replace(**{name: value for name, value in
                                         _given(args, "numerics").items()
-                                        if name in EXECUTION_FIELDS})
+                                        if name in changeable})
+    for name in REPAIR_FIELDS:
+        if getattr(numerics, name) != getattr(ckpt.numerics, name):
+            print(f"--resume: {name} = {getattr(numerics, name)!r} from here on (the run so far "
+                  f"had {getattr(ckpt.numerics, name)!r})")
     for label, saved in (("scene", ckpt.scene), ("numerics", ckpt.numerics)):
         for name, value in _given(args, label).items():
-            if label == "numerics" and name in EXECUTION_FIELDS:
+            if label == "numerics" and name in changeable:
                 continue
             if getattr(saved, name) != value:
                 raise ValueError(f"--resume: the run in {out} has {name} = "
@@ -302,11 +335,74 @@ def _resume(args, js, out: Path):
 
 def _run(args) -> int:
     import jaxsed as js
+
+    if args.quick:
+        if args.spinup is not None or args.duration is not None:
+            raise ValueError("--quick sets --spinup 10 --duration 20 itself")
+        args.spinup, args.duration = 10.0, 20.0
+    if args.resume is not None:
+        if args.spinup == "auto":
+            raise ValueError("--resume continues a fixed schedule (--spinup T); a run with "
+                             "--spinup auto starts again from its bed")
+        return _run_fixed(args, js)
+    if args.duration is None:
+        args.duration = 50.0
+    if args.spinup in (None, "auto"):
+        args.spinup = "auto"
+        return _run_steady(args, js)
+    return _run_fixed(args, js)
+
+
+def _out_folder(args) -> Path:
+    out = Path(args.out or Path("runs") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
+    if (out / "checkpoints").exists():
+        raise ValueError(f"--out {out} holds a run already: resume it with --resume {out} "
+                         f"or choose another folder")
+    return out
+
+
+def _run_steady(args, js) -> int:
+    """--spinup auto: `js.run_to_steady`, then the results with the verdict and error bars."""
+    from jaxsed.steady import SteadyCriteria
+
+    scene, numerics, state, _, schedule = _start(args, js)
+    out = _out_folder(args)
+    out.mkdir(parents=True, exist_ok=True)
+    criteria = SteadyCriteria(window=args.window, max_time=args.max_spinup)
+    print(f"spin-up: fluid inertia x 0.01 until steady (windows of {criteria.window:g}, "
+          f"tested over {criteria.span:g}; at most {criteria.max_time:g}), then "
+          f"{args.duration:g} time units averaged")
+
+    def report(phase, window, verdict):
+        line = (f"  {phase} t = {window.t0:6.1f}-{window.t1:6.1f}: Q = {window.Q:.4g}, "
+                f"M = {window.M:.4g}, bottom stress {window.bottom_stress / float(scene.theta):.3f}"
+                f" theta")
+        if verdict is not None and len(verdict.trends):
+            line += f"; {verdict.reason}"
+        print(line, flush=True)
+
+    run = js.run_to_steady(scene, state, numerics, average=args.duration, criteria=criteria,
+                           save_every=args.save_every, average_inertia=args.average_inertia,
+                           progress=False if args.no_progress else None, on_window=report)
+    schedule.update(spinup="auto", spinup_time=run.spinup_time, duration=run.averaged_time,
+                    average=run.averaged_time, wall_s=run.wall_time)
+    steady = run.summary()
+    main = run.samples["phase"] == 1 if run.averaged_time > 0 else np.ones_like(
+        run.samples["t"], bool)
+    samples = dict(run.samples)
+    extra = dict(steady=steady["steady"], bagnold_stderr=steady["bagnold_stderr"],
+                 error_bars=dict(batches=run.batches, batch_length=run.batch_length,
+                                 correlation_time_Q=run.correlation_time),
+                 died_at=run.died_at)
+    _write_results(args, js, out, scene, numerics, run.state, samples, main, run.sums,
+                   schedule, extra)
+    print(f"{'STEADY' if run.steady else 'NOT STEADY'}: {run.reason}")
+    return 0
+
+
+def _run_fixed(args, js) -> int:
+    """--spinup T: the fixed schedule, checkpointed by segments (--resume)."""
     from jaxsed.checkpoint import Manager
-    from jaxsed.fields import bed_surface, volume_fraction
-    from jaxsed.native import resolve
-    from jaxsed.plot import bed as plot_bed
-    from jaxsed.step import time_step
 
     if args.resume is not None:
         out = Path(args.out if args.resume is True else args.resume)
@@ -315,11 +411,9 @@ def _run(args) -> int:
         scene, numerics, state, sums, schedule = _resume(args, js, out)
     else:
         scene, numerics, state, sums, schedule = _start(args, js)
-        out = Path(args.out or Path("runs") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
-        if (out / "checkpoints").exists():
-            raise ValueError(f"--out {out} holds a run already: resume it with --resume {out} "
-                             f"or choose another folder")
+        out = _out_folder(args)
     out.mkdir(parents=True, exist_ok=True)
+    args.run_folder = out
     manager = Manager(out / "checkpoints", keep=args.keep)
     progress = False if args.no_progress else None
     light = numerics.replace(fluid_inertia=0.01)
@@ -335,7 +429,7 @@ def _run(args) -> int:
             if phase == "spinup":
                 if a == 0.0:
                     print(f"spin-up: {schedule['spinup']:g} time units with the fluid inertia "
-                          f"x 0.01")
+                          f"x 0.01 (fixed: not checked for steadiness)")
                 sol = js.simulate(scene, state, b - a, light, save_every=schedule["save_every"],
                                   progress=progress, average=0)
             else:
@@ -358,31 +452,50 @@ def _run(args) -> int:
     finally:
         manager.close()
     samples = {k: np.asarray(v) for k, v in samples.items()}
+    main = np.ones_like(samples["t"], bool)
+    _write_results(args, js, out, scene, numerics, state, samples, main, sums, schedule,
+                   dict(steady=dict(reached=False, reason="fixed schedule: not tested "
+                                                          "(--spinup auto tests it)")))
+    print("not checked for steadiness (fixed --spinup): a draft, not a result")
+    return 0
+
+
+def _write_results(args, js, out, scene, numerics, state, samples, main, sums, schedule,
+                   extra) -> None:
+    """summary.json (with `extra`), samples.npz, profiles.npz/png, bed.png, and the summary
+    lines; `main` marks the samples after the spin-up."""
+    from jaxsed.fields import bed_surface, volume_fraction
+    from jaxsed.native import resolve
+    from jaxsed.plot import bed as plot_bed
+    from jaxsed.step import time_step
+
     p = state.particles
     prof = js.profiles(sums, scene) if sums is not None else None
     wall = schedule["wall_s"]
     dt = time_step(scene, numerics, float(np.min(np.asarray(p.diameter))))
+    spun = schedule.get("spinup_time", schedule["spinup"])
     main_steps = int(round(schedule["duration"] / dt))
-    all_steps = main_steps + int(round(schedule["spinup"] / dt))
+    all_steps = main_steps + int(round(spun / dt))
     rate = p.count * all_steps / max(wall, 1e-12)
     z, phi = (np.asarray(a) for a in volume_fraction(state, scene.length))
     surface = bed_surface(state, scene.length)
     interior = (z > 2.0) & (z < surface - 2.0)
-    half = len(samples["Q"]) // 2
+    last = {k: v[main] for k, v in samples.items()}
+    half = len(last["Q"]) // 2
     summary = dict(
         scene=_json_fields(scene), numerics=_json_fields(numerics),
-        schedule={k: schedule[k] for k in ("preset", "spinup", "duration", "average",
-                                            "save_every", "checkpoint_every")},
+        schedule={k: schedule.get(k) for k in ("preset", "spinup", "spinup_time", "duration",
+                                                "average", "save_every", "checkpoint_every")},
         versions=_versions(), particles=p.count, steps=main_steps, dt=dt,
         kernel=resolve(numerics.kernel),
         wall_time_s=wall, bed_build_s=schedule["build_s"], particle_steps_per_second=rate,
         final_kinetic_energy_per_grain=float(samples["kinetic_energy"][-1]),
-        Q_second_half=float(np.mean(samples["Q"][half:])),
-        bottom_stress_second_half=float(np.mean(samples["bottom_stress"][half:])),
+        Q_second_half=float(np.mean(last["Q"][half:])),
+        bottom_stress_second_half=float(np.mean(last["bottom_stress"][half:])),
         max_overlap=float(np.max(samples["max_overlap"])),
         neighbour_rebuilds=int(samples["n_rebuilds"][-1]),
         bed_interior_phi=float(phi[interior].mean()) if interior.any() else None,
-        bed_surface_z=surface, status=int(state.error))
+        bed_surface_z=surface, status=int(state.error), **extra)
     if prof is not None:
         bag = js.bagnold(prof, scene)
         summary["bagnold"] = {name: float(getattr(bag, name)) for name in bag.__dataclass_fields__}
@@ -403,10 +516,20 @@ def _run(args) -> int:
           f"interior phi {summary['bed_interior_phi'] or float('nan'):.3f}")
     if "bagnold" in summary:
         b = summary["bagnold"]
-        print(f"Bagnold interface: z_r = {b['z_r']:.3f} d, mu_b = {b['mu_b']:.3f}, "
-              f"Q = {b['Q']:.4g}, Q_r/Q = {b['Q_r_over_Q']:.3f}, M = {b['M']:.4g}, "
-              f"phi(z_r) = {b['phi_r']:.3f}, tau_f(z_r) = {b['tau_f_r']:.4g} "
-              f"({summary['profile_samples']} samples)")
+        err = summary.get("bagnold_stderr") or {}
+
+        def pm(name, fmt):
+            value = fmt.format(b[name])
+            e = err.get(name)
+            return value if e is None or not math.isfinite(e) else f"{value} +- {e:.2g}"
+
+        print(f"Bagnold interface: z_r = {pm('z_r', '{:.3f}')} d, mu_b = {pm('mu_b', '{:.3f}')}, "
+              f"Q = {pm('Q', '{:.4g}')}, Q_r/Q = {pm('Q_r_over_Q', '{:.3f}')}, "
+              f"M = {pm('M', '{:.4g}')}, phi(z_r) = {pm('phi_r', '{:.3f}')}, "
+              f"tau_f(z_r) = {pm('tau_f_r', '{:.4g}')} ({summary['profile_samples']} samples"
+              + (f", error bars from {summary['error_bars']['batches']} batches of "
+                 f"{summary['error_bars']['batch_length']:g}" if "error_bars" in summary
+                 else "") + ")")
         if "bagnold_si" in summary:
             si = summary["bagnold_si"]
             print(f"in SI: z_r = {si['z_r']:.4g} m, Q = {si['Q']:.4g} kg/(m s), M = "
@@ -415,7 +538,6 @@ def _run(args) -> int:
     written = [out / name for name in ("summary.json", "samples.npz", "bed.png", "profiles.npz",
                                        "profiles.png") if (out / name).exists()]
     print("wrote " + ", ".join(str(w) for w in written))
-    return 0
 
 
 def _sweep(args) -> int:
@@ -497,11 +619,43 @@ def main(argv: list[str] | None = None) -> int:
         except RuntimeError as error:
             print(f"jaxsed: error: --devices {devices}: {error}", file=sys.stderr)
             return 2
+    from jaxsed.simulate import SimulationError
+
     try:
         return _sweep(args) if args.command == "sweep" else _run(args)
     except ValueError as error:
         print(f"jaxsed: error: {error}", file=sys.stderr)
         return 2
+    except SimulationError as error:
+        print(f"jaxsed: the run stopped: {error}\n{_fix(error, args, argv)}", file=sys.stderr)
+        return 3
+
+
+def _fix(error, args, argv) -> str:
+    """The command that reruns (or, for a checkpointed fixed schedule, resumes) the stopped
+    run with the numerics its error asks for."""
+    from jaxsed.scene import Numerics
+    from jaxsed.state import ErrorCode
+
+    words = list(sys.argv[1:] if argv is None else argv)
+    if error.code & (ErrorCode.OVERLAP | ErrorCode.BELOW_WALL):
+        name = "stiffness"
+        value = 4.0 * (getattr(args, "numerics_stiffness", None) or Numerics().stiffness)
+    else:
+        name = "dt-fraction"
+        value = 2.0 * (getattr(args, "numerics_dt_fraction", None) or Numerics().dt_fraction)
+    option = f"--{name}"
+    for i, word in enumerate(words):  # drop the old value of the option
+        if word == option:
+            del words[i:i + 2]
+            break
+        if word.startswith(option + "="):
+            del words[i]
+            break
+    out = getattr(args, "run_folder", None)
+    if out is not None and (Path(out) / "checkpoints").exists() and args.spinup != "auto":
+        return f"resume with the fix: jaxsed run --resume {out} {option} {value:g}"
+    return "rerun with the fix: jaxsed " + " ".join(words + [option, f"{value:g}"])
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Named transport regimes of PD18-PRF (MODEL.md Sec. 1.1, 8.1), each an overridable `Scene`.
 
-The Θ given with each preset is ≈ 3× a rough cessation threshold (MODEL.md 8.4): a transport stage
-where transport is sustained. They are starting points, not measured thresholds.
+The Θ given with each preset is a stage where transport is sustained, ≈ 3× a rough cessation
+threshold (MODEL.md 8.4; for turbulent bedload 3× the threshold jaxsed's own runs imply). They are
+starting points, not measured thresholds.
 """
 
 from __future__ import annotations
@@ -18,8 +19,9 @@ _PRESETS: dict[str, tuple[dict, str]] = {
         "sand in a very viscous liquid (oil); Θ_t ≈ 0.1–0.2; Θ range 0.2–1",
     ),
     "turbulent-bedload": (
-        dict(s=2.65, Ga=20.0, theta=0.1, e=0.9),
-        "gravel/sand in water; Θ_t ≈ 0.02–0.05; Θ range 0.05–0.5",
+        dict(s=2.65, Ga=20.0, theta=0.2, e=0.9),
+        "gravel/sand in water; classical Θ_t ≈ 0.03–0.04, jaxsed's runs give ≈ 0.07 "
+        "(docs/model-notes.md 18: at Θ = 0.1 a 40 d bed's transport can die); Θ range 0.05–0.5",
     ),
     "viscous-saltation": (
         dict(s=2000.0, Ga=0.5, theta=0.05, e=0.9),

@@ -272,8 +272,8 @@ class Numerics(eqx.Module):
     fluid_inertia: float = eqx.field(static=True, default=1.0)
     """Factor on the fluid's inertia ρ_f ∂u/∂t in the fluid update (1 = the model). The column
     above the grains settles to a new bed roughness in ≈ 4 H/u* (H its height): hundreds of
-    time units; a factor 0.01 reaches the same steady state ~100× sooner. For spin-up only:
-    the averaged phase of a run should use 1 (docs/model-notes.md)."""
+    time units; a factor 0.01 reaches the same steady state ~100× sooner. `js.run_to_steady`
+    spins up and averages with 0.01 by default (docs/model-notes.md 12, 18)."""
     profile_every: int = eqx.field(static=True, default=100)
     """DEM steps between two samples of the time-averaged profiles (MODEL.md 7). A sample costs
     ≈ 15 steps (coupled bed, 1 270 grains, float32: +60 % run time at 25, benchmarks/RESULTS.md);

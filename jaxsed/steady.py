@@ -13,8 +13,10 @@ A run is steady (docs/model-notes.md 18) when, over the last `SteadyCriteria.win
 (c) transport is alive (no `simulate(dead_after=…)` death).
 
 Spin-up uses a light fluid (Numerics.fluid_inertia × `spinup_inertia`: the column reaches a new
-steady state ~1/spinup_inertia times sooner, model notes 12), the averaged phase the numerics
-given. The averaged phase runs in windows whose sums are kept apart; after it, the integrated
+steady state ~1/spinup_inertia times sooner, model notes 12), and so does the averaged phase by
+default (`average_inertia`): a quasi-steady column, which carries Θ to the bed at every window,
+where the model's inertia keeps the column lagging the transport of a short domain for hundreds
+of time units after any change (model notes 18; `average_inertia=1` averages with it). The averaged phase runs in windows whose sums are kept apart; after it, the integrated
 autocorrelation time τ_Q of the Q samples is measured and consecutive windows are merged into
 batches of at least BATCH_CORRELATION_TIMES · τ_Q; the standard error of each Bagnold field is
 the batch means' standard deviation / sqrt(batches).
@@ -62,8 +64,10 @@ class SteadyCriteria:
     """Windows the trend test and the stress criterion span (≥ 3)."""
     stress_tol: float = 0.02
     """Allowed |⟨bottom stress⟩/Θ − 1| over the span."""
-    drift_tol: float = 0.2
-    """Allowed |slope · span| / |mean| of Q, M and the fluid momentum (besides the noise test)."""
+    drift_tol: float = 0.5
+    """Allowed |slope · span| / |mean| of Q, M and the fluid momentum, whatever the noise: a
+    sanity cap beside the noise test (0.2 failed steady 40 d beds, whose window means of M
+    scatter by ±25 %)."""
     max_time: float = 400.0
     """Spin-up time after which `run_to_steady` gives up and reports 'not steady'."""
     dead_after: float = 5.0
@@ -236,9 +240,24 @@ class SteadyRun:
 
     @property
     def steady(self) -> bool:
-        """Reached by the spin-up, held over the averaged phase, and alive."""
+        """Reached by the spin-up, held over the whole averaged phase, and alive."""
         return bool(self.verdict.reached and self.died_at is None and (
             self.averaged_verdict is None or self.averaged_verdict.reached))
+
+    @property
+    def reason(self) -> str:
+        """Why the run is or is not steady, in one line."""
+        if not self.verdict.reached:
+            return self.verdict.reason
+        if self.died_at is not None:
+            return f"transport died at t = {self.died_at:.4g} while averaging"
+        held = self.averaged_verdict
+        if held is None or held.reached:
+            return (f"steady from t = {self.verdict.time:.4g}, and over the averaged phase "
+                    f"(bottom stress {held.bottom_stress_ratio:.4f} Θ)" if held is not None
+                    else f"steady from t = {self.verdict.time:.4g}")
+        return (f"steady from t = {self.verdict.time:.4g} by the spin-up's test, but not over "
+                f"the averaged phase: {held.reason}")
 
     def profiles(self, scene: Scene, dz: float | None = 0.05):
         return None if self.sums is None else profiles(self.sums, scene, dz)
@@ -249,7 +268,7 @@ class SteadyRun:
         return dict(
             steady=dict(reached=self.steady, spinup_reached=self.verdict.reached,
                         time=self.verdict.time, spinup_time=self.spinup_time,
-                        reason=self.verdict.reason, criteria=self.verdict.to_dict(),
+                        reason=self.reason, criteria=self.verdict.to_dict(),
                         averaged=(None if self.averaged_verdict is None
                                   else self.averaged_verdict.to_dict()),
                         died_at=self.died_at),
@@ -273,11 +292,12 @@ def _window(scene: Scene, sol: Solution, t0: float, impulse0: float) -> Window:
 
 def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = None, *,
                   average: float = 50.0, criteria: SteadyCriteria | None = None,
-                  spinup_inertia: float = 0.01, average_inertia: float = 1.0,
+                  spinup_inertia: float = 0.01, average_inertia: float = 0.01,
                   save_every: float = 0.5,
                   progress: bool | None = None, on_window=None) -> SteadyRun:
     """Spin `state` up (light fluid) until `steady_verdict` holds or `criteria.max_time` has
-    passed, then (when steady) average for `average` time units with `numerics`, in windows
+    passed, then (when steady) average for `average` time units (fluid inertia × `average_inertia`),
+    in windows
     whose sums give the batch-mean error bars (module docstring). Transport death stops the run
     at once (`SteadyRun.died_at`). `on_window(phase, window, verdict)` is called after every
     window (a progress line, a checkpoint). Does not raise when not steady: read `.steady` and
@@ -350,7 +370,7 @@ def _summarise(scene, state, verdict, averaged, criteria, samples, spun, died_at
                          samples, None, spun, 0.0, died_at, wall, steps / max(wall, 1e-12))
     theta = float(scene.theta)
     held = steady_verdict(averaged, theta, dataclasses.replace(
-        criteria, windows=max(3, min(len(averaged), criteria.windows))), died_at)
+        criteria, windows=max(3, len(averaged))), died_at)
     main = samples["phase"] == 1
     t_avg = samples["t"][main]
     spacing = float(np.median(np.diff(t_avg))) if len(t_avg) > 1 else math.nan

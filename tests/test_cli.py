@@ -59,6 +59,61 @@ TINY = ["--length", "12", "--bed-layers", "3", "--spinup", "0.2", "--duration", 
         "--checkpoint-every", "0.25", "--save-every", "0.05", "--no-progress"]
 
 
+def test_automatic_spinup_reports_its_verdict_and_error_bars(tmp_path, capsys):
+    """--spinup auto (the default) on a tiny bed at a stage where it moves: summary.json has
+    the steady verdict with every criterion and an error bar for every Bagnold field; a spin-up
+    limit shorter than the test span cannot be steady and says so."""
+    out = tmp_path / "run"
+    assert main(["run", "--length", "12", "--theta", "0.4", "--window", "1", "--max-spinup", "8",
+                 "--duration", "4", "--out", str(out), "--no-progress", "--dtype",
+                 "float32"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    steady = summary["steady"]
+    assert set(steady) >= {"reached", "time", "spinup_time", "reason", "criteria", "died_at"}
+    assert set(steady["criteria"]["trends"]) == {"Q", "M", "fluid_momentum"}
+    printed = capsys.readouterr().out
+    assert ("NOT STEADY" in printed) != steady["reached"]
+    if steady["reached"]:
+        assert set(summary["bagnold_stderr"]) == set(summary["bagnold"])
+        assert "+-" in printed
+    short = tmp_path / "short"
+    assert main(["run", "--length", "12", "--theta", "0.4", "--window", "1", "--max-spinup", "2",
+                 "--duration", "2", "--out", str(short), "--no-progress", "--dtype",
+                 "float32"]) == 0
+    verdict = json.loads((short / "summary.json").read_text())["steady"]
+    assert not verdict["reached"] and "not steady after a spin-up of 2" in verdict["reason"]
+    assert "NOT STEADY" in capsys.readouterr().out
+
+
+def test_a_stopped_run_prints_one_message_with_the_fix(tmp_path, capsys, monkeypatch):
+    """A SimulationError is one message (no traceback) with the command that resumes the
+    checkpointed run with the stiffness it asks for; the command resumes it. (The overlap is
+    raised by a stand-in for js.simulate at its third segment: the CLI's handling is tested,
+    the physics of an overlap is test_simulate's.)"""
+    import jaxsed as js
+
+    real, calls = js.simulate, []
+
+    def overlapping(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise js.SimulationError(js.ErrorCode.OVERLAP, 7, 0.4)
+        return real(*args, **kwargs)
+
+    out = tmp_path / "run"
+    args = ["run", "--length", "12", "--bed-layers", "3", "--spinup", "0.2", "--duration", "0.4",
+            "--checkpoint-every", "0.2", "--out", str(out), "--no-progress"]
+    monkeypatch.setattr(js, "simulate", overlapping)
+    assert main(args) == 3
+    monkeypatch.setattr(js, "simulate", real)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "overlap beyond" in err
+    fix = err.strip().splitlines()[-1]
+    assert fix.startswith("resume with the fix: jaxsed run --resume ") and "--stiffness 20000" in fix
+    assert main(fix.split("jaxsed ", 1)[1].split() + ["--no-progress"]) == 0
+    assert "stiffness = 20000.0 from here on" in capsys.readouterr().out
+
+
 def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     """SIGKILL a run after its second checkpoint, resume it: the summary's Bagnold interface and
     transport rate equal those of an uninterrupted run (float64, CPU), bit for bit."""

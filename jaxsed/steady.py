@@ -16,7 +16,8 @@ Spin-up uses a light fluid (Numerics.fluid_inertia × `spinup_inertia`: the colu
 steady state ~1/spinup_inertia times sooner, model notes 12), and so does the averaged phase by
 default (`average_inertia`): a quasi-steady column, which carries Θ to the bed at every window,
 where the model's inertia keeps the column lagging the transport of a short domain for hundreds
-of time units after any change (model notes 18; `average_inertia=1` averages with it). The averaged phase runs in windows whose sums are kept apart; after it, the integrated
+of time units after any change (`average_inertia=1` averages with it). On a 40 d bed the two
+relaxed states differ (Q by 25–30 %): model notes 18, to be settled at paper scale. The averaged phase runs in windows whose sums are kept apart; after it, the integrated
 autocorrelation time τ_Q of the Q samples is measured and consecutive windows are merged into
 batches of at least BATCH_CORRELATION_TIMES · τ_Q; the standard error of each Bagnold field is
 the batch means' standard deviation / sqrt(batches).
@@ -37,7 +38,8 @@ from .simulate import Solution, TransportWatch, simulate
 from .state import SimState
 
 __all__ = ["SteadyCriteria", "SteadyVerdict", "SteadyRun", "run_to_steady", "steady_verdict",
-           "correlation_time", "batch_stderr", "merge_sums", "BATCH_CORRELATION_TIMES"]
+           "combine", "correlation_time", "batch_stderr", "merge_sums",
+           "BATCH_CORRELATION_TIMES"]
 
 log = logging.getLogger("jaxsed")
 
@@ -121,7 +123,8 @@ class SteadyVerdict:
     bottom_stress_ratio: float
     """⟨bottom stress⟩ / Θ over the last span tested."""
     trends: dict
-    """{Q, M, fluid_momentum: {mean, drift (slope · span), drift_bound (95 % noise bound)}}."""
+    """{Q, M, fluid_momentum: {mean, drift (slope · span), drift_bound (95 % noise bound), lag1
+    (the residuals' lag-1 autocorrelation behind the bound)}}."""
     died_at: float | None
     reason: str
     """'steady', or what failed."""
@@ -131,13 +134,21 @@ class SteadyVerdict:
 
 
 def _trend(t: np.ndarray, y: np.ndarray, span: float) -> dict:
-    """Least-squares slope of y(t) × span and its 95 % bound from the residuals."""
+    """Least-squares slope of y(t) × span and its 95 % bound from the residuals, the standard
+    error inflated by sqrt((1 + r₁)/(1 − r₁)) for the residuals' lag-1 autocorrelation r₁ ≥ 0
+    (AR(1) windows: consecutive window means of a short bed are correlated, and independent
+    residuals would understate the slope's error)."""
     t = t - t.mean()
     slope = float(np.dot(t, y - y.mean()) / np.dot(t, t))
     resid = y - y.mean() - slope * t
     dof = len(y) - 2
     stderr = math.sqrt(float(np.dot(resid, resid)) / max(dof, 1) / float(np.dot(t, t)))
-    return dict(mean=float(y.mean()), drift=slope * span, drift_bound=_t975(dof) * stderr * span)
+    power = float(np.dot(resid, resid))
+    r1 = float(np.dot(resid[:-1], resid[1:])) / power if power > 0 else 0.0
+    r1 = min(max(r1, 0.0), 0.9)
+    stderr *= math.sqrt((1.0 + r1) / (1.0 - r1))
+    return dict(mean=float(y.mean()), drift=slope * span, drift_bound=_t975(dof) * stderr * span,
+                lag1=r1)
 
 
 def steady_verdict(windows: list[Window], theta: float, criteria: SteadyCriteria,
@@ -223,6 +234,9 @@ class SteadyRun:
     """Standard error of every Bagnold field from the batch means (same keys as `bagnold`)."""
     batches: int
     batch_length: float
+    batch_values: dict
+    """{field: [the Bagnold field of each batch]} behind `bagnold_stderr` (`combine` pools them
+    over seeds)."""
     correlation_time: float
     """Integrated autocorrelation time of Q over the averaged phase."""
     windows: list
@@ -366,8 +380,9 @@ def _summarise(scene, state, verdict, averaged, criteria, samples, spun, died_at
     fields = list(BagnoldInterface.__dataclass_fields__)
     nan_errors = {f: math.nan for f in fields}
     if not averaged:
-        return SteadyRun(state, verdict, None, None, nan_errors, 0, 0.0, math.nan, [],
-                         samples, None, spun, 0.0, died_at, wall, steps / max(wall, 1e-12))
+        return SteadyRun(state, verdict, None, None, nan_errors, 0, 0.0, {f: [] for f in fields},
+                         math.nan, [], samples, None, spun, 0.0, died_at, wall,
+                         steps / max(wall, 1e-12))
     theta = float(scene.theta)
     held = steady_verdict(averaged, theta, dataclasses.replace(
         criteria, windows=max(3, len(averaged))), died_at)
@@ -391,5 +406,22 @@ def _summarise(scene, state, verdict, averaged, criteria, samples, spun, died_at
     whole = bagnold(profiles(total, scene), scene)
     length = averaged[-1].t1 - averaged[0].t0
     return SteadyRun(state, verdict, held, whole, errors, len(groups),
-                     per_batch * criteria.window, tau, averaged, samples, total, spun, length,
-                     died_at, wall, steps / max(wall, 1e-12))
+                     per_batch * criteria.window,
+                     {f: [float(v) for v in values[:, i]] for i, f in enumerate(fields)}, tau,
+                     averaged, samples, total, spun, length, died_at, wall,
+                     steps / max(wall, 1e-12))
+
+
+def combine(runs: list[SteadyRun], scene: Scene):
+    """Several seeds' runs of one scene as one result: (BagnoldInterface of all their averaged
+    sums merged, {field: standard error}) with the batches of every run pooled (the seeds are
+    independent, and so are the batches within each). Runs that were not steady or averaged
+    nothing are refused: a draft is not pooled into a result."""
+    bad = [i for i, r in enumerate(runs) if not r.steady or r.sums is None]
+    if bad:
+        raise ValueError(f"combine: runs {bad} are not steady or averaged nothing "
+                         f"({[runs[i].reason for i in bad]})")
+    fields = list(BagnoldInterface.__dataclass_fields__)
+    whole = bagnold(profiles(merge_sums(r.sums for r in runs), scene), scene)
+    errors = {f: batch_stderr([v for r in runs for v in r.batch_values[f]]) for f in fields}
+    return whole, errors

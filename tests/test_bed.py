@@ -6,6 +6,7 @@ import pytest
 import jaxsed as js
 from jaxsed.bed import SETTLED_KINETIC_ENERGY, glued_row, tile
 from jaxsed.fields import volume_fraction
+from jaxsed.step import kinetic_energy
 
 
 @pytest.fixture(scope="module")
@@ -87,12 +88,14 @@ def test_init_builds_strongly_damped_beds(s, Ga, e, dtype):
     """`js.init` itself at e = 0.01 and 0.05 (not a bed of another e switched afterwards): with
     γ_t = γ_n the explicit tangential dashpot was unstable in the packing and no e = 0.01 bed
     settled (docs/model-notes.md 1, 3). The bed is at rest, dense and under its relaxed fluid."""
-    scene = js.Scene(s=s, Ga=Ga, e=e, theta=0.1, length=20.0)
+    scene = js.Scene(s=s, Ga=Ga, e=e, theta=0.1, length=12.0)
     numerics = js.Numerics(dtype=dtype)
     state = js.init(scene, numerics, seed=1)
     p = state.particles
-    sol = js.simulate(scene.replace(theta=0.0), state, 0.5, numerics, average=0)
-    assert sol.samples["kinetic_energy"][-1] < 10 * SETTLED_KINETIC_ENERGY
+    mobile = ~np.asarray(p.fixed)
+    energy = float(kinetic_energy(p)) / (mobile.sum() * np.pi / 6.0)
+    assert energy < SETTLED_KINETIC_ENERGY
+    assert p.z.dtype == np.dtype(dtype)
     z, phi = volume_fraction(state, scene.length, dz=0.05)
     z, phi = np.asarray(z), np.asarray(phi)
     interior = (z > 2.0) & (z < 0.75 * float(np.max(np.asarray(p.z))))

@@ -64,9 +64,9 @@ def test_automatic_spinup_reports_its_verdict_and_error_bars(tmp_path, capsys):
     the steady verdict with every criterion and an error bar for every Bagnold field; a spin-up
     limit shorter than the test span cannot be steady and says so."""
     out = tmp_path / "run"
-    assert main(["run", "--length", "12", "--theta", "0.4", "--window", "1", "--max-spinup", "8",
-                 "--duration", "4", "--out", str(out), "--no-progress", "--dtype",
-                 "float32"]) == 0
+    assert main(["run", "--length", "12", "--bed-layers", "6", "--theta", "0.4", "--window", "1",
+                 "--max-spinup", "8", "--duration", "4", "--out", str(out), "--no-progress",
+                 "--dtype", "float32"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     steady = summary["steady"]
     assert set(steady) >= {"reached", "time", "spinup_time", "reason", "criteria", "died_at"}
@@ -77,9 +77,9 @@ def test_automatic_spinup_reports_its_verdict_and_error_bars(tmp_path, capsys):
         assert set(summary["bagnold_stderr"]) == set(summary["bagnold"])
         assert "+-" in printed
     short = tmp_path / "short"
-    assert main(["run", "--length", "12", "--theta", "0.4", "--window", "1", "--max-spinup", "2",
-                 "--duration", "2", "--out", str(short), "--no-progress", "--dtype",
-                 "float32"]) == 0
+    assert main(["run", "--length", "12", "--bed-layers", "6", "--theta", "0.4", "--window", "1",
+                 "--max-spinup", "2", "--duration", "2", "--out", str(short), "--no-progress",
+                 "--dtype", "float32"]) == 0
     verdict = json.loads((short / "summary.json").read_text())["steady"]
     assert not verdict["reached"] and "not steady after a spin-up of 2" in verdict["reason"]
     assert "NOT STEADY" in capsys.readouterr().out

@@ -124,13 +124,14 @@ def test_bin_size_must_divide():
 @pytest.fixture(scope="module")
 def transport(dry_bed):
     """Turbulent bedload (Θ = 0.2, well above the threshold: at Θ = 0.1 this short bed's
-    transport can die) on L = 40 d: 5 time units of spin-up after a kick, then 15 averaged.
-    Returns (scene, solution)."""
+    transport can die) on L = 40 d: 5 time units of spin-up after a kick, then 15 averaged,
+    both with the quasi-steady column of `run_to_steady`. Returns (scene, solution)."""
     scene = js.presets.get("turbulent-bedload", theta=0.2, length=BED_LENGTH)
     state = with_fluid(scene, NUM, dry_bed, bed_surface(dry_bed, scene.length), relax=True)
     state = kick(state, fraction=0.05, speed=1.0, seed=0)
-    sol = js.simulate(scene, state, 5.0, NUM, average=0)
-    return scene, js.simulate(scene, sol.state, 15.0, NUM, save_every=5.0)
+    light = NUM.replace(fluid_inertia=0.01)  # the quasi-steady column (model notes 18)
+    sol = js.simulate(scene, state, 5.0, light, average=0)
+    return scene, js.simulate(scene, sol.state, 15.0, light, save_every=5.0)
 
 
 def test_transport_profiles_balance_the_weight(transport):

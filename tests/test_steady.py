@@ -9,7 +9,7 @@ import pytest
 import jaxsed as js
 from jaxsed.simulate import DEAD_KINETIC_ENERGY
 from jaxsed.state import ErrorCode
-from jaxsed.steady import (SteadyCriteria, Window, batch_stderr, correlation_time,
+from jaxsed.steady import (SteadyCriteria, Window, batch_stderr, combine, correlation_time,
                            steady_verdict)
 
 THETA = 0.1
@@ -127,6 +127,8 @@ def test_run_to_steady_says_not_steady_on_a_dead_bed(static_bed):
     assert not run.steady and run.died_at is not None
     assert "died" in run.verdict.reason
     assert run.bagnold is None and run.averaged_time == 0.0
+    with pytest.raises(ValueError, match="not steady"):  # a draft is not pooled over seeds
+        combine([run], scene)
 
 
 def test_run_to_steady_says_not_steady_while_spinning_up():

@@ -81,10 +81,9 @@ constexpr int64_t kTile = 64;  // rows that skip their trailing empty slots toge
 // end in empty slots (≈ 25 % of the tile-slots of a bed). The spring laws, scalar, also skip
 // each empty slot and each slot whose grains do not touch: the slot's +0 forces leave the
 // sums, which start at +0 and never become −0, as they were, bit for bit, and its spring is 0.
-// Of the 5.9 slots per grain the tiles computed in the coupled bed, 4.6 are filled and 3.6
-// touch: −20 % per contact call on the Zen 2 host; deciding "not touching" on |r_ij|², before
-// the square root, instead of on the overlap: −4 % per step more (benchmarks/RESULTS.md,
-// session 15). A row's slots are summed in slot order, as XLA does.
+// Most slots of a bed are empty or do not touch, and skipping them is what the scalar loop
+// buys (benchmarks/RESULTS.md, "Native kernels"). A row's slots are summed in slot order, as
+// XLA does.
 template <typename T, bool Rotation, bool Clamp, bool Spring, bool GammaConst>
 int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
   const int64_t n = a.n;

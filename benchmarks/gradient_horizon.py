@@ -2,7 +2,7 @@
 
     python benchmarks/gradient_horizon.py [--length 10] [--seeds 3] [--of Q]   # then --of M
 
-(--of M failed in session 4 with LLVM "Cannot allocate memory": each compiled M gradient
+(--of M failed on 2026-12-14 (3df42c4) with LLVM "Cannot allocate memory": each compiled M gradient
 program holds ≈ 10 000 memory mappings and the seeds had one program each, 3 seeds × 4 horizons
 past vm.max_map_count = 65 530. Since the seeds share their shapes (one program per horizon)
 it runs: 26 600 mappings at the end, 2026-12-15, docs/figures/gradient_horizon_M_vertex.json. On this

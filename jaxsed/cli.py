@@ -39,7 +39,9 @@ def _parser() -> argparse.ArgumentParser:
     for name, kind, text in (("s", float, "density ratio"), ("Ga", float, "Galileo number"),
                              ("theta", float, "Shields number"), ("e", float, "restitution"),
                              ("mu-c", float, "contact friction"),
-                             ("length", float, "periodic length in d (default 40)"),
+                             ("length", float, "periodic length in d (default 80: at 40 the "
+                                                "default scene's window means drift with the bed's "
+                                                "slow modes and the verdict often fails)"),
                              ("bed-layers", float, "particles per unit length")):
         run.add_argument(f"--{name}", type=kind, default=None, help=text)
     for name, text in (("d", "grain diameter (m): with --rho-p, --rho-f, --nu and --u-star or "
@@ -144,6 +146,9 @@ def _process_options(command) -> None:
 
 
 PHYSICAL = ("d", "rho_p", "rho_f", "nu", "g", "u_star", "tau")
+RUN_LENGTH = 80.0
+"""Default domain length of `jaxsed run` (d): the default scene on 80 d was steady by
+`run_to_steady` for seeds 0 and 1 (2026-12-18), on 40 d seed 0's averaged phase drifted."""
 REPAIR_FIELDS = ("stiffness", "dt_fraction", "dt", "max_overlap")
 """Numerics fields a resumed run may change: the fixes a SimulationError asks for."""
 SCENE_OPTIONS = ("s", "Ga", "theta", "e", "mu_c", "length", "bed_layers")
@@ -200,7 +205,7 @@ def _scene(args):
     import jaxsed as js
 
     overrides = {"s": args.s, "Ga": args.Ga, "theta": args.theta, "e": args.e,
-                 "mu_c": args.mu_c, "length": 40.0 if args.length is None else args.length,
+                 "mu_c": args.mu_c, "length": RUN_LENGTH if args.length is None else args.length,
                  "bed_layers": args.bed_layers}
     overrides = {k: v for k, v in overrides.items() if v is not None}
     overrides.update(_given(args, "scene"))

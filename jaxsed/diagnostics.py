@@ -447,9 +447,9 @@ region where it exceeds `CENTROID_LEVEL` × its maximum (continuous in the profi
 INTERFACE_PHI_FLOOR = 1e-3
 """z_r is searched where the volume fraction averaged over the smoothing height exceeds this: in a
 window holding a speck of grain volume the φ-weighted ⟨v_x⟩ is one grain's velocity, and its
-derivative times the deep bed's P_zz outweighed the transport layer (a float64 bed at rest put
-z_r = 0.81 d, beside the gap above the glued row, with φ_s = 6e-5 there; docs/model-notes.md
-14). A bin counts when it and the two neighbours of its central difference pass."""
+derivative times the deep bed's P_zz can outweigh the transport layer (beside the gap above the
+glued row; docs/model-notes.md 14). A bin counts when it and the two neighbours of its central
+difference pass."""
 CENTROID_LEVEL = 0.5
 """Fraction of the maximum of P_zz γ̇_s above which bins weigh in the "centroid" z_r."""
 

@@ -39,9 +39,9 @@ SAMPLE_FIELDS = ("t", "Q", "kinetic_energy", "max_overlap", "n_contacts", "n_reb
                  "bottom_impulse", "fluid_momentum")
 
 DEAD_KINETIC_ENERGY = 1e-5
-"""Kinetic energy per mobile grain (m̄ g̃ d) below which transport counts as stopped. A grain
-in transport alone carries ≈ 1 m̄ g̃ d (hops at ≈ √(g̃ d)): even one mover among 10⁴ grains is
-above it; a dead bed ends at 1e-8 (docs/model-notes.md 18)."""
+"""Kinetic energy per mobile grain (m̄ g̃ d) below which transport counts as stopped: a grain
+hopping at ≈ √(g̃ d) carries ≈ 1 m̄ g̃ d, so one mover among 10⁴ grains is above it
+(docs/model-notes.md 18)."""
 DEAD_Q = 1e-3
 """|Q| (ρ_p d √(g̃ d)) below which transport counts as stopped (with DEAD_KINETIC_ENERGY)."""
 
@@ -282,7 +282,7 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
     t0, impulse0 = jax.device_get((state.t, state.bottom_impulse))
     watch = dead_after if p.count else None
     if watch is not None:
-        watch.start(float(t0))
+        watch.start(float(t0), sums)
     start = time.perf_counter()
     with bar:
         while done < n_total:
@@ -308,7 +308,7 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
     elapsed = np.diff(np.concatenate([[float(t0)], stacked["t"]]))
     stacked["bottom_stress"] = (stacked["bottom_impulse"] - previous) / np.where(
         elapsed > 0, elapsed, np.nan) / scene.length
-    died_at = None if watch is None or watch.died_at is None else watch.died_at
+    died_at = None if watch is None else watch.died_at
     stacked["dead"] = (np.zeros_like(stacked["t"]) if died_at is None
                        else (stacked["t"] > died_at).astype(np.float64))
     if code and throw:
@@ -332,8 +332,8 @@ class TransportWatch:
     """Host-side watch for transport death over the samples of a run (`simulate(dead_after=)`):
     remembers the last live sample's time and the profile sums before the chunk that followed
     it, so that a death excludes its dead span from the average. One watch passed to
-    consecutive `simulate` calls sees a death that spans them (the sums it restores are then
-    those of the call where the quiet span began: the caller drops later windows itself)."""
+    consecutive `simulate` calls sees a death that spans them; a call that began inside the
+    quiet span gets back the sums it was given (nothing of it is averaged)."""
 
     def __init__(self, dead_after: float):
         if not (math.isfinite(dead_after) and dead_after > 0):
@@ -342,10 +342,12 @@ class TransportWatch:
         self.dead_after, self.last_live, self.sums, self.died_at = dead_after, None, None, None
         self.quiet = False
 
-    def start(self, t0: float):
-        """A call begins at t0 (the first call's start counts as live)."""
+    def start(self, t0: float, sums):
+        """A call begins at t0 with `sums` (the first call's start counts as live)."""
         if self.last_live is None:
             self.last_live = t0
+        if self.quiet:  # the quiet span began in an earlier call
+            self.sums = sums
 
     def dead(self, sample: dict, sums_before) -> bool:
         """Feed the sample that ends a chunk (with the sums before the chunk); True once dead."""

@@ -72,9 +72,8 @@ def time_step(scene: Scene, numerics: Numerics, min_diameter: float) -> float:
     two smallest grains (MODEL.md 6) — π sqrt(m_red/k_n) for e → 1, shorter for strongly damped
     clamped contacts (0.30 of it at e = 0.01, where the dashpot sets the time scale) — and at most
     DASHPOT_STEPS / λ, λ the relaxation rate of the pair's stiffest dashpot: γ_n/m_red normally,
-    (1/m_red + Σ R²/I) γ_t = 3.5 γ_t/m_red for the tangential one with rotation. The explicit
-    dashpot is unstable in a packing once λ Δt ≳ 0.5 (docs/model-notes.md 1: with γ_t = γ_n an
-    e = 0.01 bed never settled at Δt = t_c/50, λ Δt = 0.64)."""
+    (1/m_red + Σ R²/I) γ_t = 3.5 γ_t/m_red for the tangential one with rotation: the explicit
+    dashpot is unstable in a packing well before λ Δt = 1 (docs/model-notes.md 1)."""
     if numerics.dt is not None:
         return float(numerics.dt)
     k_n = numerics.stiffness * MEAN_MASS

@@ -267,7 +267,18 @@ def init(scene: Scene, numerics: Numerics | None = None, seed: int = 0,
 def settled_bed(scene: Scene, numerics: Numerics, seed: int = 0, max_settle_time: float = 400.0,
                 settle_friction: float = 0.0, grid_diameter: float | None = None) -> SimState:
     """The settled bed of `init` without its fluid (it depends on the seed, the geometry, e and
-    μ_c of `scene`, not on Θ); `grid_diameter` as in `init_particles`."""
+    μ_c of `scene`, not on Θ); `grid_diameter` as in `init_particles`.
+
+    The bed is deposited in float64 whatever `numerics.dtype` and then cast: a float32 height
+    is resolved to ≈ 1e-6 d at z ≈ 10 d, and at rest a grain then hops between neighbouring
+    heights with a kinetic energy ~ m (ulp/Δt)², above SETTLED_KINETIC_ENERGY once Δt is short
+    (stiffness ≳ 5e4 m̄ g̃/d never settled in float32; docs/model-notes.md 4)."""
+    deposit = numerics.replace(dtype="float64")
+    state = _deposit(scene, deposit, seed, max_settle_time, settle_friction, grid_diameter)
+    return cast(state, numerics)
+
+
+def _deposit(scene, numerics, seed, max_settle_time, settle_friction, grid_diameter):
     rng = np.random.default_rng(seed)
     xg, dg = glued_row(scene.length, scene.polydispersity, rng)
     n_total = int(round(scene.bed_layers * scene.length))

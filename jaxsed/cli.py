@@ -194,6 +194,21 @@ def _numerics(args, js):
                               **_given(args, "numerics"))
 
 
+def _regime_numerics(args, js, scene):
+    """`_numerics` with the stiffness the scene's impacts need (`js.presets.numerics_for`)
+    unless --stiffness is given."""
+    numerics = _numerics(args, js)
+    if "stiffness" in _given(args, "numerics"):
+        return numerics
+    raised = js.presets.numerics_for(scene, numerics)
+    if raised.stiffness != numerics.stiffness:
+        print(f"stiffness {raised.stiffness:.4g} (not {numerics.stiffness:g}): the fastest "
+              f"impacts at theta = {float(scene.theta):g} overlap by "
+              f"{js.presets.IMPACT_OVERLAP:g} d (js.presets.impact_stiffness; --stiffness K "
+              f"sets it)")
+    return raised
+
+
 def _given(args, prefix: str) -> dict:
     """The Scene ("scene") or Numerics ("numerics") fields set on the command line."""
     start = prefix + "_"
@@ -265,7 +280,7 @@ def _start(args, js):
     from jaxsed.bed import default_kick_speed, kick
 
     scene = _scene(args)
-    numerics = _numerics(args, js)
+    numerics = _regime_numerics(args, js, scene)
     for option in ("spinup", "duration", "average", "checkpoint_every", "max_spinup"):
         value = getattr(args, option)
         if value is not None and value != "auto" and not value >= 0:
@@ -556,7 +571,7 @@ def _sweep(args) -> int:
     overrides = {k: v for k, v in overrides.items() if v is not None}
     overrides.update(_given(args, "scene"))
     scene = js.presets.get(args.preset, **overrides)
-    numerics = _numerics(args, js)
+    numerics = _regime_numerics(args, js, scene.replace(theta=max(args.theta)))
     out = Path(args.out or Path("sweeps") / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     out.mkdir(parents=True, exist_ok=True)
     print(f"jaxsed sweep: preset {args.preset}: s={scene.s:g} Ga={scene.Ga:g} "

@@ -9,9 +9,15 @@ from __future__ import annotations
 
 import math
 
-from .scene import Scene
+from .scene import Numerics, Scene
 
-__all__ = ["names", "get", "describe", "rough_threshold"]
+__all__ = ["names", "get", "describe", "rough_threshold", "impact_stiffness", "numerics_for"]
+
+IMPACT_SPEED_PER_U_STAR = 6.0
+"""Largest impact speed / u* in turbulent saltation (u* = sqrt(s Θ) in sqrt(g̃ d)), from the
+largest overlap of runs at Θ = 0.04-0.3 on 20-200 d (2.4-5.8 u*, docs/model-notes.md 19)."""
+IMPACT_OVERLAP = 0.25
+"""Overlap (d) of the head-on impact at that speed: the stiffness `impact_stiffness` sets."""
 
 _PRESETS: dict[str, tuple[dict, str]] = {
     "viscous-bedload": (
@@ -49,6 +55,27 @@ def get(name: str, **overrides) -> Scene:
     """The `Scene` of preset `name`, with any field overridden (e.g. ``theta=0.2, length=100``)."""
     params, _ = _lookup(name)
     return Scene(**{**params, **overrides})
+
+
+def impact_stiffness(scene: Scene) -> float:
+    """The contact stiffness (m̄ g̃/d) at which the fastest impacts of `scene` overlap by
+    IMPACT_OVERLAP: k_n = (m̄/2) (v_i / δ_i)², v_i = IMPACT_SPEED_PER_U_STAR · sqrt(s Θ), for
+    turbulent saltation (s > 100, Ga > 1), never below the default 5000; 5000 elsewhere, where
+    the grains never approach the fluid's speed (overlaps ≤ 0.05 d at the top of each bedload and
+    viscous-saltation range, docs/model-notes.md 19). Δt follows (∝ k_n^(-1/2))."""
+    default = Numerics().stiffness
+    if not (float(scene.s) > 100 and float(scene.Ga) > 1):
+        return default
+    speed = IMPACT_SPEED_PER_U_STAR * math.sqrt(float(scene.s) * float(scene.theta))
+    return max(default, 0.5 * (speed / IMPACT_OVERLAP) ** 2)
+
+
+def numerics_for(scene: Scene, numerics: Numerics | None = None) -> Numerics:
+    """`numerics` (default `Numerics()`) with the stiffness raised to `impact_stiffness(scene)`
+    where that is higher: numerics that hold over the scene's impacts (`jaxsed run` uses it
+    unless --stiffness is given)."""
+    numerics = Numerics() if numerics is None else numerics
+    return numerics.replace(stiffness=max(numerics.stiffness, impact_stiffness(scene)))
 
 
 def _lookup(name: str):

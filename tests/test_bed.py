@@ -81,6 +81,17 @@ def test_float32_bed_at_rest_stays_at_rest_along_1181_d():
     assert far < 1e-2
 
 
+def test_stiff_float32_bed_settles():
+    """At k_n = 5e4 (the turbulent-saltation stiffness at Θ ≈ 0.09) this bed deposited in
+    float32 never settled (kinetic energy 2.1e-6 per grain after t = 400: at rest a grain hops
+    between neighbouring float32 heights); `js.init` deposits in float64 and casts."""
+    scene = js.Scene(s=2000.0, Ga=5.0, theta=0.05, length=12.0)
+    p = js.init(scene, js.Numerics(dtype="float32", stiffness=5e4), seed=1).particles
+    assert p.z.dtype == np.float32
+    mobile = ~np.asarray(p.fixed)
+    assert float(kinetic_energy(p)) / (mobile.sum() * np.pi / 6.0) < SETTLED_KINETIC_ENERGY
+
+
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 @pytest.mark.parametrize("e", [0.01, 0.05])
 @pytest.mark.parametrize("s, Ga", [(2.65, 20.0), (1.1, 0.1), (2000.0, 5.0)])

@@ -204,3 +204,22 @@ def test_single_collision_restitution_at_every_phase(e):
                                      z=[5.0], diameter=[0.8]))
         measured = [_head_on(e, numerics, 1.2 * dt * k / 5) for k in range(5)]
         assert max(abs(m - e) for m in measured) < tolerance, measured
+
+
+def test_impact_stiffness_holds_the_fastest_impact_at_its_overlap():
+    """js.presets.impact_stiffness: a head-on pair of the turbulent-saltation scene at Θ = 0.3
+    meeting at the expected fastest impact speed (6 u*, u* = sqrt(s Θ)) overlaps by
+    IMPACT_OVERLAP = 0.25 d at most (the undamped v sqrt(m_red/k); the e = 0.9 dashpot takes a
+    few %); the default stiffness would let it overlap by 1.47 d, through the grain."""
+    scene = js.presets.get("turbulent-saltation", theta=0.3).replace(
+        fluid=False, gravity=False, length=50.0, mu_c=0.0)
+    numerics = js.presets.numerics_for(scene)
+    speed = js.presets.IMPACT_SPEED_PER_U_STAR * math.sqrt(float(scene.s) * float(scene.theta))
+    assert numerics.stiffness == pytest.approx(0.5 * (speed / 0.25) ** 2)
+    state = js.init_particles(scene, numerics, x=[10.0, 11.01], z=[10.0, 10.0],
+                              vx=[0.5 * speed, -0.5 * speed])
+    _, tr, _ = trajectory(scene, numerics, state, 150)
+    overlap = -np.min(tr["x"][:, 1] - tr["x"][:, 0] - 1.0)
+    assert 0.9 * js.presets.IMPACT_OVERLAP < overlap <= js.presets.IMPACT_OVERLAP, overlap
+    for name in ("viscous-bedload", "turbulent-bedload", "viscous-saltation"):
+        assert js.presets.impact_stiffness(js.presets.get(name, theta=1.0)) == 5000.0

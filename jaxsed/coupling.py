@@ -232,7 +232,9 @@ def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, vol
         beta_v = beta * column.u - drag
     u, tau = implicit_step(faces, column.u, ff.dt_fluid / ff.inertia, ff.theta, ff.nu,
                            ff.rho_f, phi, beta, beta_v, ff.exponent, ff.turbulence)
-    du_dt = (u - column.u) / ff.dt_fluid
+    # the light fluid's inertia scales every ρ_f ∂_t u, also the one the added-mass force feels:
+    # unscaled, a 100× faster column pumped a resting bed's rocking (docs/model-notes.md 12)
+    du_dt = ff.inertia * (u - column.u) / ff.dt_fluid
     column = eqx.tree_at(lambda f: (f.u, f.tau, f.du_dt, f.since_update), column,
                          (u, tau, du_dt, jnp.zeros_like(column.since_update)))
     return column, tau[0]

@@ -142,7 +142,8 @@ class FluidColumn(eqx.Module):
     tau: jax.Array
     """[M+1] fluid shear stress τ_f at the faces from the last update (wall face first)."""
     du_dt: jax.Array
-    """[M] ∂u_x/∂t over the last update (drives the added-mass force, MODEL.md 4.4)."""
+    """[M] ∂u_x/∂t over the last update × Numerics.fluid_inertia (drives the added-mass force,
+    MODEL.md 4.4; the same factor as on the fluid's own ρ_f ∂_t u)."""
     since_update: jax.Array
     """int32 DEM steps since the last fluid update (the update is due at Numerics.fluid_every)."""
     grid: FluidGrid = eqx.field(static=True)

@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -37,7 +38,8 @@ from .scene import Numerics, Scene
 from .simulate import Solution, TransportWatch, simulate
 from .state import SimState
 
-__all__ = ["SteadyCriteria", "SteadyVerdict", "SteadyRun", "run_to_steady", "steady_verdict",
+__all__ = ["SteadyCriteria", "SteadyVerdict", "SteadyRun", "SteadyProgress", "run_to_steady",
+           "steady_verdict", "save_progress", "load_progress",
            "combine", "correlation_time", "batch_stderr", "merge_sums",
            "BATCH_CORRELATION_TIMES"]
 
@@ -304,18 +306,44 @@ def _window(scene: Scene, sol: Solution, t0: float, impulse0: float) -> Window:
                   sums=sol.sums)
 
 
+@dataclasses.dataclass
+class SteadyProgress:
+    """Where a `run_to_steady` stands between two windows: all it needs to go on
+    (`run_to_steady(..., resume=progress)` continues exactly as if never stopped;
+    `save_progress` / `load_progress` keep it on disk)."""
+
+    state: SimState
+    spin: list
+    """The spin-up's `Window`s (their sums are not kept: only the averaged phase's are used)."""
+    averaged: list
+    """The averaged phase's `Window`s, with their profile sums."""
+    series: list
+    """The sample dicts of every window so far (with "phase")."""
+    elapsed: float = 0.0
+    """Spin-up time run so far."""
+    steps: int = 0
+    """Particle-steps so far."""
+    wall: float = 0.0
+    """Wall time so far (s)."""
+    died_at: float | None = None
+    watch: tuple = (None, False)
+    """(last live sample's time, inside a quiet span) of the death watch."""
+
+
 def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = None, *,
                   average: float = 50.0, criteria: SteadyCriteria | None = None,
                   spinup_inertia: float = 0.01, average_inertia: float = 0.01,
                   save_every: float = 0.5,
-                  progress: bool | None = None, on_window=None) -> SteadyRun:
+                  progress: bool | None = None, on_window=None,
+                  resume: SteadyProgress | None = None, on_progress=None) -> SteadyRun:
     """Spin `state` up (light fluid) until `steady_verdict` holds or `criteria.max_time` has
     passed, then (when steady) average for `average` time units (fluid inertia × `average_inertia`),
     in windows
     whose sums give the batch-mean error bars (module docstring). Transport death stops the run
     at once (`SteadyRun.died_at`). `on_window(phase, window, verdict)` is called after every
-    window (a progress line, a checkpoint). Does not raise when not steady: read `.steady` and
-    `.verdict.reason`."""
+    window (a progress line); `on_progress(SteadyProgress)` after every window too (a
+    checkpoint: `save_progress`), and `resume` continues from one (`state` is then ignored).
+    Does not raise when not steady: read `.steady` and `.verdict.reason`."""
     import time
 
     numerics = Numerics() if numerics is None else numerics
@@ -329,51 +357,54 @@ def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = Non
         raise ValueError("run_to_steady: needs a fluid-driven scene (Scene.fluid and theta > 0)")
     light = numerics.replace(fluid_inertia=numerics.fluid_inertia * spinup_inertia)
     averaging = numerics.replace(fluid_inertia=numerics.fluid_inertia * average_inertia)
-    tic = time.perf_counter()
-    steps = 0
-    series: list[dict] = []
+    p = SteadyProgress(state, [], [], []) if resume is None else resume
+    tic = time.perf_counter() - p.wall
     watch = TransportWatch(criteria.dead_after)
+    watch.last_live, watch.quiet = p.watch
+    theta = float(scene.theta)
 
     def run(nums, length, averaged, phase):
-        nonlocal state, steps
-        t0, impulse0 = (float(v) for v in jax.device_get((state.t, state.bottom_impulse)))
-        sol = simulate(scene, state, length, nums, save_every=save_every, progress=progress,
+        t0, impulse0 = (float(v) for v in jax.device_get((p.state.t, p.state.bottom_impulse)))
+        sol = simulate(scene, p.state, length, nums, save_every=save_every, progress=progress,
                        average=length, dead_after=watch)
-        state = sol.state
-        steps += sol.n_steps * state.particles.count
-        series.append({**sol.samples, "phase": np.full(len(sol.samples["t"]), phase, float)})
+        p.state = sol.state
+        p.steps += sol.n_steps * p.state.particles.count
+        p.series.append({**sol.samples, "phase": np.full(len(sol.samples["t"]), phase, float)})
         return _window(scene, sol, t0, impulse0), sol.died_at
 
-    spin: list[Window] = []
-    verdict = steady_verdict(spin, float(scene.theta), criteria)
-    died_at = None
-    elapsed = 0.0
-    for _ in range(math.ceil(criteria.max_time / criteria.window - 1e-9)):
-        window, died_at = run(light, min(criteria.window, criteria.max_time - elapsed), 0, 0)
-        spin.append(window)
-        elapsed = min(elapsed + criteria.window, criteria.max_time)
-        verdict = steady_verdict(spin, float(scene.theta), criteria, died_at)
+    def checkpoint():
+        p.wall = time.perf_counter() - tic
+        p.watch = (watch.last_live, watch.quiet)
+        if on_progress is not None:
+            on_progress(p)
+
+    spin_windows = math.ceil(criteria.max_time / criteria.window - 1e-9)
+    verdict = steady_verdict(p.spin, theta, criteria, p.died_at)
+    while len(p.spin) < spin_windows and p.died_at is None and not verdict.reached:
+        window, p.died_at = run(light, min(criteria.window, criteria.max_time - p.elapsed), 0, 0)
+        p.spin.append(dataclasses.replace(window, sums=None))
+        p.elapsed = min(p.elapsed + criteria.window, criteria.max_time)
+        verdict = steady_verdict(p.spin, theta, criteria, p.died_at)
         if on_window is not None:
             on_window("spinup", window, verdict)
-        if died_at is not None or verdict.reached:
-            break
-    if not verdict.reached and died_at is None:
-        verdict.reason = f"not steady after a spin-up of {elapsed:g}: {verdict.reason}"
+        checkpoint()
+    if not verdict.reached and p.died_at is None:
+        verdict.reason = f"not steady after a spin-up of {p.elapsed:g}: {verdict.reason}"
     log.info("jaxsed: spin-up %s", verdict.reason)
-    averaged: list[Window] = []
     if verdict.reached and average > 0:
         count = max(1, round(average / criteria.window))
-        for _ in range(count):
-            window, died_at = run(averaging, average / count, 1, 1)
-            averaged.append(window)
+        while len(p.averaged) < count and p.died_at is None:
+            window, p.died_at = run(averaging, average / count, 1, 1)
+            p.averaged.append(window)
             if on_window is not None:
                 on_window("average", window, None)
-            if died_at is not None:  # the windows that saw dead time are not averaged
-                averaged = [w for w in averaged if w.t1 <= died_at]
-                break
-    samples = {k: np.concatenate([s[k] for s in series]) for k in series[0]} if series else {}
-    return _summarise(scene, state, verdict, averaged, criteria, samples, elapsed, died_at,
-                      time.perf_counter() - tic, steps)
+            if p.died_at is not None:  # the windows that saw dead time are not averaged
+                p.averaged = [w for w in p.averaged if w.t1 <= p.died_at]
+            checkpoint()
+    samples = ({k: np.concatenate([np.asarray(s[k]) for s in p.series]) for k in p.series[0]}
+               if p.series else {})
+    return _summarise(scene, p.state, verdict, p.averaged, criteria, samples, p.elapsed,
+                      p.died_at, time.perf_counter() - tic, p.steps)
 
 
 def _summarise(scene, state, verdict, averaged, criteria, samples, spun, died_at, wall, steps):
@@ -425,3 +456,54 @@ def combine(runs: list[SteadyRun], scene: Scene):
     whole = bagnold(profiles(merge_sums(r.sums for r in runs), scene), scene)
     errors = {f: batch_stderr([v for r in runs for v in r.batch_values[f]]) for f in fields}
     return whole, errors
+
+
+_WINDOW_SCALARS = ("t0", "t1", "Q", "M", "fluid_momentum", "bottom_impulse")
+
+
+def save_progress(folder, progress: SteadyProgress, scene: Scene, numerics: Numerics,
+                  keep: int = 2) -> None:
+    """Checkpoint `progress` into `folder` (numbered by the windows run, the last `keep` kept;
+    atomic: orbax writes a temporary folder and renames it), for `load_progress`."""
+    from .checkpoint import Manager
+
+    def scalars(w):
+        return {name: getattr(w, name) for name in _WINDOW_SCALARS}
+
+    meta = dict(spin=[scalars(w) for w in progress.spin],
+                averaged=[scalars(w) for w in progress.averaged],
+                series=[{k: np.asarray(v).tolist() for k, v in s.items()}
+                        for s in progress.series],
+                elapsed=progress.elapsed, steps=progress.steps, wall=progress.wall,
+                died_at=progress.died_at, watch=list(progress.watch))
+    manager = Manager(folder, keep=keep)
+    try:
+        manager.save(len(progress.spin) + len(progress.averaged), progress.state, scene,
+                     numerics, sums=[w.sums for w in progress.averaged] or None,
+                     extra={"steady_progress": meta})
+    finally:
+        manager.close()
+
+
+def load_progress(folder, scene: Scene | None = None,
+                  numerics: Numerics | None = None) -> SteadyProgress | None:
+    """The latest `SteadyProgress` saved in `folder` by `save_progress` (None when there is
+    none); with `scene` / `numerics`, a checkpoint of other ones is refused (CheckpointMismatch)."""
+    from .checkpoint import Manager
+
+    if not Path(folder).exists():
+        return None
+    manager = Manager(folder)
+    try:
+        if manager.latest() is None:
+            return None
+        ckpt = manager.restore(scene=scene, numerics=numerics)
+    finally:
+        manager.close()
+    meta = ckpt.extra["steady_progress"]
+    sums = list(ckpt.sums) if ckpt.sums is not None else []
+    spin = [Window(**w, sums=None) for w in meta["spin"]]
+    averaged = [Window(**w, sums=s) for w, s in zip(meta["averaged"], sums)]
+    series = [{k: np.asarray(v) for k, v in s.items()} for s in meta["series"]]
+    return SteadyProgress(ckpt.state, spin, averaged, series, meta["elapsed"], meta["steps"],
+                          meta["wall"], meta["died_at"], tuple(meta["watch"]))

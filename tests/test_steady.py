@@ -93,8 +93,10 @@ def test_criteria_are_validated():
 
 @pytest.fixture(scope="module")
 def static_bed():
+    # float64: a resting float32 bed of 10 d rocks by |Q| ≈ 1e-3–3e-3 (its grains hop between
+    # neighbouring float32 heights, docs/model-notes.md 18), at the death floor DEAD_Q = 1e-3
     scene = js.Scene(s=2.65, Ga=20.0, theta=0.01, e=0.9, length=10.0)
-    numerics = js.Numerics(dtype="float32")
+    numerics = js.Numerics(dtype="float64")
     return scene, numerics, js.init(scene, numerics, seed=0)
 
 
@@ -121,8 +123,10 @@ def test_simulate_reports_and_stops_at_transport_death(static_bed):
 
 def test_run_to_steady_says_not_steady_on_a_dead_bed(static_bed):
     scene, numerics, state = static_bed
-    run = js.run_to_steady(scene, state, numerics, average=10.0,
-                           criteria=SteadyCriteria(window=2.0, windows=3, max_time=20.0,
+    # the model's fluid inertia: a light column barely damps the resting bed's rocking (Q
+    # ±1e-2 decaying over ≈ 100 units, above the death floor), the model's damps it in ≈ 20
+    run = js.run_to_steady(scene, state, numerics, average=10.0, spinup_inertia=1.0,
+                           criteria=SteadyCriteria(window=2.0, windows=3, max_time=40.0,
                                                    dead_after=2.0))
     assert not run.steady and run.died_at is not None
     assert "died" in run.verdict.reason
@@ -144,3 +148,15 @@ def test_run_to_steady_says_not_steady_while_spinning_up():
     assert not run.steady and not run.verdict.reached
     assert "not steady after a spin-up of 3" in run.verdict.reason
     assert run.bagnold is None
+
+
+def test_a_light_fluid_does_not_pump_a_resting_bed(static_bed):
+    """Θ = 0.01 over a resting bed, fluid inertia × 0.1: the bed's rocking (Q ≈ ±1e-2) must
+    decay. When the added-mass force felt the light column's ∂_t u unscaled (10× the model's
+    for the same imbalance), the kinetic energy grew from 6.6e-6 to 2e-5 per grain instead."""
+    scene, numerics, state = static_bed
+    sol = js.simulate(scene, state, 30.0, numerics.replace(fluid_inertia=0.1), save_every=0.5,
+                      average=0)
+    t, energy = np.asarray(sol.samples["t"]), np.asarray(sol.samples["kinetic_energy"])
+    assert energy[t > 20].max() < 0.7 * energy[t <= 10].max(), (energy[t <= 10].max(),
+                                                                 energy[t > 20].max())

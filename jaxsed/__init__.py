@@ -27,16 +27,16 @@ __version__ = "0.1.0"
 
 
 def __getattr__(name):
-    """matplotlib (js.plot) and orbax (checkpoints) are imported on first use only."""
+    """matplotlib (js.plot) and orbax (checkpoints, campaigns) are imported on first use only."""
     import importlib
 
-    if name in ("plot", "checkpoint"):
+    if name in ("plot", "checkpoint", "campaign"):
         return importlib.import_module(f".{name}", __name__)
     if name in ("save_checkpoint", "load_checkpoint"):
         return getattr(importlib.import_module(".checkpoint", __name__), name)
     raise AttributeError(f"module 'jaxsed' has no attribute {name!r}")
 
-__all__ = ["Scene", "Numerics", "presets", "plot", "init", "init_particles", "simulate", "Solution",
+__all__ = ["Scene", "Numerics", "presets", "plot", "campaign", "init", "init_particles", "simulate", "Solution",
            "SimulationError", "SimState", "fluid_profile", "profiles", "bagnold", "Profiles",
            "ProfileSums", "BagnoldInterface", "save_checkpoint", "load_checkpoint", "Particles",
            "Contacts", "ErrorCode", "sweep", "SweepResult", "threshold", "ThresholdFit",

@@ -4,6 +4,7 @@
     jaxsed run [--preset NAME] [--s S --Ga GA --theta TH --e E --length L] [--spinup T]
                [--duration T --average T] [--dtype float32|float64] [--out DIR] [--resume]
     jaxsed sweep --preset NAME --theta 0.05,0.1,0.2 [--e 0.9,0.5] [--seeds N] --out DIR
+    jaxsed campaign SPEC --out DIR [--shard I/N] [--jobs N]
 
 `run` builds and settles the bed of the scene, relaxes the fluid column over it, switches Θ on
 (kicking a few surface grains for saltation, --kick), spins the transport up with a light fluid
@@ -11,7 +12,9 @@
 BagnoldInterface field), DIR/samples.npz, DIR/bed.png, DIR/profiles.npz and DIR/profiles.png,
 with checkpoints in DIR/checkpoints (--resume). `sweep` runs every (Θ, e, seed) as one vmapped
 program (`js.sweep`), fits the threshold (`js.threshold`) and writes DIR/sweep.json (one entry
-per run plus the fit) and DIR/sweep.png (the seed paper's Fig. 4 layout).
+per run plus the fit) and DIR/sweep.png (the seed paper's Fig. 4 layout). `campaign` runs
+every point of a spec to its steady state, one result file per point, resumable
+(`jaxsed.campaign`), and pools the seeds into DIR/results.json.
 """
 
 from __future__ import annotations
@@ -89,6 +92,16 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default=None, help="output folder (default runs/<time stamp>)")
     _process_options(run)
     _sweep_parser(sub)
+    campaign = sub.add_parser("campaign", help="run a spec's points to their steady states, "
+                                               "resumably; writes DIR/points/… and results.json")
+    campaign.add_argument("spec", help="the spec, TOML or JSON (jaxsed.campaign)")
+    campaign.add_argument("--out", required=True, help="the campaign folder (rerun to resume)")
+    campaign.add_argument("--shard", default="0/1", type=_shard,
+                          help="I/N: run the points k with k mod N = I (a job array's index)")
+    campaign.add_argument("--jobs", type=int, default=1,
+                          help="points run at once, one process each (default 1)")
+    campaign.add_argument("--no-compile-cache", action="store_true",
+                          help="do not keep compiled programs in ~/.cache/jaxsed")
     return parser
 
 
@@ -99,6 +112,16 @@ def _spinup(text: str):
         return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r}: give 'auto' or a time")
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        index, count = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give I/N, e.g. 0/4")
+    if not (count >= 1 and 0 <= index < count):
+        raise argparse.ArgumentTypeError(f"{text!r}: allowed is 0 <= I < N")
+    return index, count
 
 
 def _numbers(text: str) -> list[float]:
@@ -615,6 +638,32 @@ def _sweep(args) -> int:
     return 0
 
 
+def _campaign(args) -> int:
+    if not args.no_compile_cache:
+        from jaxsed import compile_cache
+
+        compile_cache.enable()
+    from jaxsed import campaign
+
+    try:
+        spec = campaign.load_spec(args.spec)
+        results = campaign.run_campaign(spec, args.out, shard=args.shard, jobs=args.jobs)
+    except (ValueError, FileNotFoundError) as error:
+        print(f"jaxsed: error: {error}", file=sys.stderr)
+        return 2
+    pooled = campaign.collect(args.out)
+    steady = sum(r["steady"]["reached"] for r in results)
+    print(f"campaign {spec.name!r}: {len(results)} points in this shard, {steady} steady; "
+          f"wrote {Path(args.out) / 'results.json'}")
+    for cond in pooled["conditions"]:
+        for row in cond["points"]:
+            print(f"  {cond['condition']} theta {row['theta']:g}: M = {row['M']:.4g} +- "
+                  f"{row['M_err']:.2g}, mu_b = {row['mu_b']:.3f} +- {row['mu_b_err']:.2g}, "
+                  f"Q = {row['Q']:.4g} +- {row['Q_err']:.2g} (seeds {row['seeds']}"
+                  f"{'' if row['steady'] else ', NOT all steady'})")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "presets":
@@ -623,6 +672,8 @@ def main(argv: list[str] | None = None) -> int:
         for name in js.presets.names():
             print(js.presets.describe(name))
         return 0
+    if args.command == "campaign":
+        return _campaign(args)
     if args.dtype not in (None, "float32", "float64"):
         print(f"jaxsed: error: --dtype {args.dtype!r}: choose float32 or float64", file=sys.stderr)
         return 2

@@ -1,0 +1,325 @@
+"""Campaigns: many steady runs from one spec, resumable point by point (`jaxsed campaign`).
+
+A spec (TOML or JSON) names the conditions, their Θ ladders, the seeds, the domain and the
+schedule::
+
+    name = "threshold of turbulent bedload"
+    length = 200.0          # d (every key of this block may be overridden per condition)
+    seeds = 2               # 0 … N−1, or a list [0, 3]
+    dtype = "float32"
+    average = 100.0         # time units averaged once steady
+    max_spinup = 300.0      # give up ("not steady") after this spin-up
+    window = 5.0            # SteadyCriteria.window
+    windows = 6             # SteadyCriteria.windows
+    numerics = {}           # Numerics fields (stiffness: js.presets.impact_stiffness if absent)
+
+    [[condition]]
+    preset = "turbulent-bedload"   # optional base scene; any Scene field overrides it
+    e = 0.9
+    theta = [0.06, 0.08, 0.1, 0.14, 0.2]
+
+Every point (condition, Θ, seed) is a `js.run_to_steady` from `js.init(scene, seed=seed)`,
+checkpointed after every window in ``DIR/work/…`` and written, when done, as one small JSON file
+``DIR/points/<condition>/theta<Θ>-L<L>-seed<seed>.json`` (atomically: written beside and
+renamed), with the averaged profiles beside it (``.npz``, float32, up to 40 d above z_r). A
+rerun skips finished points and resumes a started one from its last checkpoint; the physics
+of a resumed point equals an uninterrupted one (the state is restored exactly). Split across
+machines with ``--shard i/n`` (point k belongs to shard k mod n: a SLURM job array, or any batch
+system), across the cores of one machine with ``--jobs``. `collect` pools the seeds of each
+(condition, Θ) into ``results.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import logging
+import math
+import os
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .bed import default_kick_speed, init, kick
+from .checkpoint import field_values
+from .diagnostics import BagnoldInterface
+from .presets import get as preset_scene
+from .presets import numerics_for
+from .scene import Numerics, Scene
+from .steady import SteadyCriteria, batch_stderr, load_progress, run_to_steady, save_progress
+
+__all__ = ["Spec", "Point", "load_spec", "points", "run_point", "run_campaign", "collect",
+           "RUN_KEYS"]
+
+log = logging.getLogger("jaxsed")
+
+RUN_KEYS = {"length": 200.0, "seeds": 2, "dtype": "float64", "average": 100.0,
+            "max_spinup": 300.0, "window": 5.0, "windows": 6, "numerics": {}, "kick": None}
+"""The keys of a spec's run block, with their defaults (each may be overridden per condition)."""
+
+PROFILE_FIELDS = ("z", "dz", "phi", "vx", "ux", "P_zz", "P_zx", "Pt_zz", "gamma_dot", "mu",
+                  "tau_f_fluid", "production_ii", "coll_ii", "drag_ii")
+"""Averaged profiles written beside each point's result (the paper's Fig. 2 needs these)."""
+PROFILE_HEIGHT = 40.0
+"""Height above z_r (d) up to which a point's profiles are written."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Point:
+    """One run of a campaign: a condition at one Θ and one seed."""
+
+    condition: str
+    """The condition's label (its `name`, else s-Ga-e)."""
+    theta: float
+    seed: int
+    scene: Scene
+    numerics: Numerics
+    average: float
+    criteria: SteadyCriteria
+    kick: float
+
+    @property
+    def key(self) -> str:
+        """condition/theta…-L…-seed…: the point's file name under points/ and work/."""
+        return f"{self.condition}/theta{self.theta:g}-L{float(self.scene.length):g}-seed{self.seed}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Spec:
+    name: str
+    conditions: list
+    """[{run keys…, scene fields…, "theta": [...]}] with the run block's defaults filled in."""
+
+
+def load_spec(path_or_dict) -> Spec:
+    """Read a TOML / JSON spec (module docstring), or take one as a dict; ValueError naming what
+    is wrong."""
+    if isinstance(path_or_dict, dict):
+        raw = dict(path_or_dict)
+    else:
+        path = Path(path_or_dict)
+        text = path.read_text()
+        if path.suffix == ".json":
+            raw = json.loads(text)
+        else:
+            import tomllib
+
+            raw = tomllib.loads(text)
+    conditions = raw.pop("condition", None)
+    name = raw.pop("name", "campaign")
+    unknown = set(raw) - set(RUN_KEYS)
+    if unknown:
+        raise ValueError(f"campaign spec: unknown key(s) {sorted(unknown)}: the run block takes "
+                         f"{sorted(RUN_KEYS)} and [[condition]] tables")
+    if not conditions:
+        raise ValueError("campaign spec: no [[condition]] table")
+    base = {**RUN_KEYS, **raw}
+    filled = []
+    for i, cond in enumerate(conditions):
+        cond = {**base, **cond}
+        theta = cond.get("theta")
+        if not isinstance(theta, list) or not theta or not all(
+                isinstance(t, (int, float)) and t > 0 for t in theta):
+            raise ValueError(f"campaign spec: condition {i}: theta must be a list of Θ > 0, "
+                             f"got {theta!r}")
+        filled.append(cond)
+    spec = Spec(name, filled)
+    labels = [p.key for p in points(spec)]  # builds every scene: bad fields fail here
+    if len(set(labels)) != len(labels):
+        raise ValueError("campaign spec: two points share a name: give the conditions distinct "
+                         "`name`s")
+    return spec
+
+
+def points(spec: Spec) -> list[Point]:
+    """Every point of `spec`, in a fixed order (condition, Θ, seed)."""
+    out = []
+    for cond in spec.conditions:
+        run = {k: cond[k] for k in RUN_KEYS}
+        fields = {k: v for k, v in cond.items() if k not in RUN_KEYS
+                  and k not in ("theta", "preset", "name")}
+        seeds = (list(range(run["seeds"])) if isinstance(run["seeds"], int)
+                 else [int(s) for s in run["seeds"]])
+        for theta in cond["theta"]:
+            params = dict(fields, theta=float(theta), length=float(run["length"]))
+            scene = (preset_scene(cond["preset"], **params) if "preset" in cond
+                     else Scene(**params))
+            numerics = Numerics(dtype=run["dtype"], **run["numerics"])
+            if "stiffness" not in run["numerics"]:
+                numerics = numerics_for(scene, numerics)
+            label = cond.get("name") or (f"s{float(scene.s):g}-Ga{float(scene.Ga):g}-"
+                                         f"e{float(scene.e):g}")
+            speed = default_kick_speed(scene) if run["kick"] is None else float(run["kick"])
+            criteria = SteadyCriteria(window=float(run["window"]), windows=int(run["windows"]),
+                                      max_time=float(run["max_spinup"]))
+            for seed in seeds:
+                out.append(Point(label, float(theta), seed, scene, numerics,
+                                 float(run["average"]), criteria, speed))
+    return out
+
+
+def _paths(out: Path, point: Point):
+    stem = out / "points" / point.key  # not with_suffix: "theta0.3-…" has a dot
+    return (stem.parent / (stem.name + ".json"), stem.parent / (stem.name + ".npz"),
+            out / "work" / point.key)
+
+
+def _git_commit() -> str | None:
+    try:
+        here = Path(__file__).resolve().parent
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
+                              text=True, timeout=10, check=True).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _write_atomic(path: Path, write) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    write(partial)
+    os.replace(partial, path)
+
+
+def run_point(point: Point, out, progress: bool | None = False, say=print) -> dict:
+    """Run (or resume, or skip when finished) one point; returns its result dict."""
+    import jax
+
+    out = Path(out)
+    result_path, profile_path, work = _paths(out, point)
+    if result_path.exists():
+        return json.loads(result_path.read_text())
+    resume = load_progress(work, point.scene, point.numerics)
+    resumed_at = None if resume is None else float(resume.state.t)
+    state = None
+    if resume is None:
+        state = init(point.scene, point.numerics, seed=point.seed)
+        if point.kick > 0:
+            state = kick(state, fraction=0.05, speed=point.kick, seed=point.seed)
+    say(f"{point.key}: {'resumed at t = %.4g' % resumed_at if resume else 'started'}")
+
+    def report(phase, window, verdict):
+        say(f"  {point.key} {phase} t = {window.t0:.1f}-{window.t1:.1f}: Q = {window.Q:.4g}, "
+            f"M = {window.M:.4g}, bottom stress {window.bottom_stress / point.theta:.3f} theta")
+
+    run = run_to_steady(point.scene, state, point.numerics, average=point.average,
+                        criteria=point.criteria, progress=progress, on_window=report,
+                        resume=resume,
+                        on_progress=lambda p: save_progress(work, p, point.scene, point.numerics))
+    summary = run.summary()
+    result = dict(
+        key=point.key, condition=point.condition, theta=point.theta, seed=point.seed,
+        length=float(point.scene.length), scene=field_values(point.scene),
+        numerics=field_values(point.numerics),
+        schedule=dict(average=point.average, criteria=dataclasses.asdict(point.criteria),
+                      kick=point.kick),
+        steady=summary["steady"], bagnold=summary["bagnold"],
+        bagnold_stderr=summary["bagnold_stderr"], batches=summary["batches"],
+        batch_length=summary["batch_length"], batch_values=run.batch_values,
+        correlation_time_Q=summary["correlation_time_Q"],
+        averaged_time=summary["averaged_time"], particles=int(run.state.particles.count),
+        run_info=dict(finished=datetime.datetime.now().isoformat(timespec="seconds"),
+                      wall_s=run.wall_time, particle_steps_per_second=run.particle_steps_per_second,
+                      resumed_at=resumed_at, commit=_git_commit(), jax=jax.__version__,
+                      backend=jax.default_backend()))
+    if run.sums is not None:
+        prof = run.profiles(point.scene)
+        keep = np.asarray(prof.z) <= float(run.bagnold.z_r) + PROFILE_HEIGHT
+        arrays = {f: np.asarray(getattr(prof, f))[keep].astype(np.float32)
+                  for f in PROFILE_FIELDS}
+
+        def write_profiles(path):
+            with open(path, "wb") as handle:
+                np.savez_compressed(handle, **arrays)
+
+        _write_atomic(profile_path, write_profiles)
+    _write_atomic(result_path, lambda p: p.write_text(json.dumps(result, indent=1,
+                                                                  default=float)))
+    shutil.rmtree(work, ignore_errors=True)
+    say(f"{point.key}: {'STEADY' if run.steady else 'NOT STEADY'}: {run.reason} "
+        f"({run.wall_time:.0f} s)")
+    return result
+
+
+def _run_one(args):
+    point, out = args
+    return run_point(point, out)
+
+
+def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1,
+                 say=print) -> list[dict]:
+    """Run every unfinished point of `spec` in shard (i, n) (points k with k mod n = i),
+    `jobs` at a time (one process each); returns the shard's results. Progress: one line per
+    point started, window and point finished, with the points left and an estimate of the time
+    they need."""
+    index, count = shard
+    if not (count >= 1 and 0 <= index < count):
+        raise ValueError(f"shard = {shard!r}: allowed is (i, n) with 0 <= i < n")
+    if jobs < 1:
+        raise ValueError(f"jobs = {jobs!r}: allowed is an integer >= 1")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    mine = [p for k, p in enumerate(points(spec)) if k % count == index]
+    todo = [p for p in mine if not _paths(out, p)[0].exists()]
+    say(f"campaign {spec.name!r}: {len(mine)} points in shard {index}/{count}, "
+        f"{len(mine) - len(todo)} done, {len(todo)} to run ({jobs} at a time)")
+    tic, finished = time.perf_counter(), 0
+
+    def done(result):
+        nonlocal finished
+        finished += 1
+        left = len(todo) - finished
+        rate = (time.perf_counter() - tic) / finished
+        say(f"campaign: {finished}/{len(todo)} run, {left} left (≈ {left * rate / jobs / 60:.0f} "
+            f"min more at this pace)")
+
+    if jobs == 1:
+        for point in todo:
+            done(run_point(point, out, say=say))
+    else:
+        import concurrent.futures
+        import multiprocessing
+
+        context = multiprocessing.get_context("spawn")  # JAX does not survive a fork
+        with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context) as pool:
+            for result in pool.map(_run_one, [(p, out) for p in todo]):
+                done(result)
+    return [json.loads(_paths(out, p)[0].read_text()) for p in mine]
+
+
+def collect(out, write: bool = True) -> dict:
+    """Pool the finished points of `out` per (condition, Θ) into results.json's structure:
+    {"conditions": [{"condition", "s", "Ga", "e", "points": [{"theta", "length", "seeds",
+    "steady", "averaged", field, field_err, …}]}]}. A field's value is the mean of every
+    seed's batch values and its error the standard error over all batches (batches of one
+    point are independent by construction, seeds are independent); a point any of whose seeds
+    was not steady is kept but marked "steady": false."""
+    out = Path(out)
+    groups: dict = {}
+    for path in sorted((out / "points").glob("*/*.json")):
+        r = json.loads(path.read_text())
+        groups.setdefault(r["condition"], {}).setdefault((r["theta"], r["length"]), []).append(r)
+    fields = list(BagnoldInterface.__dataclass_fields__)
+    conditions = []
+    for label, by_theta in groups.items():
+        first = next(iter(by_theta.values()))[0]["scene"]
+        rows = []
+        for (theta, length), runs in sorted(by_theta.items()):
+            row = dict(theta=theta, length=length, seeds=sorted(r["seed"] for r in runs),
+                       steady=all(r["steady"]["reached"] for r in runs),
+                       averaged=sum(r["averaged_time"] for r in runs))
+            for f in fields:
+                values = [v for r in runs for v in r["batch_values"].get(f, [])]
+                row[f] = float(np.mean(values)) if values else math.nan
+                row[f + "_err"] = batch_stderr(values)
+            rows.append(row)
+        conditions.append(dict(condition=label, s=first["s"], Ga=first["Ga"], e=first["e"],
+                               points=rows))
+    result = dict(conditions=conditions)
+    if write:
+        _write_atomic(out / "results.json", lambda p: p.write_text(
+            json.dumps(result, indent=1, default=float)))
+    return result

@@ -1,0 +1,88 @@
+"""The campaign runner (jaxsed.campaign, `jaxsed campaign`): a spec's points run to their files,
+a killed campaign resumes (skipping the finished point, resuming the started one from its
+checkpoint) to the same results as an uninterrupted one, and the seeds pool in results.json."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+import jaxsed as js
+from jaxsed import campaign, steady
+from jaxsed.cli import main
+
+SPEC = {"name": "tiny", "length": 10.0, "seeds": 1, "dtype": "float32", "average": 2.0,
+        "max_spinup": 3.0, "window": 1.0, "windows": 3,
+        "condition": [{"preset": "turbulent-bedload", "theta": [0.3, 0.4]}]}
+
+
+def _physics(result):
+    """A point's result without what depends on when and how fast it ran."""
+    return {k: v for k, v in result.items() if k != "run_info"}
+
+
+def test_spec_errors_name_the_problem():
+    with pytest.raises(ValueError, match="unknown key"):
+        campaign.load_spec({**SPEC, "lenght": 10.0})
+    with pytest.raises(ValueError, match="theta must be a list"):
+        campaign.load_spec({**SPEC, "condition": [{"preset": "turbulent-bedload",
+                                                     "theta": 0.3}]})
+    with pytest.raises(ValueError, match="Scene.Ga"):  # a Scene field out of range names itself
+        campaign.load_spec({**SPEC, "condition": [{"theta": [0.3], "Ga": -1.0}]})
+
+
+def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkeypatch):
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(json.dumps(SPEC))
+    assert main(["campaign", str(spec_file), "--out", str(tmp_path / "whole")]) == 0
+
+    saves = []
+    real_save = steady.save_progress
+
+    def save_then_die(folder, progress, *args, **kwargs):
+        real_save(folder, progress, *args, **kwargs)
+        saves.append(folder)
+        if len(saves) == 5:  # point 1 done (3 windows), point 2 checkpointed twice
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(campaign, "save_progress", save_then_die)
+    spec = campaign.load_spec(spec_file)
+    with pytest.raises(KeyboardInterrupt):
+        campaign.run_campaign(spec, tmp_path / "killed")
+    first, second = campaign.points(spec)
+    done = tmp_path / "killed" / "points" / (first.key + ".json")
+    assert done.exists() and not (tmp_path / "killed" / "points" / (second.key + ".json")).exists()
+    stamp = done.stat().st_mtime_ns
+    monkeypatch.setattr(campaign, "save_progress", real_save)
+    lines = []
+    results = campaign.run_campaign(spec, tmp_path / "killed", say=lines.append)
+    assert done.stat().st_mtime_ns == stamp  # skipped, not rerun
+    assert any("resumed at t = 2" in line for line in lines), lines
+    whole = [json.loads((tmp_path / "whole" / "points" / (p.key + ".json")).read_text())
+             for p in (first, second)]
+    assert [_physics(r) for r in results] == [_physics(r) for r in whole]
+    assert results[1]["run_info"]["resumed_at"] == pytest.approx(2.0, abs=0.01)
+    pooled = json.loads((tmp_path / "whole" / "results.json").read_text())
+    rows = pooled["conditions"][0]["points"]
+    assert [r["theta"] for r in rows] == [0.3, 0.4] and rows[0]["seeds"] == [0]
+
+
+def test_progress_round_trips_the_averaged_sums(tmp_path):
+    """The averaged windows' profile sums come back exactly from a checkpoint."""
+    scene = js.presets.get("turbulent-bedload", theta=0.3, length=10.0)
+    numerics = js.Numerics(dtype="float32")
+    sol = js.simulate(scene, js.init(scene, numerics, seed=0), 0.5, numerics, save_every=0.25,
+                      progress=False)
+    window = steady.Window(0.0, 0.5, 0.1, 0.2, 3.0, 0.04, sol.sums)
+    progress = steady.SteadyProgress(sol.state, [steady.Window(0.0, 0.5, 0.1, 0.2, 3.0, 0.04,
+                                                               None)],
+                                     [window], [dict(sol.samples)], 0.5, 100, 1.0, None,
+                                     (0.5, False))
+    steady.save_progress(tmp_path / "ck", progress, scene, numerics)
+    back = steady.load_progress(tmp_path / "ck", scene, numerics)
+    assert back.spin[0].Q == 0.1 and back.watch == (0.5, False)
+    for a, b in zip(jax.tree.leaves(sol.sums), jax.tree.leaves(back.averaged[0].sums)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(back.state.particles.z),
+                                  np.asarray(sol.state.particles.z))

@@ -39,7 +39,8 @@ from .state import SimState
 from .step import StepConstants, body_forces, make_constants, scene_arrays, time_step
 
 __all__ = ["ProfileSums", "Profiles", "BagnoldInterface", "new_sums", "accumulate", "profiles",
-           "bagnold", "sample_state", "shear_power", "window_integral", "PARTICLE_SUMS",
+           "bagnold", "sample_state", "shear_power", "window_integral", "stress_balance",
+           "PARTICLE_SUMS",
            "CONTACT_SUMS", "COLLISION_SUMS", "INTERFACES", "CENTROID_LEVEL", "check_interface"]
 
 PARTICLE_SUMS = ("V", "vx", "vz", "vxvx", "vzvz", "vxvz", "vzvxvx", "vzvzvz", "vzvzvx",
@@ -427,6 +428,28 @@ def window_integral(prof: Profiles, values, width: float):
     up = jnp.interp(prof.z + 0.5 * width, faces, cumulative)
     down = jnp.interp(prof.z - 0.5 * width, faces, cumulative)
     return up - down
+
+
+def stress_balance(prof: Profiles, scene: Scene, smooth: float = 1.0) -> dict:
+    """The steady momentum balance of grains and fluid, split in its two halves, each / Θ and
+    averaged over `smooth` d (docs/model-notes.md 18):
+
+    - "total": (τ_f − P_zx)/τ, τ_f the fluid's own stress (1 when steady);
+    - "grains": (−P_zx − ∫_z^∞ ρ_p φ⟨a_x⟩ dz')/τ — the grains' balance P'_zx = ρ_p φ⟨a_x⟩
+      (MODEL.md 7.2), 0 up to the change of the grains' momentum over the average;
+    - "exchange": (τ − τ_f − ∫_z^∞ ρ_p φ⟨a_x⟩ dz')/τ — the fluid's sink against the non-contact
+      force the grains feel at their centres: the fluid takes each grain's force over its volume
+      (MODEL.md 7.1 "[S vs T]"), so this is the O(d²) spread of that force, not a loss (its
+      integral across the transport layer vanishes).
+
+    total = 1 + grains − exchange."""
+    theta = scene.theta
+    force = prof.phi * prof.ax * prof.dz
+    above = jnp.cumsum(force[::-1])[::-1] - 0.5 * force  # ∫_z^∞ ρ_p φ ⟨a_x⟩ at bin centres
+    mean = lambda f: window_integral(prof, f, smooth) / smooth  # noqa: E731
+    return dict(z=prof.z, total=mean((prof.tau_f_fluid - prof.P_zx) / theta),
+                grains=mean((-prof.P_zx - above) / theta),
+                exchange=mean((theta - prof.tau_f_fluid - above) / theta))
 
 
 def shear_power(prof: Profiles, smooth: float = 0.5):

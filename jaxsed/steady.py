@@ -7,7 +7,7 @@ A run is steady (docs/model-notes.md 18) when, over the last `SteadyCriteria.win
 (a) the mean stress reaching the bottom (bottom impulse over the span / (L · span)) is Θ within
     `stress_tol` — the column carries the imposed stress down to the bed;
 (b) the window means of Q, of the transported mass M (the Bagnold M of each window's own profile
-    sums) and of the fluid's momentum ∫ ρ_f u dz show no linear trend beyond their noise: the
+    sums, at the continuous "centroid" interface) and of the fluid's momentum ∫ ρ_f u dz show no linear trend beyond their noise: the
     fitted slope times the span is within the Student-t 95 % bound of its standard error (from
     the residuals), and within `drift_tol` of the quantity's mean, for each of them;
 (c) transport is alive (no `simulate(dead_after=…)` death).
@@ -299,7 +299,9 @@ def _window(scene: Scene, sol: Solution, t0: float, impulse0: float) -> Window:
     s = sol.samples
     M = math.nan
     if sol.profiles is not None:
-        M = float(bagnold(sol.profiles, scene).M)
+        # the continuous interface: the vertex one jumps between a dense bed's near-equal
+        # peaks of P_zz γ̇ (viscous bedload at Θ = 1: window M 0.40 ↔ 0.83), a false trend
+        M = float(bagnold(sol.profiles, scene, interface="centroid").M)
     return Window(t0=t0, t1=float(s["t"][-1]), Q=float(np.mean(s["Q"])), M=M,
                   fluid_momentum=float(np.mean(s["fluid_momentum"])),
                   bottom_impulse=(float(s["bottom_impulse"][-1]) - impulse0) / scene.length,

@@ -64,6 +64,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--window", type=float, default=5.0,
                      help="with --spinup auto: window of the steady-state tests and the "
                           "error bars' batches (time units)")
+    run.add_argument("--windows", type=int, default=None,
+                     help="with --spinup auto: windows the steady-state test spans "
+                          "(default SteadyCriteria's)")
     run.add_argument("--average-inertia", type=float, default=0.01,
                      help="with --spinup auto: factor on the fluid inertia while averaging "
                           "(0.01, default: the spin-up's quasi-steady column, which carries theta "
@@ -411,7 +414,8 @@ def _run_steady(args, js) -> int:
     scene, numerics, state, _, schedule = _start(args, js)
     out = _out_folder(args)
     out.mkdir(parents=True, exist_ok=True)
-    criteria = SteadyCriteria(window=args.window, max_time=args.max_spinup)
+    criteria = SteadyCriteria(window=args.window, max_time=args.max_spinup,
+                              **({} if args.windows is None else {"windows": args.windows}))
     print(f"spin-up: fluid inertia x 0.01 until steady (windows of {criteria.window:g}, "
           f"tested over {criteria.span:g}; at most {criteria.max_time:g}), then "
           f"{args.duration:g} time units averaged")

@@ -9,7 +9,7 @@ import pytest
 
 import jaxsed as js
 from jaxsed.bed import kick, with_fluid
-from jaxsed.diagnostics import merge_factor, new_sums, sample_state, shear_power, window_integral
+from jaxsed.diagnostics import merge_factor, new_sums, sample_state, shear_power, stress_balance
 from jaxsed.fields import bed_surface
 from jaxsed.fluid import FluidGrid
 
@@ -271,13 +271,15 @@ def test_steady_transport_satisfies_the_momentum_balances(dry_bed):
         print(component, "largest error", err.max(), "of", np.abs(P).max())
         assert err.max() < 0.05 * np.abs(P).max(), component
     # the fluid spreads a grain's drag over its volume, the particle stresses use its centre:
-    # the two sides agree pointwise only after averaging over a grain diameter
-    total = np.asarray(window_integral(prof, prof.tau_f_fluid - prof.P_zx, 1.0)) / 1.0
-    raw = np.asarray(prof.tau_f_fluid - prof.P_zx)
+    # the two sides agree pointwise only after averaging over a grain diameter, and even then
+    # by O(d²) × the force's gradient ("exchange", ≈ 3 % at the bed surface on 80 d); the
+    # grains' own half closes to their momentum change (≈ 1 % on 80 d, docs/model-notes.md 18)
+    balance = {k: np.asarray(v) for k, v in stress_balance(prof, scene).items()}
     inside = (z > 1.5) & (z < z.max() - 1)
-    print("tau_f - P_zx range", total[inside].min(), total[inside].max(), "raw",
-          raw[inside].min(), raw[inside].max(), "Q", float(bag.Q))
-    np.testing.assert_allclose(total[inside], float(scene.theta), rtol=0.05)
+    print({k: (v[inside].min(), v[inside].max()) for k, v in balance.items() if k != "z"},
+          "Q", float(bag.Q))
+    np.testing.assert_allclose(balance["total"][inside], 1.0, atol=0.05)
+    assert np.abs(balance["grains"][inside]).max() < 0.02
     P_r = float(jnp.interp(bag.z_r, prof.z, prof.P_zz))
     np.testing.assert_allclose(P_r, float(bag.M), rtol=0.05)
     # fluctuation energy (MODEL.md 7.4) integrated over the column, where the fluxes vanish:

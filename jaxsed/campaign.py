@@ -51,6 +51,7 @@ from .presets import get as preset_scene
 from .presets import numerics_for
 from .scene import Numerics, Scene
 from .steady import SteadyCriteria, batch_stderr, load_progress, run_to_steady, save_progress
+from .threshold import threshold
 
 __all__ = ["Spec", "Point", "load_spec", "points", "run_point", "run_campaign", "collect",
            "RUN_KEYS"]
@@ -177,6 +178,23 @@ def _git_commit() -> str | None:
         return None
 
 
+def _json(obj) -> str:
+    """Strict JSON: NaN and infinities (no value: a field not averaged, an error bar from one
+    batch) as null."""
+    def plain(x):
+        if isinstance(x, dict):
+            return {k: plain(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [plain(v) for v in x]
+        if isinstance(x, (float, np.floating)):
+            return float(x) if math.isfinite(x) else None
+        if isinstance(x, np.integer):
+            return int(x)
+        return x
+
+    return json.dumps(plain(obj), indent=1, allow_nan=False)
+
+
 def _write_atomic(path: Path, write) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(path.name + ".partial")
@@ -236,8 +254,7 @@ def run_point(point: Point, out, progress: bool | None = False, say=print) -> di
                 np.savez_compressed(handle, **arrays)
 
         _write_atomic(profile_path, write_profiles)
-    _write_atomic(result_path, lambda p: p.write_text(json.dumps(result, indent=1,
-                                                                  default=float)))
+    _write_atomic(result_path, lambda p: p.write_text(_json(result)))
     shutil.rmtree(work, ignore_errors=True)
     say(f"{point.key}: {'STEADY' if run.steady else 'NOT STEADY'}: {run.reason} "
         f"({run.wall_time:.0f} s)")
@@ -290,10 +307,16 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
     return [json.loads(_paths(out, p)[0].read_text()) for p in mine]
 
 
+def _number(value) -> float:
+    """A result file's number (null: NaN)."""
+    return math.nan if value is None else float(value)
+
+
 def collect(out, write: bool = True) -> dict:
     """Pool the finished points of `out` per (condition, Θ) into results.json's structure:
-    {"conditions": [{"condition", "s", "Ga", "e", "points": [{"theta", "length", "seeds",
-    "steady", "averaged", field, field_err, …}]}]}. A field's value is the mean of every
+    {"conditions": [{"condition", "s", "Ga", "e", "threshold": js.threshold's fit of every
+    steady, live seed (or {"error"}), "points": [{"theta", "length", "seeds", "steady",
+    "died_at", "averaged", field, field_err, …}]}]}. A field's value is the mean of every
     seed's batch values and its error the standard error over all batches (batches of one
     point are independent by construction, seeds are independent); a point any of whose seeds
     was not steady is kept but marked "steady": false."""
@@ -310,16 +333,24 @@ def collect(out, write: bool = True) -> dict:
         for (theta, length), runs in sorted(by_theta.items()):
             row = dict(theta=theta, length=length, seeds=sorted(r["seed"] for r in runs),
                        steady=all(r["steady"]["reached"] for r in runs),
+                       died_at=[r["steady"]["died_at"] for r in runs],
                        averaged=sum(r["averaged_time"] for r in runs))
             for f in fields:
-                values = [v for r in runs for v in r["batch_values"].get(f, [])]
+                values = [_number(v) for r in runs for v in r["batch_values"].get(f, [])]
                 row[f] = float(np.mean(values)) if values else math.nan
                 row[f + "_err"] = batch_stderr(values)
             rows.append(row)
+        members = [r for runs in by_theta.values() for r in runs]
+        try:
+            fit = threshold(theta=[r["theta"] for r in members],
+                            M=[_number((r["bagnold"] or {}).get("M")) for r in members],
+                            alive=[r["steady"]["died_at"] is None for r in members],
+                            steady=[r["steady"]["reached"] for r in members]).to_dict()
+        except ValueError as error:
+            fit = {"error": str(error)}
         conditions.append(dict(condition=label, s=first["s"], Ga=first["Ga"], e=first["e"],
-                               points=rows))
+                               threshold=fit, points=rows))
     result = dict(conditions=conditions)
     if write:
-        _write_atomic(out / "results.json", lambda p: p.write_text(
-            json.dumps(result, indent=1, default=float)))
+        _write_atomic(out / "results.json", lambda p: p.write_text(_json(result)))
     return result

@@ -65,12 +65,13 @@ class ThresholdFit:
         return out
 
 
-def threshold(res=None, *, theta=None, M=None, alive=None, status=None,
+def threshold(res=None, *, theta=None, M=None, alive=None, status=None, steady=None,
               theta_max: float = 0.5) -> ThresholdFit:
     """Θ_t by linear extrapolation of M(Θ) to M = 0, from a `SweepResult` or from arrays.
 
-    Members that failed (status ≠ 0), whose transport died (alive False), with Θ > `theta_max`
-    (MODEL.md 7.6: M(Θ) bends away from the line there) or non-finite M are rejected."""
+    Members that failed (status ≠ 0), whose transport died (alive False), that were not steady
+    (`steady` False: a campaign's `js.run_to_steady` verdicts), with Θ > `theta_max` (MODEL.md
+    7.6: M(Θ) bends away from the line there) or non-finite M are rejected."""
     if res is not None:
         theta, M = res.params["theta"], res.bagnold.M
         alive, status = res.alive, res.status
@@ -81,12 +82,15 @@ def threshold(res=None, *, theta=None, M=None, alive=None, status=None,
         raise ValueError(f"threshold: theta has {theta.size} values, M has {M.size}")
     alive = np.ones(theta.size, bool) if alive is None else np.asarray(alive, bool).ravel()
     status = np.zeros(theta.size, int) if status is None else np.asarray(status).ravel()
+    steady = np.ones(theta.size, bool) if steady is None else np.asarray(steady, bool).ravel()
     rejected = {}
     for i in range(theta.size):
         if status[i]:
             rejected[i] = "failed (unstable run)"
         elif not alive[i]:
             rejected[i] = "transport died"
+        elif not steady[i]:
+            rejected[i] = "not steady"
         elif not np.isfinite(M[i]):
             rejected[i] = "M not finite"
         elif theta[i] > theta_max:

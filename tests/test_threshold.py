@@ -60,3 +60,12 @@ def test_too_few_points_is_a_clear_error():
         js.threshold(theta=[0.1, 0.2], M=[0.1, 0.2])
     with pytest.raises(ValueError, match="theta"):
         js.threshold(theta=[0.1, 0.2], M=[0.1])
+
+
+def test_members_that_were_not_steady_are_rejected():
+    """A campaign's verdicts: a member that never reached its steady state is not a point."""
+    theta = [0.1, 0.1, 0.2, 0.2, 0.3, 0.3]
+    M = [0.05, 0.06, 0.15, 0.16, 0.25, 9.0]
+    fit = js.threshold(theta=theta, M=M, steady=[True] * 5 + [False])
+    assert fit.rejected == {5: "not steady"}
+    assert fit.theta_t == pytest.approx(0.05, abs=0.01)

@@ -28,7 +28,7 @@ def test_glued_row_leaves_no_gap_a_grain_can_slip_through():
 def test_bed_is_settled_with_the_requested_size(bed):
     scene, numerics, state = bed
     p = state.particles
-    assert p.count == round(scene.bed_layers * scene.length)
+    assert p.count == 508  # MODEL.md 2.1: 15 000 grains on 1181 d, i.e. 12.7 per d, on 40 d
     sol = js.simulate(scene, state, 1.0, numerics, average=0)
     assert sol.samples["kinetic_energy"][-1] < SETTLED_KINETIC_ENERGY
     assert float(np.max(np.abs(np.asarray(sol.state.particles.z) - np.asarray(p.z)))) < 1e-3

@@ -223,7 +223,11 @@ def test_tiny_sweep_writes_json_with_every_run_and_the_fit(tmp_path):
     for run in summary["runs"]:
         assert set(run["bagnold"]) == set(js.BagnoldInterface.__dataclass_fields__)
         assert run["status"] == 0 and np.isfinite(run["bagnold"]["M"])
-    assert "theta_t" in summary["threshold"] or "error" in summary["threshold"]
+    fit = summary["threshold"]
+    if all(run["alive"] for run in summary["runs"]):  # three live Θ: the line is fitted
+        assert np.isfinite(fit["theta_t"]) and fit["slope"] > 0 and fit["errors_from"] == "residuals"
+    else:  # the error names the rejected members
+        assert "rejected" in fit["error"] and "transport died" in fit["error"]
     assert summary["particle_steps_per_second"] > 0 and summary["devices"] >= 1
     assert (out / "sweep.png").stat().st_size > 10_000
 

@@ -22,7 +22,8 @@ def test_threshold_recovers_the_line_within_its_uncertainty():
     assert abs(fit.theta_t - THETA_T) < 3 * fit.theta_t_err
     assert abs(fit.slope - SLOPE) < 3 * fit.slope_err
     assert 0.001 < fit.theta_t_err < 0.01  # the noise is felt, and bounded
-    assert fit.mu_b_estimate == pytest.approx(1 / fit.slope)
+    # the friction the line implies: 1/SLOPE within 3 σ (σ propagated from the slope's)
+    assert abs(fit.mu_b_estimate - 1 / SLOPE) < 3 * fit.slope_err / fit.slope**2
 
 
 @pytest.mark.parametrize("seeds", [1, 4])

@@ -172,9 +172,10 @@ def _process_options(command) -> None:
 
 
 PHYSICAL = ("d", "rho_p", "rho_f", "nu", "g", "u_star", "tau")
-RUN_LENGTH = 80.0
-"""Default domain length of `jaxsed run` (d): the default scene on 80 d was steady by
-`run_to_steady` for seeds 0 and 1 (2026-12-18), on 40 d seed 0's averaged phase drifted."""
+RUN_LENGTH = 160.0
+"""Default domain length of `jaxsed run` (d): on 160 d seeds 0 and 1 were steady through the
+averaged phase; on 80 d seed 0's averaged Q drifted by ±20 % in two tries (2026-12-18,
+benchmarks/RESULTS.md "Steady runs")."""
 REPAIR_FIELDS = ("stiffness", "dt_fraction", "dt", "max_overlap")
 """Numerics fields a resumed run may change: the fixes a SimulationError asks for."""
 SCENE_OPTIONS = ("s", "Ga", "theta", "e", "mu_c", "length", "bed_layers")

@@ -480,7 +480,8 @@ def save_progress(folder, progress: SteadyProgress, scene: Scene, numerics: Nume
                 died_at=progress.died_at, watch=list(progress.watch))
     manager = Manager(folder, keep=keep)
     try:
-        manager.save(len(progress.spin) + len(progress.averaged), progress.state, scene,
+        # numbered by the windows run (not those kept: a death drops averaged windows)
+        manager.save(len(progress.series), progress.state, scene,
                      numerics, sums=[w.sums for w in progress.averaged] or None,
                      extra={"steady_progress": meta})
     finally:

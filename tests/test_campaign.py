@@ -2,6 +2,7 @@
 a killed campaign resumes (skipping the finished point, resuming the started one from its
 checkpoint) to the same results as an uninterrupted one, and the seeds pool in results.json."""
 
+import dataclasses
 import json
 
 import jax
@@ -80,7 +81,12 @@ def test_progress_round_trips_the_averaged_sums(tmp_path):
                                      [window], [dict(sol.samples)], 0.5, 100, 1.0, None,
                                      (0.5, False))
     steady.save_progress(tmp_path / "ck", progress, scene, numerics)
-    back = steady.load_progress(tmp_path / "ck", scene, numerics)
+    # a death while averaging drops the window it ended in: the next checkpoint must still save
+    died = dataclasses.replace(progress, averaged=[], series=progress.series * 2, died_at=0.4)
+    steady.save_progress(tmp_path / "ck", died, scene, numerics)
+    assert steady.load_progress(tmp_path / "ck", scene, numerics).died_at == 0.4
+    steady.save_progress(tmp_path / "ck2", progress, scene, numerics)
+    back = steady.load_progress(tmp_path / "ck2", scene, numerics)
     assert back.spin[0].Q == 0.1 and back.watch == (0.5, False)
     for a, b in zip(jax.tree.leaves(sol.sums), jax.tree.leaves(back.averaged[0].sums)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

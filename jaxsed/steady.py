@@ -76,6 +76,10 @@ class SteadyCriteria:
     """Spin-up time after which `run_to_steady` gives up and reports 'not steady'."""
     dead_after: float = 5.0
     """Time with the bed at rest after which transport counts as dead (a few hop times)."""
+    slide: bool = True
+    """When the averaged phase fails the criteria over its own span (a drift slower than the
+    spin-up's test could see), count its first half as spin-up and average on, until it holds
+    or the spin-up reaches `max_time`."""
 
     def __post_init__(self):
         checks = (("window", self.window > 0, "window > 0"),
@@ -253,6 +257,8 @@ class SteadyRun:
     died_at: float | None
     wall_time: float
     particle_steps_per_second: float
+    slides: int = 0
+    """Times the averaged phase slid forward (`SteadyCriteria.slide`)."""
 
     @property
     def steady(self) -> bool:
@@ -268,12 +274,14 @@ class SteadyRun:
         if self.died_at is not None:
             return f"transport died at t = {self.died_at:.4g} while averaging"
         held = self.averaged_verdict
+        slid = (f"; the average slid {self.slides} time(s) past a drift, to t = "
+                f"{self.windows[0].t0:.4g}" if self.slides and self.windows else "")
         if held is None or held.reached:
             return (f"steady from t = {self.verdict.time:.4g}, and over the averaged phase "
-                    f"(bottom stress {held.bottom_stress_ratio:.4f} Θ)" if held is not None
+                    f"(bottom stress {held.bottom_stress_ratio:.4f} Θ){slid}" if held is not None
                     else f"steady from t = {self.verdict.time:.4g}")
         return (f"steady from t = {self.verdict.time:.4g} by the spin-up's test, but not over "
-                f"the averaged phase: {held.reason}")
+                f"the averaged phase: {held.reason}{slid}")
 
     def profiles(self, scene: Scene, dz: float | None = 0.05):
         return None if self.sums is None else profiles(self.sums, scene, dz)
@@ -292,7 +300,8 @@ class SteadyRun:
                      else {f: float(getattr(self.bagnold, f)) for f in fields}),
             bagnold_stderr=self.bagnold_stderr, batches=self.batches,
             batch_length=self.batch_length, correlation_time_Q=self.correlation_time,
-            averaged_time=self.averaged_time)
+            averaged_time=self.averaged_time, slides=self.slides,
+            averaged_from=self.windows[0].t0 if self.windows else None)
 
 
 def _window(scene: Scene, sol: Solution, t0: float, impulse0: float) -> Window:
@@ -330,6 +339,10 @@ class SteadyProgress:
     died_at: float | None = None
     watch: tuple = (None, False)
     """(last live sample's time, inside a quiet span) of the death watch."""
+    slides: int = 0
+    """Times the averaged phase failed its own test and its first half joined the spin-up."""
+    reached_windows: int | None = None
+    """Spin-up windows when the spin-up's test first held (None: not yet)."""
 
 
 def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = None, *,
@@ -381,7 +394,7 @@ def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = Non
             on_progress(p)
 
     spin_windows = math.ceil(criteria.max_time / criteria.window - 1e-9)
-    verdict = steady_verdict(p.spin, theta, criteria, p.died_at)
+    verdict = steady_verdict(p.spin[:p.reached_windows], theta, criteria, p.died_at)
     while len(p.spin) < spin_windows and p.died_at is None and not verdict.reached:
         window, p.died_at = run(light, min(criteria.window, criteria.max_time - p.elapsed), 0, 0)
         p.spin.append(dataclasses.replace(window, sums=None))
@@ -390,23 +403,51 @@ def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = Non
         if on_window is not None:
             on_window("spinup", window, verdict)
         checkpoint()
+    if verdict.reached and p.reached_windows is None:
+        p.reached_windows = len(p.spin)
     if not verdict.reached and p.died_at is None:
         verdict.reason = f"not steady after a spin-up of {p.elapsed:g}: {verdict.reason}"
     log.info("jaxsed: spin-up %s", verdict.reason)
     if verdict.reached and average > 0:
         count = max(1, round(average / criteria.window))
-        while len(p.averaged) < count and p.died_at is None:
-            window, p.died_at = run(averaging, average / count, 1, 1)
-            p.averaged.append(window)
+        while p.died_at is None:
+            while len(p.averaged) < count and p.died_at is None:
+                window, p.died_at = run(averaging, average / count, 1, 1)
+                p.averaged.append(window)
+                if on_window is not None:
+                    on_window("average", window, None)
+                if p.died_at is not None:  # the windows that saw dead time are not averaged
+                    p.averaged = [w for w in p.averaged if w.t1 <= p.died_at]
+                checkpoint()
+            if p.died_at is not None or not criteria.slide:
+                break
+            held = _held(p.averaged, theta, criteria)
+            if held.reached or p.elapsed >= criteria.max_time:
+                break
+            # still drifting: the averaged phase's first half was transient; it joins the
+            # spin-up and the average goes on from the second half
+            moved = p.averaged[:max(1, len(p.averaged) // 2)]
+            p.averaged = p.averaged[len(moved):]
+            first = len(p.series) - len(p.averaged) - len(moved)
+            for k in range(first, first + len(moved)):
+                p.series[k] = {**p.series[k], "phase": np.zeros_like(p.series[k]["phase"])}
+            p.spin += [dataclasses.replace(w, sums=None) for w in moved]
+            p.elapsed += sum(w.t1 - w.t0 for w in moved)
+            p.slides += 1
             if on_window is not None:
-                on_window("average", window, None)
-            if p.died_at is not None:  # the windows that saw dead time are not averaged
-                p.averaged = [w for w in p.averaged if w.t1 <= p.died_at]
+                on_window("slide", moved[-1], held)
             checkpoint()
     samples = ({k: np.concatenate([np.asarray(s[k]) for s in p.series]) for k in p.series[0]}
                if p.series else {})
-    return _summarise(scene, p.state, verdict, p.averaged, criteria, samples, p.elapsed,
-                      p.died_at, time.perf_counter() - tic, p.steps)
+    run = _summarise(scene, p.state, verdict, p.averaged, criteria, samples, p.elapsed,
+                     p.died_at, time.perf_counter() - tic, p.steps)
+    return dataclasses.replace(run, slides=p.slides)
+
+
+def _held(averaged, theta, criteria, died_at=None) -> SteadyVerdict:
+    """The criteria over the whole averaged phase (every window of it in the trend test)."""
+    return steady_verdict(averaged, theta, dataclasses.replace(
+        criteria, windows=max(3, len(averaged))), died_at)
 
 
 def _summarise(scene, state, verdict, averaged, criteria, samples, spun, died_at, wall, steps):
@@ -417,8 +458,7 @@ def _summarise(scene, state, verdict, averaged, criteria, samples, spun, died_at
                          math.nan, [], samples, None, spun, 0.0, died_at, wall,
                          steps / max(wall, 1e-12))
     theta = float(scene.theta)
-    held = steady_verdict(averaged, theta, dataclasses.replace(
-        criteria, windows=max(3, len(averaged))), died_at)
+    held = _held(averaged, theta, criteria, died_at)
     main = samples["phase"] == 1
     t_avg = samples["t"][main]
     spacing = float(np.median(np.diff(t_avg))) if len(t_avg) > 1 else math.nan
@@ -477,7 +517,8 @@ def save_progress(folder, progress: SteadyProgress, scene: Scene, numerics: Nume
                 series=[{k: np.asarray(v).tolist() for k, v in s.items()}
                         for s in progress.series],
                 elapsed=progress.elapsed, steps=progress.steps, wall=progress.wall,
-                died_at=progress.died_at, watch=list(progress.watch))
+                died_at=progress.died_at, watch=list(progress.watch), slides=progress.slides,
+                reached_windows=progress.reached_windows)
     manager = Manager(folder, keep=keep)
     try:
         # numbered by the windows run (not those kept: a death drops averaged windows)
@@ -509,4 +550,5 @@ def load_progress(folder, scene: Scene | None = None,
     averaged = [Window(**w, sums=s) for w, s in zip(meta["averaged"], sums)]
     series = [{k: np.asarray(v) for k, v in s.items()} for s in meta["series"]]
     return SteadyProgress(ckpt.state, spin, averaged, series, meta["elapsed"], meta["steps"],
-                          meta["wall"], meta["died_at"], tuple(meta["watch"]))
+                          meta["wall"], meta["died_at"], tuple(meta["watch"]),
+                          meta.get("slides", 0), meta.get("reached_windows"))

@@ -1,6 +1,7 @@
 """The steady-state detector, the error bars and transport death (jaxsed.steady, simulate's
 `dead_after`): synthetic series with known answers, then runs that must fail the detector."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -160,3 +161,44 @@ def test_a_light_fluid_does_not_pump_a_resting_bed(static_bed):
     t, energy = np.asarray(sol.samples["t"]), np.asarray(sol.samples["kinetic_energy"])
     assert energy[t > 20].max() < 0.7 * energy[t <= 10].max(), (energy[t <= 10].max(),
                                                                  energy[t > 20].max())
+
+
+def test_the_average_slides_past_a_drift_the_spin_up_could_not_see(static_bed, monkeypatch):
+    """Scripted windows (simulate replaced; real profile sums): Q flat and noisy for the spin-up
+    test's 6 windows, then rising by 40 % over the next 10, then flat. The first averaged phase
+    fails its own trend test, slides forward, and the run ends steady over flat windows only."""
+    import equinox as eqx
+
+    from jaxsed import steady
+
+    scene, numerics, state = static_bed
+    scene = scene.replace(theta=0.2)
+    real = js.simulate(scene, state, 0.2, numerics, save_every=0.1, progress=False)
+    rng = np.random.default_rng(3)
+    calls = []
+
+    def scripted(scene_, state_, length, nums, **_):
+        k = len(calls)
+        calls.append(k)
+        q = 1.0 + 0.4 * min(max(k - 6, 0), 10) / 10 + 0.01 * rng.normal()
+        t0, b0 = float(state_.t), float(state_.bottom_impulse)
+        b1 = b0 + float(scene.theta) * scene.length * length
+        new = eqx.tree_at(lambda s: (s.t, s.bottom_impulse), state_,
+                          (state_.t + length, state_.bottom_impulse * 0 + b1))
+        samples = {"t": np.array([t0 + length]), "Q": np.array([q]),
+                   "kinetic_energy": np.array([1.0]), "fluid_momentum": np.array([100.0]),
+                   "bottom_impulse": np.array([b1])}
+        return dataclasses.replace(real, state=new, samples=samples, n_steps=1, died_at=None)
+
+    monkeypatch.setattr(steady, "simulate", scripted)
+    run = js.run_to_steady(scene, state, numerics, average=10.0,
+                           criteria=SteadyCriteria(window=1.0, max_time=60.0))
+    assert run.slides >= 1 and run.steady, run.reason
+    assert run.windows[0].t0 >= 16.0 - 1e-9  # only windows after the drift are averaged
+    assert "slid" in run.reason
+    phase = run.samples["phase"]
+    assert phase.sum() == len(run.windows)  # the slid windows count as spin-up
+    calls.clear()
+    fixed = js.run_to_steady(scene, state, numerics, average=10.0,
+                             criteria=SteadyCriteria(window=1.0, max_time=60.0, slide=False))
+    assert not fixed.steady and "Q drifts" in fixed.reason  # without sliding: a draft

@@ -54,7 +54,7 @@ from .steady import SteadyCriteria, batch_stderr, load_progress, run_to_steady, 
 from .threshold import threshold
 
 __all__ = ["Spec", "Point", "load_spec", "points", "run_point", "run_campaign", "collect",
-           "RUN_KEYS"]
+           "CampaignError", "RUN_KEYS"]
 
 log = logging.getLogger("jaxsed")
 
@@ -261,9 +261,19 @@ def run_point(point: Point, out, progress: bool | None = False, say=print) -> di
     return result
 
 
+def _guarded(point: Point, out, say=print) -> dict:
+    """run_point, an exception returned as {"key", "error"}: one point that fails (a bug, a full
+    disk) does not stop the others; its checkpoint stays for a rerun."""
+    try:
+        return run_point(point, out, say=say)
+    except Exception as error:  # noqa: BLE001 — reported by run_campaign, never swallowed
+        log.exception("jaxsed campaign: point %s failed", point.key)
+        return {"key": point.key, "error": f"{type(error).__name__}: {error}"}
+
+
 def _run_one(args):
-    point, out = args
-    return run_point(point, out)
+    """A worker process's entry (spawned: picklable arguments)."""
+    return _guarded(*args)
 
 
 def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1,
@@ -285,9 +295,15 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
         f"{len(mine) - len(todo)} done, {len(todo)} to run ({jobs} at a time)")
     tic, finished = time.perf_counter(), 0
 
+    failed = []
+
     def done(result):
         nonlocal finished
         finished += 1
+        if "error" in result:
+            failed.append(result)
+            say(f"campaign: {result['key']} FAILED: {result['error']} (its checkpoint is kept: "
+                f"rerun to resume it)")
         left = len(todo) - finished
         rate = (time.perf_counter() - tic) / finished
         say(f"campaign: {finished}/{len(todo)} run, {left} left (≈ {left * rate / jobs / 60:.0f} "
@@ -295,7 +311,7 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
 
     if jobs == 1:
         for point in todo:
-            done(run_point(point, out, say=say))
+            done(_guarded(point, out, say))
     else:
         import concurrent.futures
         import multiprocessing
@@ -304,12 +320,14 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
         with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context) as pool:
             for result in pool.map(_run_one, [(p, out) for p in todo]):
                 done(result)
+    if failed:
+        raise CampaignError(f"{len(failed)} point(s) failed: " + "; ".join(
+            f"{f['key']}: {f['error']}" for f in failed))
     return [json.loads(_paths(out, p)[0].read_text()) for p in mine]
 
 
-def _number(value) -> float:
-    """A result file's number (null: NaN)."""
-    return math.nan if value is None else float(value)
+class CampaignError(RuntimeError):
+    """Some points of a campaign failed (the others ran); the message names each and why."""
 
 
 def collect(out, write: bool = True) -> dict:

@@ -650,12 +650,17 @@ def _campaign(args) -> int:
         compile_cache.enable()
     from jaxsed import campaign
 
+    failed = None
     try:
         spec = campaign.load_spec(args.spec)
         results = campaign.run_campaign(spec, args.out, shard=args.shard, jobs=args.jobs)
     except (ValueError, FileNotFoundError) as error:
         print(f"jaxsed: error: {error}", file=sys.stderr)
         return 2
+    except campaign.CampaignError as error:
+        failed = error
+        results = [json.loads(p.read_text()) for p in sorted(
+            (Path(args.out) / "points").glob("*/*.json"))]
     pooled = campaign.collect(args.out)
     steady = sum(r["steady"]["reached"] for r in results)
     print(f"campaign {spec.name!r}: {len(results)} points in this shard, {steady} steady; "
@@ -666,6 +671,10 @@ def _campaign(args) -> int:
                   f"{row['M_err']:.2g}, mu_b = {row['mu_b']:.3f} +- {row['mu_b_err']:.2g}, "
                   f"Q = {row['Q']:.4g} +- {row['Q_err']:.2g} (seeds {row['seeds']}"
                   f"{'' if row['steady'] else ', NOT all steady'})")
+    if failed is not None:
+        print(f"jaxsed campaign: {failed} — rerun the same command to resume them",
+              file=sys.stderr)
+        return 1
     return 0
 
 

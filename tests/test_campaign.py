@@ -92,3 +92,20 @@ def test_progress_round_trips_the_averaged_sums(tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     np.testing.assert_array_equal(np.asarray(back.state.particles.z),
                                   np.asarray(sol.state.particles.z))
+
+
+def test_a_failing_point_does_not_stop_the_others(tmp_path, monkeypatch):
+    spec = campaign.load_spec(SPEC)
+    first, second = campaign.points(spec)
+    ran = []
+
+    def fake(point, out, progress=False, say=print):
+        ran.append(point.key)
+        if point.key == first.key:
+            raise OSError("disk full")
+        return {"key": point.key}
+
+    monkeypatch.setattr(campaign, "run_point", fake)
+    with pytest.raises(campaign.CampaignError, match="disk full") as info:
+        campaign.run_campaign(spec, tmp_path, say=lambda line: None)
+    assert ran == [first.key, second.key] and first.key in str(info.value)

@@ -521,8 +521,8 @@ def save_progress(folder, progress: SteadyProgress, scene: Scene, numerics: Nume
                 reached_windows=progress.reached_windows)
     manager = Manager(folder, keep=keep)
     try:
-        # numbered by the windows run (not those kept: a death drops averaged windows)
-        manager.save(len(progress.series), progress.state, scene,
+        # numbered in order of saving (a death drops averaged windows, a slide adds none)
+        manager.save((manager.latest() or 0) + 1, progress.state, scene,
                      numerics, sums=[w.sums for w in progress.averaged] or None,
                      extra={"steady_progress": meta})
     finally:

@@ -84,6 +84,7 @@ def test_progress_round_trips_the_averaged_sums(tmp_path):
     # a death while averaging drops the window it ended in: the next checkpoint must still save
     died = dataclasses.replace(progress, averaged=[], series=progress.series * 2, died_at=0.4)
     steady.save_progress(tmp_path / "ck", died, scene, numerics)
+    steady.save_progress(tmp_path / "ck", died, scene, numerics)  # a slide: no window added
     assert steady.load_progress(tmp_path / "ck", scene, numerics).died_at == 0.4
     steady.save_progress(tmp_path / "ck2", progress, scene, numerics)
     back = steady.load_progress(tmp_path / "ck2", scene, numerics)

@@ -330,6 +330,11 @@ class CampaignError(RuntimeError):
     """Some points of a campaign failed (the others ran); the message names each and why."""
 
 
+def _number(value) -> float:
+    """A result file's number (null: NaN)."""
+    return math.nan if value is None else float(value)
+
+
 def collect(out, write: bool = True) -> dict:
     """Pool the finished points of `out` per (condition, Θ) into results.json's structure:
     {"conditions": [{"condition", "s", "Ga", "e", "threshold": js.threshold's fit of every

@@ -644,10 +644,6 @@ def _sweep(args) -> int:
 
 
 def _campaign(args) -> int:
-    if not args.no_compile_cache:
-        from jaxsed import compile_cache
-
-        compile_cache.enable()
     from jaxsed import campaign
 
     failed = None
@@ -686,9 +682,7 @@ def main(argv: list[str] | None = None) -> int:
         for name in js.presets.names():
             print(js.presets.describe(name))
         return 0
-    if args.command == "campaign":
-        return _campaign(args)
-    if args.dtype not in (None, "float32", "float64"):
+    if getattr(args, "dtype", None) not in (None, "float32", "float64"):
         print(f"jaxsed: error: --dtype {args.dtype!r}: choose float32 or float64", file=sys.stderr)
         return 2
     if not args.no_compile_cache:
@@ -704,6 +698,8 @@ def main(argv: list[str] | None = None) -> int:
         except RuntimeError as error:
             print(f"jaxsed: error: --devices {devices}: {error}", file=sys.stderr)
             return 2
+    if args.command == "campaign":
+        return _campaign(args)
     from jaxsed.simulate import SimulationError
 
     try:

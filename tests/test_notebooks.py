@@ -28,7 +28,11 @@ def _sweep_and_threshold(g):
 
 
 def _bagnold_interface(g):
-    assert g["table"].count("\n") >= 3 and len(g["rows"]) >= 3
+    rows = g["rows"]  # every run ran clean, and the table lists each one
+    assert rows and all(r["status"] == 0 for r in rows)
+    assert g["table"].count("\n") == len(rows) + 1
+    # the interface lies in the bed's top layers (z_r a few d above the glued row)
+    assert all(1.0 < r["z_r"] < 30.0 for r in rows if r["alive"]), [r["z_r"] for r in rows]
 
 
 CHECKS = {"dem_basics.py": _dem_basics, "quickstart.py": _quickstart,

@@ -1,13 +1,17 @@
 """Momentum budget of grains + fluid, term by term (issue 3; a measurement, not a test).
 
-    python benchmarks/momentum_budget.py [--added-mass] [--duration 20] [--fluid-every 10]
+    python benchmarks/momentum_budget.py [--added-mass [--reaction]] [--duration 20]
+                                         [--fluid-every 10]
 
 Turbulent bedload (s = 2.65, Ga = 20, Θ = 0.1, L = 40 d, the bed of tests/test_coupling.py),
 5 units of spin-up, then chunks of `fluid_every` steps, so that each chunk holds one fluid update
 at its start. Printed, in % of τ L Δt over the window:
-- the residual: change of Σ m_eff v_x + L ∫ ρ_f u dz, minus (τ L Δt − bottom impulse);
+- the residual: change of Σ m v_x + L ∫ ρ_f u dz, minus (τ L Δt − bottom impulse); m the
+  effective mass m (1 + C_m ρ_f) with added mass (the entrained fluid travels with its grain,
+  MODEL.md 5.1), the dry mass when the fluid pays the added-mass force (`--reaction`,
+  Scene.added_mass_reaction);
 - the model's own term ρ_f L ∫ φ̂ ∂_t u dz, summed update by update (the 1-D fluid has no
-  vertical flux; with added mass the grains also feel C_m ρ_f V ∂_t u: × (1 + C_m));
+  vertical flux; with added mass unpaid the grains also feel C_m ρ_f V ∂_t u: × (1 + C_m));
 - F_A summed over the grains at each update, as jaxsed takes it (over the grain's volume) and at
   the grain centres (MODEL.md 4.2 read literally), against the ∫ φ ∂τ_f/∂z the fluid implies.
 docs/model-notes.md Sec. 9 has the figures.
@@ -32,18 +36,22 @@ LENGTH = 40.0
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--added-mass", action="store_true")
+    parser.add_argument("--reaction", action="store_true",
+                        help="with --added-mass: the fluid pays it (Scene.added_mass_reaction)")
     parser.add_argument("--duration", type=float, default=20.0)
     parser.add_argument("--fluid-every", type=int, default=10)
     args = parser.parse_args()
     every = args.fluid_every
     numerics = js.Numerics(fluid_every=every)
     dry = js.init(js.Scene(fluid=False, length=LENGTH), js.Numerics(), seed=0)
-    scene = js.Scene(s=2.65, Ga=20.0, theta=0.1, length=LENGTH, added_mass=args.added_mass)
+    scene = js.Scene(s=2.65, Ga=20.0, theta=0.1, length=LENGTH, added_mass=args.added_mass,
+                     added_mass_reaction=args.reaction)
     state = with_fluid(scene, numerics, dry, bed_surface(dry, LENGTH), relax=True)
     state = js.simulate(scene, state, 5.0, numerics, average=0, progress=False).state
     arr = scene_arrays(scene, numerics.dtype)
     dt = time_step(scene, numerics, float(jnp.min(state.particles.diameter)))
-    rho_f, c_m = 1.0 / float(scene.s), (0.5 if args.added_mass else 0.0)
+    rho_f = 1.0 / float(scene.s)
+    c_m = 0.5 if args.added_mass and not args.reaction else 0.0  # the unpaid added mass
 
     def momentum(st):
         p = st.particles
@@ -82,9 +90,11 @@ def main():
     bottom = float(state.bottom_impulse - start.bottom_impulse)
     residual = momentum(state) - momentum(start) - (drive - bottom)
     pct = lambda x: f"{100 * x / drive:+.2f} %"  # noqa: E731
-    print(f"added mass {'on' if args.added_mass else 'off'}, fluid every {every}, "
+    paid = "paid by the fluid" if args.reaction else "unpaid"
+    print(f"added mass {paid if args.added_mass else 'off'}, fluid every {every}, "
           f"{elapsed:.1f} time units: residual {pct(residual)} of τ L Δt; model's own term "
-          f"(1 + C_m) ρ_f L ∫ φ̂ ∂u/∂t dz {pct((1 + c_m) * acc[0])}; F_A over the volumes "
+          f"(1 + C_m) ρ_f L ∫ φ̂ ∂u/∂t dz (C_m = {c_m}) {pct((1 + c_m) * acc[0])}; "
+          f"F_A over the volumes "
           f"{pct(acc[1])}, at the centres {pct(acc[2])}, L ∫ φ ∂τ_f/∂z {pct(acc[3])}")
 
 

@@ -179,11 +179,13 @@ RELAX_UPDATES = 300
 def _fluid_updates(scene: Scene, numerics: Numerics, state: SimState, dt, n: int) -> SimState:
     """`n` fluid updates over the frozen grains with the run's Δt_f = fluid_every · `dt`."""
     k = make_constants(scene, numerics, state.particles, dt)
-    impulse = state.bottom_impulse
+    impulse, ax = state.bottom_impulse, state.particles.ax
+    # the grains are held: no acceleration for the fluid to pay (Scene.added_mass_reaction)
+    state = eqx.tree_at(lambda s: s.particles.ax, state, jnp.zeros_like(ax))
     state = jax.lax.fori_loop(0, n, lambda _, s: _update_fluid(k, s), state)
     # nothing is transmitted before t = 0, and the adjustment is not a fluid acceleration
-    return eqx.tree_at(lambda s: (s.bottom_impulse, s.fluid.du_dt), state,
-                       (impulse, jnp.zeros_like(state.fluid.du_dt)))
+    return eqx.tree_at(lambda s: (s.bottom_impulse, s.fluid.du_dt, s.particles.ax), state,
+                       (impulse, jnp.zeros_like(state.fluid.du_dt), ax))
 
 
 def with_accelerations(scene: Scene, numerics: Numerics, state: SimState) -> SimState:

@@ -61,6 +61,8 @@ class FluidForcing(eqx.Module):
     turbulence: bool = eqx.field(static=True)
     kernel: str = eqx.field(static=True, default="xla")
     """Who evaluates the forces on the grains: "xla" or "native" (`jaxsed.native`)."""
+    added_mass_reaction: bool = eqx.field(static=True, default=False)
+    """The fluid pays the added-mass force (Scene.added_mass_reaction; with `added_mass` only)."""
 
 
 def _node_heights(grid: FluidGrid) -> np.ndarray:
@@ -222,16 +224,27 @@ def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, vol
     grid = column.grid
     faces = jnp.asarray(grid.faces, column.u.dtype)
     phi = beta = beta_v = None
+    reaction = ff.added_mass is not None and ff.added_mass_reaction
     if p is not None and p.count:
         drag_fields = _drag_fields_native if ff.kernel == "native" else _drag_fields_xla
         fields = drag_fields(ff, column, p.z, p.vx, p.vz, p.diameter, volume)
-        phi, beta, drag = fields if total is None else total(fields)
+        if reaction:  # A_k = Σ_n V_n a_x,n V_nk/V_n/(AΔz): the grains' acceleration density
+            fields = jnp.concatenate([fields, grid_fields(
+                grid, p.z, 0.5 * p.diameter, (volume * p.ax)[None], ff.length, ff.kernel)])
+        fields = fields if total is None else total(fields)
+        phi, beta, drag = fields[0], fields[1], fields[2]
         # F_k = β_k (u_k^new − u_k) + Σ_n c_n (u(z_n) − v_n) V_nk/V_n/(AΔz): implicit in the
         # change of u, and at the current u exactly the drag the grains feel (at their centres),
         # so no momentum is lost between the grains and the fluid
         beta_v = beta * column.u - drag
+        if reaction:
+            # the added-mass force C_m ρ_f V_n (∂_t u − a_n) on the grains, paid by the fluid:
+            # its ∂_t u part joins the fluid's inertia (implicit_step's added_mass), its a_n part
+            # is the source C_m ρ_f A_k (docs/model-notes.md 21)
+            beta_v = beta_v + ff.added_mass * fields[3]
+    virtual = ff.added_mass / ff.rho_f if reaction and phi is not None else 0.0  # C_m = 1/2
     u, tau = implicit_step(faces, column.u, ff.dt_fluid / ff.inertia, ff.theta, ff.nu,
-                           ff.rho_f, phi, beta, beta_v, ff.exponent, ff.turbulence)
+                           ff.rho_f, phi, beta, beta_v, ff.exponent, ff.turbulence, virtual)
     # the light fluid's inertia scales every ρ_f ∂_t u, also the one the added-mass force feels:
     # unscaled, a 100× faster column pumped a resting bed's rocking (docs/model-notes.md 12)
     du_dt = ff.inertia * (u - column.u) / ff.dt_fluid

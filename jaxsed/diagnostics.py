@@ -432,22 +432,28 @@ def window_integral(prof: Profiles, values, width: float):
 
 def stress_balance(prof: Profiles, scene: Scene, smooth: float = 1.0) -> dict:
     """The steady momentum balance of grains and fluid, split in its two halves, each / Θ and
-    averaged over `smooth` d (docs/model-notes.md 18):
+    averaged over `smooth` d (docs/model-notes.md 18, 21):
 
-    - "total": (τ_f − P_zx)/τ, τ_f the fluid's own stress (1 when steady);
+    - "total": (τ_f − P_zx)/τ, τ_f the fluid's own stress (1 when steady, MODEL.md 5.3);
+    - "effective": (τ_f − P_zx − C_m ρ_f P^t_zx)/τ, the same with the kinetic stress of the
+      grains' entrained fluid: with added mass and the fluid not paying it (the published model,
+      Scene.added_mass_reaction False) the fluid C_m ρ_f V_n v_n travels with its grain, and
+      this is the balance that closes; otherwise equal to "total";
     - "grains": (−P_zx − ∫_z^∞ ρ_p φ⟨a_x⟩ dz')/τ — the grains' balance P'_zx = ρ_p φ⟨a_x⟩
       (MODEL.md 7.2), 0 up to the change of the grains' momentum over the average;
     - "exchange": (τ − τ_f − ∫_z^∞ ρ_p φ⟨a_x⟩ dz')/τ — the fluid's sink against the non-contact
       force the grains feel at their centres: the fluid takes each grain's force over its volume
       (MODEL.md 7.1 "[S vs T]"), so this is the O(d²) spread of that force, not a loss (its
-      integral across the transport layer vanishes).
+      integral across the transport layer vanishes), and the unpaid added-mass force.
 
     total = 1 + grains − exchange."""
     theta = scene.theta
     force = prof.phi * prof.ax * prof.dz
     above = jnp.cumsum(force[::-1])[::-1] - 0.5 * force  # ∫_z^∞ ρ_p φ ⟨a_x⟩ at bin centres
+    entrained = 0.5 * scene.rho_f if scene.added_mass and not scene.added_mass_reaction else 0.0
     mean = lambda f: window_integral(prof, f, smooth) / smooth  # noqa: E731
     return dict(z=prof.z, total=mean((prof.tau_f_fluid - prof.P_zx) / theta),
+                effective=mean((prof.tau_f_fluid - prof.P_zx - entrained * prof.Pt_zx) / theta),
                 grains=mean((-prof.P_zx - above) / theta),
                 exchange=mean((theta - prof.tau_f_fluid - above) / theta))
 

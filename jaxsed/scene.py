@@ -120,6 +120,11 @@ class Scene(eqx.Module):
     """Mixing-length turbulent viscosity in the fluid (MODEL.md Sec. 5.3)."""
     added_mass: bool = eqx.field(static=True, default=True)
     """Added mass C_m = 1/2 as an implicit effective mass (MODEL.md Sec. 4.4)."""
+    added_mass_reaction: bool = eqx.field(static=True, default=False)
+    """The fluid also pays the added-mass force C_m ρ_f V_n (∂_t u − dv_n/dt) on the grains, where
+    they are (the CFD–DEM convention). False (the published model, MODEL.md 5.1): the fluid pays
+    the drag and F_A; the entrained fluid C_m ρ_f V_n v_n travels with its grain. Halves Q at
+    Θ = 0.2 (docs/model-notes.md 21). Only with `added_mass`."""
     gravity: bool = eqx.field(static=True, default=True)
     """Buoyant weight −m g̃ ẑ (switch off only for unit scenes such as a binary collision)."""
     rotation: bool = eqx.field(static=True, default=True)
@@ -191,8 +196,8 @@ class Scene(eqx.Module):
         if self.scales is not None and not isinstance(self.scales, PhysicalScales):
             raise ValueError(f"Scene.scales = {self.scales!r} is invalid: allowed is None or a "
                              "PhysicalScales (build it with Scene.from_physical)")
-        for name in ("fluid", "turbulence", "added_mass", "gravity", "rotation", "clamp_normal",
-                     "duran_constant_damping"):
+        for name in ("fluid", "turbulence", "added_mass", "added_mass_reaction", "gravity",
+                     "rotation", "clamp_normal", "duran_constant_damping"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"Scene.{name} = {getattr(self, name)!r} is invalid: "
                                  "must be a bool")

@@ -115,7 +115,8 @@ def make_constants(scene: Scene, numerics: Numerics, p: Particles, dt,
             dt_fluid=jnp.asarray(dt, dtype) * numerics.fluid_every, every=numerics.fluid_every,
             inertia=numerics.fluid_inertia,
             length=scene.length, exponent=scene.fluid_stress_exponent,
-            turbulence=scene.turbulence, kernel=kernel)
+            turbulence=scene.turbulence, kernel=kernel,
+            added_mass_reaction=scene.added_mass_reaction)
     effective = mass if fluid is None or fluid.added_mass is None else mass * (
         1.0 + fluid.added_mass)
     inv_mass = jnp.where(p.fixed, 0.0, 1.0 / effective)

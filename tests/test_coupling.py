@@ -8,7 +8,7 @@ import pytest
 
 import jaxsed as js
 from jaxsed.bed import with_fluid
-from jaxsed.fields import bed_surface
+from jaxsed.fields import bed_surface, grid_fields
 from jaxsed.fluid import KAPPA
 
 from conftest import BED_LENGTH
@@ -45,6 +45,40 @@ def test_added_mass_sets_the_early_acceleration(s, added_mass):
     assert -float(sol.state.particles.vz[0]) / t == pytest.approx(expected, rel=0.01)
     assert 20.0 - float(sol.state.particles.z[0]) == pytest.approx(0.5 * expected * t**2,
                                                                    rel=0.01)
+
+
+@pytest.mark.parametrize("reaction", [True, False])
+def test_the_fluid_pays_the_added_mass_force(reaction):
+    """A grain thrown at v_x = 1 through still fluid (s = 1.1: C_m ρ_f V = 0.45 m; no gravity, no
+    wall contact) gives its momentum to the column. With Scene.added_mass_reaction the fluid pays
+    the added-mass force C_m ρ_f V (∂_t u − dv/dt) too, and Σ m v_x + L ∫ ρ_f (1 − φ̂) u dz is
+    conserved (measured: within 0.05 % of what the grain lost). Without it (MODEL.md 5.1) that
+    sum gains C_m ρ_f V (−Δv_x + Δu(z_n)) (measured within 0.9 %): the grain's entrained fluid is
+    decelerated with it and the fluid's acceleration pushes it for free (docs/model-notes.md 21)."""
+    scene = js.Scene(s=1.1, Ga=20.0, theta=0.0, length=5.0, gravity=False,
+                     added_mass_reaction=reaction)
+    state = js.init_particles(scene, x=[2.5], z=[3.0], vx=[1.0])
+
+    def momentum(st):
+        p, column = st.particles, st.fluid
+        phi = np.minimum(grid_fields(column.grid, p.z, 0.5 * p.diameter, p.mass[None],
+                                     scene.length)[0], 0.8)
+        fluid = np.sum((1.0 - phi) * column.u * np.diff(column.grid.faces)) / scene.s
+        return float(np.sum(p.mass * p.vx) + fluid * scene.length)
+
+    def u_at_grain(st):
+        return float(np.interp(st.particles.z[0], *js.fluid_profile(st)))
+
+    end = js.simulate(scene, state, 2.0, average=0).state
+    mass = float(state.particles.mass[0])
+    lost = mass * float(state.particles.vx[0] - end.particles.vx[0])
+    assert lost > 0.5 * mass  # most of its momentum is given away
+    gain = momentum(end) + float(end.bottom_impulse - state.bottom_impulse) - momentum(state)
+    unpaid = 0.0 if reaction else 0.5 / scene.s * (lost + mass * (u_at_grain(end)
+                                                               - u_at_grain(state)))
+    print(f"lost {lost:.4f}, gain {gain:.5f}, unpaid added mass {unpaid:.5f}")
+    # without the reaction the grain feels ∂_t u of the last fluid update: 1 % is that lag
+    assert gain == pytest.approx(unpaid, abs=(0.005 if reaction else 0.02) * lost)
 
 
 def test_pure_column_relaxes_to_the_laminar_profile():
@@ -175,14 +209,14 @@ def test_momentum_of_grains_and_fluid_balances_the_stress_on_the_bottom(dry_bed)
     fluid (∫ ρ_f u dz · L) and of the grains (Σ m v_x) changes at the rate τ L minus the force
     on the glued grains and the wall (SimState.bottom_impulse), within 1 % of τ L Δt.
 
-    Added mass is off here: with it the model itself (MODEL.md 4.4, 5.1) does not conserve
-    momentum — the grains feel C_m ρ_f V ∂u/∂t and the fluid does not pay for it. What remains
-    is the model's own ρ_f L ∫ φ̂ ∂u/∂t dz (the 1-D fluid has no vertical flux): measured
-    +0.34 % of τ L Δt for this window, the whole residual (benchmarks/momentum_budget.py;
-    with added mass +1.28 %, of which the model's own (1 + C_m) ρ_f L ∫ φ̂ ∂u/∂t dz is +1.27 %).
-    With F_A at the grain centres (MODEL.md 4.2 read literally) the residual was 1.9 % (2.5 %
-    with added mass), 1.6 % of it the difference between the centre value and the volume
-    integral of ∂τ_f/∂z that the fluid's overlap φ implies (docs/model-notes.md Sec. 9)."""
+    Added mass is off here: with it the published model (MODEL.md 4.4, 5.1) conserves the sum
+    with the effective masses m (1 + C_m ρ_f) less the unpaid C_m ρ_f V ∂u/∂t, and with
+    `added_mass_reaction` the sum with the dry masses (test_the_fluid_pays_the_added_mass_force;
+    benchmarks/momentum_budget.py measures both within 0.02 % of τ L Δt). What remains is the
+    model's own ρ_f L ∫ φ̂ ∂u/∂t dz (the 1-D fluid has no vertical flux): measured −0.03 % of
+    τ L Δt for this window, the whole residual. With F_A at the grain centres (MODEL.md 4.2 read
+    literally) the residual was 1.9 %, 1.6 % of it the difference between the centre value and
+    the volume integral of ∂τ_f/∂z that the fluid's overlap φ implies (docs/model-notes.md 9)."""
     scene = js.Scene(s=2.65, Ga=20.0, theta=0.1, length=BED_LENGTH, added_mass=False)
     state = js.simulate(scene, dressed(dry_bed, scene), 5.0, average=0).state  # spin-up
 

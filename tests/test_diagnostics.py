@@ -252,7 +252,8 @@ def test_steady_transport_satisfies_the_momentum_balances(dry_bed):
     with the fluctuating transport; with the model's inertia the 50 d column lags by hundreds of
     time units (docs/model-notes.md). Checks (MODEL.md 7.2, 8.3): P_zi(z) = −∫_z^∞ ρ_p φ⟨a_i⟩
     within 5 %, τ_f(z) − P_zx(z) = τ within 5 % at every height above the glued layer (τ_f from
-    the fluid solution), P_zz(z_r) = M g̃ within 5 %, and both fluctuation-energy balances
+    the fluid solution) and within 2 % with the entrained fluid's kinetic stress ("effective",
+    docs/model-notes.md 21), P_zz(z_r) = M g̃ within 5 %, and both fluctuation-energy balances
     integrated over the column within 5 % of the production."""
     scene = js.presets.get("turbulent-bedload", theta=0.15, length=BED_LENGTH)
     numerics = js.Numerics(fluid_inertia=0.01)
@@ -279,6 +280,9 @@ def test_steady_transport_satisfies_the_momentum_balances(dry_bed):
     print({k: (v[inside].min(), v[inside].max()) for k, v in balance.items() if k != "z"},
           "Q", float(bag.Q))
     np.testing.assert_allclose(balance["total"][inside], 1.0, atol=0.05)
+    # with the entrained fluid's kinetic stress (the published model's own balance, note 21):
+    # measured 0.987–1.001 where "total" is 0.972–1.000
+    np.testing.assert_allclose(balance["effective"][inside], 1.0, atol=0.02)
     assert np.abs(balance["grains"][inside]).max() < 0.02
     P_r = float(jnp.interp(bag.z_r, prof.z, prof.P_zz))
     np.testing.assert_allclose(P_r, float(bag.M), rtol=0.05)

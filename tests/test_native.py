@@ -240,16 +240,26 @@ def _ends_of_both_kernels(scene, numerics, state, n_steps, atol):
     ends = [trajectory(scene, numerics.replace(kernel=kernel), state, n_steps)[0]
             for kernel in ("xla", "native")]
     for name in ("z", "vx", "vz", "omega"):
-        x, y = (np.asarray(getattr(end.particles, name)) for end in ends)
+        x, y = (np.asarray(getattr(end.particles, name), float) for end in ends)
+        print(f"{name}: largest difference {np.abs(y - x).max():.2e}")
         np.testing.assert_allclose(y, x, rtol=0, atol=atol, err_msg=name)
     return ends
 
 
-def test_native_trajectory_equals_xla_trajectory(dry_bed):
-    """200 steps with rebuilds, both kernels from the same stirred state, float64."""
-    scene, numerics, state = _stirred(dry_bed)
-    ends = _ends_of_both_kernels(scene, numerics, state, 200, atol=1e-9)
-    np.testing.assert_allclose(ends[1].contacts.xi, ends[0].contacts.xi, rtol=0, atol=1e-12)
+TRAJECTORY_ATOL = {"float64": 1e-9, "float32": 1e-4}
+"""Agreement of 200 steps: float64 to rounding; float32's rounding (sums in another order)
+grows through the contacts, measured ≤ 3e-5 (velocities) under every law."""
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("law", list(LAWS))
+def test_native_trajectory_equals_xla_trajectory(dry_bed, law, dtype):
+    """200 steps with rebuilds, both kernels from the same stirred state, under each contact
+    law and in both precisions."""
+    scene, numerics, state = _stirred(dry_bed, dtype, **LAWS[law])
+    ends = _ends_of_both_kernels(scene, numerics, state, 200, atol=TRAJECTORY_ATOL[dtype])
+    np.testing.assert_allclose(ends[1].contacts.xi, ends[0].contacts.xi, rtol=0,
+                               atol=1e-12 if dtype == "float64" else 1e-5)
 
 
 def test_native_derivatives_are_the_xla_ones(dry_bed):

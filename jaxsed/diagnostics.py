@@ -471,14 +471,21 @@ def shear_power(prof: Profiles, smooth: float = 0.5):
 
 INTERFACES = ("vertex", "centroid")
 """How `bagnold` places z_r on the shear power P_zz γ̇_s: "vertex" of the parabola through the
-5 bins around its discrete maximum (MODEL.md 7.5's sub-bin refinement), or "centroid" of the
-region where it exceeds `CENTROID_LEVEL` × its maximum (continuous in the profiles)."""
+bins within ±VERTEX_HALF_WIDTH of its discrete maximum (MODEL.md 7.5's sub-bin refinement), or
+"centroid" of the region where it exceeds `CENTROID_LEVEL` × its maximum (continuous in the profiles)."""
 INTERFACE_PHI_FLOOR = 1e-3
 """z_r is searched where the volume fraction averaged over the smoothing height exceeds this: in a
 window holding a speck of grain volume the φ-weighted ⟨v_x⟩ is one grain's velocity, and its
 derivative times the deep bed's P_zz can outweigh the transport layer (beside the gap above the
 glued row; docs/model-notes.md 14). A bin counts when it and the two neighbours of its central
 difference pass."""
+VERTEX_HALF_WIDTH = 0.125
+"""Half height (d) of the "vertex" parabola's window: MODEL.md 7.5's 5 bins at its Δz = 0.05 d,
+held at that height for every bin size (5 bins of 0.025 d moved z_r by 0.11 d against 0.1 d
+bins on the same run: a narrower fit of an asymmetric peak; docs/model-notes.md 14)."""
+VERTEX_BINS = 12
+"""Bins on each side of the maximum that the vertex window may reach (≥ VERTEX_HALF_WIDTH for
+bins down to 0.0104 d)."""
 CENTROID_LEVEL = 0.5
 """Fraction of the maximum of P_zz γ̇_s above which bins weigh in the "centroid" z_r."""
 
@@ -493,7 +500,7 @@ def _interface_height(prof: Profiles, smooth: float, interface: str = "vertex"):
     """z_r on `shear_power` among bins holding grains (`INTERFACES`).
 
     "vertex": the discrete maximum refined to the vertex of the least-squares parabola through
-    the 5 bins around it (kept within ±1 bin). It jumps by bins when noise moves the maximum
+    the bins within ±VERTEX_HALF_WIDTH of it (kept within one bin or half that of the maximum). It jumps by bins when noise moves the maximum
     between two near-equal peaks, so a finite difference of M(z_r) across a parameter is
     dominated by those jumps (docs/model-notes.md 15). "centroid": Σ z w dz / Σ w dz with
     w = max(P − CENTROID_LEVEL · max P, 0): the same height for a symmetric peak, and a
@@ -510,12 +517,19 @@ def _interface_height(prof: Profiles, smooth: float, interface: str = "vertex"):
         return jnp.sum(weight * prof.z) / jnp.maximum(jnp.sum(weight), jnp.finfo(power.dtype).tiny)
     n = power.shape[0]
     i = jnp.argmax(jnp.where(holds, power, -jnp.inf))
-    window = jnp.clip(i + jnp.arange(-2, 3), 0, n - 1)
+    index = i + jnp.arange(-VERTEX_BINS, VERTEX_BINS + 1)
+    window = jnp.clip(index, 0, n - 1)
     x = prof.z[window] - prof.z[i]
-    design = jnp.stack([jnp.ones_like(x), x, x * x], axis=1)
-    coef = jnp.linalg.lstsq(design, power[window])[0]
-    lo = prof.z[jnp.maximum(i - 1, 0)] - prof.z[i]
-    hi = prof.z[jnp.minimum(i + 1, n - 1)] - prof.z[i]
+    # each bin weighs by the fraction of it inside ±VERTEX_HALF_WIDTH of the maximum's centre
+    half = 0.5 * prof.dz[window]
+    inside = jnp.clip(jnp.minimum(x + half, VERTEX_HALF_WIDTH)
+                      - jnp.maximum(x - half, -VERTEX_HALF_WIDTH), 0.0, None) / (2.0 * half)
+    root = jnp.sqrt(jnp.where((index >= 0) & (index < n), inside, 0.0))
+    design = jnp.stack([jnp.ones_like(x), x, x * x], axis=1) * root[:, None]
+    coef = jnp.linalg.lstsq(design, power[window] * root)[0]
+    # the vertex stays within one bin or half the window of the maximum, whichever is wider
+    lo = jnp.minimum(prof.z[jnp.maximum(i - 1, 0)] - prof.z[i], -0.5 * VERTEX_HALF_WIDTH)
+    hi = jnp.maximum(prof.z[jnp.minimum(i + 1, n - 1)] - prof.z[i], 0.5 * VERTEX_HALF_WIDTH)
     concave = coef[2] < 0.0
     vertex = jnp.where(concave, -coef[1] / (2.0 * jnp.where(concave, coef[2], -1.0)), 0.0)
     return prof.z[i] + jnp.clip(vertex, lo, hi)

@@ -125,43 +125,55 @@ def test_bin_size_must_divide():
 def transport(dry_bed):
     """Turbulent bedload (Θ = 0.2, well above the threshold: at Θ = 0.1 this short bed's
     transport can die) on L = 40 d: 5 time units of spin-up after a kick, then 15 averaged,
-    both with the quasi-steady column of `run_to_steady`. Returns (scene, solution)."""
+    both with the quasi-steady column of `run_to_steady`, sampled every 20 steps (at the default
+    100 the sampling noise of the contact stress is 8–10 % of P_zz(z_r) over 15 units; at 20,
+    1 %). Returns (scene, solution)."""
     scene = js.presets.get("turbulent-bedload", theta=0.2, length=BED_LENGTH)
     state = with_fluid(scene, NUM, dry_bed, bed_surface(dry_bed, scene.length), relax=True)
     state = kick(state, fraction=0.05, speed=1.0, seed=0)
-    light = NUM.replace(fluid_inertia=0.01)  # the quasi-steady column (model notes 18)
+    # the quasi-steady column (model notes 18)
+    light = NUM.replace(fluid_inertia=0.01, profile_every=20)
     sol = js.simulate(scene, state, 5.0, light, average=0)
     return scene, js.simulate(scene, sol.state, 15.0, light, save_every=5.0)
 
 
 def test_transport_profiles_balance_the_weight(transport):
     """P_zz(z) = −∫_z^∞ ρ_p φ ⟨a_z⟩ dz' (a = non-contact accelerations) within 0.5 % of the bed
-    pressure at every height above the glued layer (15 time units of a still-developing flow:
-    the slow test holds the steady run to the same form), and the Bagnold interface sits in the
-    transport layer with P_zz(z_r) ≈ M g̃."""
+    pressure at every height above the glued layer, and within 3 % of max(P_zz(z), P_zz(z_r)) in
+    the transport layer, from z_r − 1 d up (P_zz(z_r) ≈ M g̃ ≈ 0.17; measured 1.3 %); the horizontal balance there within 5 % of τ (measured 3.3 %:
+    15 time units of a still-developing flow, the slow test holds the steady run); and the
+    Bagnold interface sits in the transport layer with P_zz(z_r) ≈ M g̃."""
     scene, sol = transport
     prof, bag = sol.profiles, js.bagnold(sol.profiles, scene)
     z, phi, h = (np.asarray(a) for a in (prof.z, prof.phi, prof.dz))
-    az = np.asarray(prof.az)
-    below = -(np.cumsum((phi * az * h)[::-1])[::-1] - 0.5 * phi * az * h)
-    error = np.abs(np.asarray(prof.P_zz) - below)[z > 1.0]
-    assert error.max() < 0.005 * below.max(), error.max()
+    P_r = float(jnp.interp(bag.z_r, prof.z, prof.P_zz))
+    layer = z > float(bag.z_r) - 1.0
+    P_zz = np.maximum(np.asarray(prof.P_zz), P_r)
+    for component, accel, bound in (("P_zz", prof.az, 0.03 * P_zz[layer]),
+                                    ("P_zx", prof.ax, 0.05 * float(scene.theta))):
+        density = phi * np.asarray(accel) * h
+        below = -(np.cumsum(density[::-1])[::-1] - 0.5 * density)
+        error = np.abs(np.asarray(getattr(prof, component)) - below)
+        print(component, "largest error / bound in the layer", np.max(error[layer] / bound))
+        assert np.all(error[layer] < bound), component
+        if component == "P_zz":
+            assert error[z > 1.0].max() < 0.005 * below.max(), error.max()
     assert float(bag.Q) > 0.05 and 0.5 < float(bag.Q_r_over_Q) <= 1.0
     assert 0.3 < float(bag.mu_b) < 1.2
-    P_r = float(jnp.interp(bag.z_r, prof.z, prof.P_zz))
     np.testing.assert_allclose(P_r, float(bag.M), rtol=0.1)
 
 
 def test_interface_height_does_not_depend_on_the_bin_size(transport):
-    """z_r from bins of 0.05 and 0.1 d agree within one coarse bin (0.1 d); from the noisier
-    0.025 d bins (half the samples per bin of 0.05) within 0.25 d. Measured on this run with
-    two kernels and three kick seeds: spreads 0.05, 0.06, 0.05 and once 0.20 (the 0.025 d
-    estimate 0.2 d low, the other two 0.04 apart)."""
+    """z_r from bins of 0.025, 0.05 and 0.1 d agree within half a coarse bin (0.05 d), for
+    both interface rules. Measured: vertex 12.431 / 12.441 / 12.460, centroid 12.570 / 12.580 /
+    12.582; with the vertex parabola through 5 bins whatever their size (before 2026-12-18)
+    12.401 / 12.441 / 12.511."""
     scene, sol = transport
-    fine, medium, coarse = (float(js.bagnold(js.profiles(sol.sums, scene, dz), scene).z_r)
-                            for dz in (0.025, 0.05, 0.1))
-    assert abs(medium - coarse) < 0.1, (fine, medium, coarse)
-    assert max(abs(fine - medium), abs(fine - coarse)) < 0.25, (fine, medium, coarse)
+    for interface in ("vertex", "centroid"):
+        z_r = [float(js.bagnold(js.profiles(sol.sums, scene, dz), scene, interface=interface).z_r)
+               for dz in (0.025, 0.05, 0.1)]
+        print(interface, z_r)
+        assert max(z_r) - min(z_r) < 0.05, (interface, z_r)
 
 
 def test_centroid_interface_is_the_vertex_one_moved_continuously(transport):

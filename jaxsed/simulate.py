@@ -98,7 +98,7 @@ def chunk(scene: Scene, numerics: Numerics, state: SimState, n_steps, dt,
     """Run `n_steps` steps and return (state, sample, sums). `scene` holds arrays (see
     scene_arrays). With `sums` and `sampling` (a traced bool: one program serves the averaged
     and the unaveraged chunks of a run), the profiles are sampled every
-    `numerics.profile_every` steps (and at the chunk's end) and added to them. With
+    `numerics.profile_every` steps (on the global step grid: `_steps`) and added to them. With
     `numerics.devices` > 1 the chunk runs on that many devices (`jaxsed.sharding`)."""
     if numerics.devices > 1 and state.particles.count:
         def body(state, scene, n_steps, dt, sums, sampling):
@@ -130,16 +130,24 @@ def _steps(k, numerics: Numerics, state: SimState, n_steps, sums, sampling, whol
     def sample(acc, s):
         return accumulate(acc, k, s) if whole is None else accumulate(acc, *whole(s))
 
-    def sampled(carry):
-        s, acc, done = carry
-        m = jnp.minimum(numerics.profile_every, n_steps - done)
-        s = run_steps(k, s, m)
-        acc = jax.lax.cond(sampling, lambda a: sample(a, s), lambda a: a, acc)
-        return s, acc, done + m
+    # samples fall on the steps whose global index round(t/Δt) is a multiple of profile_every,
+    # whatever the chunks: a run split anywhere (a restart, another save_every) samples the
+    # same states as the whole run
+    every = numerics.profile_every
+    step_index = jnp.round(state.t / k.dt.astype(state.t.dtype)).astype(jnp.int64)
+    first = (every - step_index % every).astype(jnp.int32)  # steps to the first sample
 
-    state, sums, _ = jax.lax.while_loop(
+    def sampled(carry):
+        s, acc, done, due = carry
+        m = jnp.minimum(due, n_steps - done)
+        s = run_steps(k, s, m)
+        on_grid = (m == due) & sampling
+        acc = jax.lax.cond(on_grid, lambda a: sample(a, s), lambda a: a, acc)
+        return s, acc, done + m, jnp.where(m == due, every, due - m).astype(jnp.int32)
+
+    state, sums, *_ = jax.lax.while_loop(
         lambda carry: (carry[2] < n_steps) & (carry[0].error == 0), sampled,
-        (state, sums, jnp.zeros((), jnp.int32)))
+        (state, sums, jnp.zeros((), jnp.int32), first))
     return state, sums
 
 

@@ -15,31 +15,46 @@ def _leaves(tree):
                        else x) for x in jax.tree.leaves(tree)]
 
 
+def _names(tree):
+    return [jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]
+
+
 @pytest.fixture(scope="module")
 def run():
-    """A small coupled bed (L = 10 d, 3 layers, Θ = 0.3) and the step count of T1."""
+    """A small coupled bed (L = 10 d, 3 layers, Θ = 0.3) and its Δt."""
     scene = js.Scene(length=10.0, theta=0.3, bed_layers=3)
     numerics = js.Numerics()
     state = js.init(scene, numerics, seed=0)
-    dt = time_step(scene, numerics, float(jnp.min(state.particles.diameter)))
-    return scene, numerics, state, 500 * dt
+    return scene, numerics, state, time_step(scene, numerics,
+                                             float(jnp.min(state.particles.diameter)))
 
 
-def test_restart_is_exact(run, tmp_path):
+@pytest.mark.parametrize("first_steps, whole_every, part_every", [
+    (500, 500, 500),    # T1 and save_every multiples of profile_every (100 steps)
+    (437, 1000, None),  # T1 off the sampling grid, one chunk against several
+    (437, 250, 333),    # every chunk boundary off the grid, different save_every
+])
+def test_restart_is_exact(run, tmp_path, first_steps, whole_every, part_every):
     """simulate(T1 + T2) = simulate(T1) → save → load → simulate(T2), every array of the state
-    and of the profile sums (float64, CPU)."""
-    scene, numerics, state, t1 = run
-    whole = js.simulate(scene, state, 2 * t1, numerics, save_every=t1)
-    first = js.simulate(scene, state, t1, numerics, save_every=t1)
+    and of the profile sums (float64, CPU), for any T1 and save_every: the profiles are sampled
+    on the global step grid. Not compared: `max_overlap`, the largest overlap since the chunk
+    began (a sample's readout, reset at each chunk)."""
+    scene, numerics, state, dt = run
+    t1, t2 = first_steps * dt, (1000 - first_steps) * dt
+    whole = js.simulate(scene, state, t1 + t2, numerics, save_every=whole_every * dt)
+    parts = {} if part_every is None else dict(save_every=part_every * dt)
+    first = js.simulate(scene, state, t1, numerics, **parts)
     js.save_checkpoint(tmp_path / "c", first.state, scene, numerics, sums=first.sums)
     ckpt = read_checkpoint(tmp_path / "c", scene, numerics)
     assert isinstance(js.load_checkpoint(tmp_path / "c"), js.SimState)
-    second = js.simulate(ckpt.scene, ckpt.state, t1, ckpt.numerics, save_every=t1, sums=ckpt.sums)
-    for a, b in zip(_leaves(whole.state), _leaves(second.state)):
-        np.testing.assert_array_equal(a, b)
-    for a, b in zip(_leaves(whole.sums), _leaves(second.sums)):
-        np.testing.assert_array_equal(a, b)
-    assert float(second.state.t) == pytest.approx(2 * t1)
+    second = js.simulate(ckpt.scene, ckpt.state, t2, ckpt.numerics, sums=ckpt.sums, **parts)
+    for name, a, b in zip(_names(whole.state), _leaves(whole.state), _leaves(second.state)):
+        if name != ".max_overlap":
+            np.testing.assert_array_equal(a, b, err_msg=name)
+    for name, a, b in zip(_names(whole.sums), _leaves(whole.sums), _leaves(second.sums)):
+        np.testing.assert_array_equal(a, b, err_msg=name)
+    assert int(whole.sums.n_samples) == 10
+    assert float(second.state.t) == pytest.approx(t1 + t2)
     assert not np.array_equal(_leaves(whole.state)[1], _leaves(state)[1])  # it moved
 
 

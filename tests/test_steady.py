@@ -114,10 +114,11 @@ def test_simulate_reports_and_stops_at_transport_death(static_bed):
     dead = sol.samples["dead"] == 1
     assert dead[-1] and not dead[t <= sol.died_at].any()
     assert np.all(sol.samples["kinetic_energy"][dead] < DEAD_KINETIC_ENERGY)
-    # averaged up to the death: ⌈steps per chunk / profile_every⌉ samples in each live chunk
-    steps = round(0.5 / sol.dt)
-    live_chunks = round(sol.died_at / 0.5)
-    assert sol.died_at > 0 and float(sol.sums.n_samples) == live_chunks * math.ceil(steps / numerics.profile_every)
+    # averaged up to the death: the steps of the global sampling grid in the live chunks
+    start, live = round(float(state.t) / sol.dt), round(sol.died_at / 0.5) * round(0.5 / sol.dt)
+    every = numerics.profile_every
+    assert sol.died_at > 0
+    assert float(sol.sums.n_samples) == (start + live) // every - start // every
     alive = js.simulate(scene, state, 3.0, numerics, save_every=0.5)
     assert alive.died_at is None and not alive.status
 

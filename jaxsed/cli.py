@@ -42,9 +42,9 @@ def _parser() -> argparse.ArgumentParser:
     for name, kind, text in (("s", float, "density ratio"), ("Ga", float, "Galileo number"),
                              ("theta", float, "Shields number"), ("e", float, "restitution"),
                              ("mu-c", float, "contact friction"),
-                             ("length", float, "periodic length in d (default 80: at 40 the "
-                                                "default scene's window means drift with the bed's "
-                                                "slow modes and the verdict often fails)"),
+                             ("length", float, "periodic length in d (default 160: on 80 the "
+                                                "default scene's Q wanders by ±20 %% over the "
+                                                "averaged phase and the verdict often fails)"),
                              ("bed-layers", float, "particles per unit length")):
         run.add_argument(f"--{name}", type=kind, default=None, help=text)
     for name, text in (("d", "grain diameter (m): with --rho-p, --rho-f, --nu and --u-star or "

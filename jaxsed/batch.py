@@ -334,9 +334,10 @@ def sweep(scene: Scene, numerics: Numerics | None = None, theta=None, e=None,
     else:
         state = _stack([member(initial, i) for i in range(len(combos))]
                        + [member(initial, len(combos) - 1)] * pad)
-    p0 = member(state, 0).particles
-    dt = -float(agree_max(-min(time_step(sc, numerics, float(jnp.min(p0.diameter)))
-                               for sc in scenes_run)))
+    count = member(state, 0).particles.count  # the same in every member (one shape)
+    # one Δt for the batch: the smallest of every member's own (its e, its bed's smallest grain)
+    dt = -float(agree_max(-min(time_step(sc, numerics, float(jnp.min(
+        member(state, i).particles.diameter))) for i, sc in enumerate(scenes_run))))
     numerics = numerics.replace(dt=dt)
     scene_b = _stack([scene_arrays(sc, numerics.dtype) for sc in scenes_run])
     scene_b = _shard(scene_b, sharding)
@@ -369,7 +370,7 @@ def sweep(scene: Scene, numerics: Numerics | None = None, theta=None, e=None,
                     samples.append(jax.device_get(sample))
                 done += n
                 bar.update(n * dt)
-                rate = len(scenes_run) * p0.count * n / (time.perf_counter() - t_chunk)
+                rate = len(scenes_run) * count * n / (time.perf_counter() - t_chunk)
                 bar.set_postfix_str(f"{rate:.3g} particle-steps/s")
     wall = time.perf_counter() - start
     keep = len(combos)
@@ -393,7 +394,7 @@ def sweep(scene: Scene, numerics: Numerics | None = None, theta=None, e=None,
         params=params, bagnold=bag, profiles=prof, samples=stacked, status=codes,
         alive=alive & ~failed, scene=scene, numerics=numerics, state=state, sums=sums, dt=dt,
         n_steps=n_spin + n_main, wall_time=wall,
-        particle_steps_per_second=keep * p0.count * (n_spin + n_main) / max(wall, 1e-12),
+        particle_steps_per_second=keep * count * (n_spin + n_main) / max(wall, 1e-12),
         devices=n_dev, vectorized=vectorize)
     if n_proc > 1:
         result = _gathered(result, len(everything))

@@ -14,6 +14,7 @@ import pytest
 
 import jaxsed as js
 from jaxsed.batch import batch_states, member
+from jaxsed.step import time_step
 
 SCENE = js.presets.get("turbulent-bedload", length=10.0)
 NUMERICS = js.Numerics(dtype="float64")
@@ -59,6 +60,28 @@ def test_vmapped_sweep_equals_a_loop_of_single_runs(swept, initial):
         mine, theirs = member(swept.state, i).particles, sol.state.particles
         np.testing.assert_allclose(mine.z, theirs.z, rtol=0, atol=1e-8)
         np.testing.assert_allclose(mine.vx, theirs.vx, rtol=0, atol=1e-6)
+
+
+def test_the_sweep_steps_at_every_members_own_time_step():
+    """Over e and seeds (Δt follows e's dashpot and each bed's smallest grain): the batch's Δt
+    is the smallest of the members' own, so no member steps beyond t_c,min/dt_fraction of its
+    bed; a member equals its single run at that Δt."""
+    scene = SCENE.replace(polydispersity=0.3)
+    es, seeds = (0.9, 0.9, 0.05, 0.05), (0, 1, 0, 1)  # the sweep's order
+    states = batch_states([scene.replace(e=e) for e in es], NUMERICS, list(seeds))
+    sweep = js.sweep(scene, NUMERICS, theta=(0.3,), e=(0.9, 0.05), seeds=(0, 1),
+                     duration=0.2, progress=False, vectorize=False, initial=states)
+    np.testing.assert_array_equal(sweep.params["e"], es)
+    own = [time_step(scene.replace(e=float(e)), NUMERICS,
+                     float(jnp.min(member(states, i).particles.diameter)))
+           for i, e in enumerate(sweep.params["e"])]
+    assert len(set(own)) > 2  # the members' own steps differ
+    assert sweep.dt == pytest.approx(min(own), rel=1e-12)
+    i = int(np.argmax(own))  # the member whose own step is the largest
+    sol = js.simulate(scene.replace(e=float(sweep.params["e"][i])), member(states, i), 0.2,
+                      sweep.numerics, average=None, progress=False)
+    np.testing.assert_allclose(member(sweep.state, i).particles.vx, sol.state.particles.vx,
+                               rtol=0, atol=1e-12)
 
 
 def test_an_unstable_member_is_reported_and_the_others_finish(initial):

@@ -99,7 +99,8 @@ def test_pure_column_relaxes_to_the_laminar_profile():
 
 def test_the_fluid_grid_grows_when_a_grain_reaches_its_top():
     """A grain shot upward past the top: FLUID_TOP is repaired by a taller grid (old cells kept,
-    the profile continued as a constant-stress layer) and the chunk is re-run."""
+    the profile continued as a constant-stress layer) and the chunk is re-run; the result is
+    that of a grid tall enough from the start."""
     scene = js.Scene(s=2000.0, Ga=5.0, theta=0.01, length=10.0)
     numerics = js.Numerics(fluid_height=10.0)
     state = js.init_particles(scene, numerics, x=[5.0], z=[1.0], vz=[12.0], fluid_surface=0.0)
@@ -112,6 +113,22 @@ def test_the_fluid_grid_grows_when_a_grain_reaches_its_top():
     np.testing.assert_array_equal(new.faces[: old.n_cells + 1], old.faces)
     z, u = js.fluid_profile(sol.state)
     assert np.all(np.diff(u) > 0)  # the continued profile rises monotonically above the old top
+    # the repair gives the run of a grid tall enough from the start (same faces below): the
+    # grain within 1e-4 d and 0.1 % of its speed (measured 2e-5, 0.09 % of v_x), the fluid
+    # within 3 % of its top speed (measured 1.9 %, where the continued layer meets the old top)
+    tall = js.Numerics(fluid_height=40.0)
+    state = js.init_particles(scene, tall, x=[5.0], z=[1.0], vz=[12.0], fluid_surface=0.0)
+    ref = js.simulate(scene, state, 1.0, tall, save_every=0.5, average=0).state
+    assert ref.fluid.grid.n_cells == state.fluid.grid.n_cells  # never grown
+    np.testing.assert_array_equal(ref.fluid.grid.faces[: new.n_cells + 1], new.faces)
+    mine, theirs = sol.state.particles, ref.particles
+    assert float(mine.z[0]) == pytest.approx(float(theirs.z[0]), abs=1e-4)
+    speed = float(np.hypot(theirs.vx[0], theirs.vz[0]))
+    for name in ("vx", "vz"):
+        assert float(getattr(mine, name)[0]) == pytest.approx(float(getattr(theirs, name)[0]),
+                                                              abs=1e-3 * speed)
+    z_ref, u_ref = js.fluid_profile(ref)
+    assert np.max(np.abs(np.interp(z, z_ref, u_ref) - u)) < 0.03 * u.max()
 
 
 def dressed(dry_bed, scene, numerics=None):

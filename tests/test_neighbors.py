@@ -129,10 +129,20 @@ def test_overflow_is_grown_and_rerun_gives_the_never_overflowed_result(caplog):
                                    getattr(reference.state.particles, field), rtol=0, atol=1e-9)
 
 
-def test_window_overflow_is_grown():
+def test_window_overflow_is_grown_and_rerun_gives_the_never_overflowed_result():
+    import equinox as eqx
+
     scene, numerics, state = _raining()
-    sol = js.simulate(scene, _shrunk(state, 1, state.contacts.capacity), 3.0, numerics, average=0)
+    c = state.contacts
+    ample = eqx.tree_at(lambda s: s.contacts, state, new_contacts(
+        state.particles, c.cell_height, c.skin, 1.0, previous=c, at_least=(16, 12)))
+    reference = js.simulate(scene, ample, 3.0, numerics, save_every=0.5, average=0)
+    assert reference.state.contacts.window == ample.contacts.window  # never grown
+    sol = js.simulate(scene, _shrunk(state, 1, 12), 3.0, numerics, save_every=0.5, average=0)
     assert sol.status == 0 and sol.state.contacts.window > 1
+    for field in ("x", "z", "vx", "vz", "omega"):
+        np.testing.assert_allclose(getattr(sol.state.particles, field),
+                                   getattr(reference.state.particles, field), rtol=0, atol=1e-9)
 
 
 def test_grow_capacity_keeps_the_springs():

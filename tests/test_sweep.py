@@ -14,6 +14,7 @@ import pytest
 
 import jaxsed as js
 from jaxsed.batch import batch_states, member
+from jaxsed.neighbors import new_contacts
 from jaxsed.step import time_step
 
 SCENE = js.presets.get("turbulent-bedload", length=10.0)
@@ -111,6 +112,21 @@ def test_an_overflow_grows_the_buffers_of_all_members(initial):
     assert np.all(res.status == 0)
     assert member(res.state, 0).contacts.capacity > 3
     assert int(np.max(res.samples["n_rebuilds"])) > 0
+    # the grown batch is the batch that never overflowed: the trimmed states (their springs
+    # beyond slot 3 dropped) with buffers of the final size from the start
+    window, capacity = member(res.state, 0).contacts.window, member(res.state, 0).contacts.capacity
+    roomy = []
+    for i in range(len(THETAS) * len(SEEDS)):
+        one = member(state, i)
+        c = one.contacts
+        roomy.append(eqx.tree_at(lambda s: s.contacts, one, new_contacts(
+            one.particles, c.cell_height, c.skin, 1.0, previous=c, at_least=(window, capacity))))
+    ample = js.sweep(SCENE, NUMERICS, theta=THETAS, seeds=SEEDS, duration=0.5, save_every=0.25,
+                     progress=False, initial=jax.tree.map(lambda *a: jnp.stack(a), *roomy))
+    assert member(ample.state, 0).contacts.capacity == capacity  # never grown
+    np.testing.assert_allclose(res.samples["Q"], ample.samples["Q"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(res.state.particles.vx, ample.state.particles.vx, rtol=0,
+                               atol=1e-12)
 
 
 def test_invalid_sweep_arguments_name_the_parameter():

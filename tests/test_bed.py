@@ -59,7 +59,6 @@ def test_tiled_bed_is_the_periodic_continuation(bed):
     assert sol.samples["kinetic_energy"][-1] < SETTLED_KINETIC_ENERGY
 
 
-@pytest.mark.slow  # ≈ 30 s alone: the suite stays under 15 min on 2 cores
 def test_float32_bed_at_rest_stays_at_rest_along_1181_d():
     """After 2000 steps the rms velocity at x > 1000 d is within 1.5× of that at x < 200 d
     (absolute float32 coordinates give ≈ 6× — ../shared/PERF.md)."""

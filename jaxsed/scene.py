@@ -123,8 +123,8 @@ class Scene(eqx.Module):
     added_mass_reaction: bool = eqx.field(static=True, default=False)
     """The fluid also pays the added-mass force C_m ρ_f V_n (∂_t u − dv_n/dt) on the grains, where
     they are (the CFD–DEM convention). False (the published model, MODEL.md 5.1): the fluid pays
-    the drag and F_A; the entrained fluid C_m ρ_f V_n v_n travels with its grain. Halves Q at
-    Θ = 0.2 (docs/model-notes.md 21). Only with `added_mass`."""
+    the drag and F_A; the entrained fluid C_m ρ_f V_n v_n travels with its grain. Lowers Q by a
+    third to a half in turbulent bedload (docs/model-notes.md 21). Only with `added_mass`."""
     gravity: bool = eqx.field(static=True, default=True)
     """Buoyant weight −m g̃ ẑ (switch off only for unit scenes such as a binary collision)."""
     rotation: bool = eqx.field(static=True, default=True)

@@ -52,7 +52,7 @@ def run_corner(s, Ga, e, dtype, duration):
     state = cast(bed, numerics)
     sol = js.simulate(scene, state, duration, numerics, save_every=1.0, throw=False, average=0)
     where = f"t = {float(sol.state.error_time):.4g}, particle {int(sol.state.error_particle)}"
-    assert sol.status == 0, f"{describe_error(sol.status)} ({where})"
+    assert sol.status == 0, f"{dtype}: {describe_error(sol.status)} ({where})"
     assert float(sol.state.t) == pytest.approx(duration, abs=2 * sol.dt)
     p = sol.state.particles
     for name in ("z", "x_local", "vx", "vz", "omega"):
@@ -75,14 +75,17 @@ def check_budget(scene, start, sol):
     own = ((1.0 + 0.5 / scene.s) / scene.s * scene.length
            * np.sum(0.5 * (phi0 + phi1[:n]) * du * np.diff(start.fluid.grid.faces)))
     residual = after - before - (drive - bottom) - own
-    assert abs(residual) < BUDGET_TOLERANCE * drive, (residual / drive, own / drive)
+    assert abs(residual) < BUDGET_TOLERANCE * drive, (start.particles.z.dtype, residual / drive,
+                                                      own / drive)
 
 
-@pytest.mark.parametrize("dtype", ["float64", "float32"])
 @pytest.mark.parametrize("s, Ga, e", CORNERS)
-def test_corner_runs_clean(s, Ga, e, dtype):
-    scene, start, sol = run_corner(s, Ga, e, dtype, 10.0)
-    check_budget(scene, start, sol)
+def test_corner_runs_clean(s, Ga, e):
+    """Both precisions in one test: the corner's bed is built once (under pytest-xdist two
+    tests of one corner could land on two workers and build it twice)."""
+    for dtype in ("float64", "float32"):
+        scene, start, sol = run_corner(s, Ga, e, dtype, 10.0)
+        check_budget(scene, start, sol)
 
 
 @pytest.mark.slow

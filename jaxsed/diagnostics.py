@@ -472,7 +472,8 @@ def shear_power(prof: Profiles, smooth: float = 0.5):
 INTERFACES = ("vertex", "centroid")
 """How `bagnold` places z_r on the shear power P_zz γ̇_s: "vertex" of the parabola through the
 bins within ±VERTEX_HALF_WIDTH of its discrete maximum (MODEL.md 7.5's sub-bin refinement), or
-"centroid" of the region where it exceeds `CENTROID_LEVEL` × its maximum (continuous in the profiles)."""
+"centroid" of the region where it exceeds `CENTROID_LEVEL` × its maximum (continuous in the
+profiles)."""
 INTERFACE_PHI_FLOOR = 1e-3
 """z_r is searched where the volume fraction averaged over the smoothing height exceeds this: in a
 window holding a speck of grain volume the φ-weighted ⟨v_x⟩ is one grain's velocity, and its
@@ -500,9 +501,9 @@ def _interface_height(prof: Profiles, smooth: float, interface: str = "vertex"):
     """z_r on `shear_power` among bins holding grains (`INTERFACES`).
 
     "vertex": the discrete maximum refined to the vertex of the least-squares parabola through
-    the bins within ±VERTEX_HALF_WIDTH of it (kept within one bin or half that of the maximum). It jumps by bins when noise moves the maximum
-    between two near-equal peaks, so a finite difference of M(z_r) across a parameter is
-    dominated by those jumps (docs/model-notes.md 15). "centroid": Σ z w dz / Σ w dz with
+    the bins within ±VERTEX_HALF_WIDTH of it (kept within one bin or half that height of the
+    maximum). It jumps by bins when noise moves the maximum between two near-equal peaks, so
+    a finite difference of M(z_r) across a parameter is dominated by those jumps (docs/model-notes.md 15). "centroid": Σ z w dz / Σ w dz with
     w = max(P − CENTROID_LEVEL · max P, 0): the same height for a symmetric peak, and a
     continuous function of the profiles (two competing peaks are averaged, not chosen)."""
     check_interface(interface)

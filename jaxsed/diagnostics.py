@@ -503,9 +503,10 @@ def _interface_height(prof: Profiles, smooth: float, interface: str = "vertex"):
     "vertex": the discrete maximum refined to the vertex of the least-squares parabola through
     the bins within ±VERTEX_HALF_WIDTH of it (kept within one bin or half that height of the
     maximum). It jumps by bins when noise moves the maximum between two near-equal peaks, so
-    a finite difference of M(z_r) across a parameter is dominated by those jumps (docs/model-notes.md 15). "centroid": Σ z w dz / Σ w dz with
-    w = max(P − CENTROID_LEVEL · max P, 0): the same height for a symmetric peak, and a
-    continuous function of the profiles (two competing peaks are averaged, not chosen)."""
+    a finite difference of M(z_r) across a parameter is dominated by those jumps
+    (docs/model-notes.md 15). "centroid": Σ z w dz / Σ w dz with w = max(P − CENTROID_LEVEL ·
+    max P, 0): the same height for a symmetric peak, and a continuous function of the profiles
+    (two competing peaks are averaged, not chosen)."""
     check_interface(interface)
     power, volume = shear_power(prof, smooth)
     holds = volume > INTERFACE_PHI_FLOOR * smooth

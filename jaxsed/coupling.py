@@ -242,7 +242,7 @@ def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, vol
             # its ∂_t u part joins the fluid's inertia (implicit_step's added_mass), its a_n part
             # is the source C_m ρ_f A_k (docs/model-notes.md 21)
             beta_v = beta_v + ff.added_mass * fields[3]
-    virtual = ff.added_mass / ff.rho_f if reaction and phi is not None else 0.0  # C_m = 1/2
+    virtual = ff.added_mass / ff.rho_f if reaction and phi is not None else None  # C_m = 1/2
     u, tau = implicit_step(faces, column.u, ff.dt_fluid / ff.inertia, ff.theta, ff.nu,
                            ff.rho_f, phi, beta, beta_v, ff.exponent, ff.turbulence, virtual)
     # the light fluid's inertia scales every ρ_f ∂_t u, also the one the added-mass force feels:

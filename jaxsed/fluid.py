@@ -166,7 +166,7 @@ def particle_free_profile(faces, tau, nu, rho_f, turbulence: bool = True):
 
 
 def implicit_step(faces, u, dt, tau, nu, rho_f, phi=None, beta=None, beta_v=None,
-                  exponent: float = 1.0, turbulence: bool = True, added_mass: float = 0.0):
+                  exponent: float = 1.0, turbulence: bool = True, added_mass=None):
     """One implicit relaxation step of (5.1) for cell-centred u [M] (MODEL.md 5.5); returns the
     new u and τ_f [M+1] at the faces (wall face first, τ at the top face).
 
@@ -176,8 +176,8 @@ def implicit_step(faces, u, dt, tau, nu, rho_f, phi=None, beta=None, beta_v=None
     iteration u'_new = τ/(ρ_f ℓ² u'_old) oscillate with factor −1 in the log layer, whereas this
     converges in a few updates at any Δt and is the true linearisation for small steps.
     Boundary conditions: u = 0 at the wall face, τ_f = `tau` through the top face. `phi`, `beta`,
-    `beta_v` [M] default to 0 (no particles); φ̂ = min(φ, 0.8). `added_mass` C_m > 0: the fluid
-    also carries the grains' added mass, ρ_f (1 + C_m φ̂/(1 − φ̂)) ∂u/∂t (the reaction to the
+    `beta_v` [M] default to 0 (no particles); φ̂ = min(φ, 0.8). With `added_mass` C_m (None:
+    off) the fluid also carries the grains' added mass, ρ_f (1 + C_m φ̂/(1 − φ̂)) ∂u/∂t (the reaction to the
     fluid-acceleration part of the added-mass force; docs/model-notes.md 21).
     """
     faces = jnp.asarray(faces, u.dtype)
@@ -203,7 +203,9 @@ def implicit_step(faces, u, dt, tau, nu, rho_f, phi=None, beta=None, beta_v=None
     lower = conductance                      # couples cell k to k−1 through face k
     upper = jnp.concatenate([conductance[1:], jnp.zeros((1,), u.dtype)])  # face k+1; top: flux τ
     porous = 1.0 / (1.0 - phi)
-    inertia = rho_f * width / dt * (1.0 + added_mass * phi * porous)
+    inertia = rho_f * width / dt
+    if added_mass is not None:
+        inertia = inertia * (1.0 + added_mass * phi * porous)
     diag = inertia + lower + upper + beta * width * porous
     # cell k gains the flux through face k+1 and loses the one through face k
     source = jnp.concatenate([explicit, jnp.zeros((1,), u.dtype)])

@@ -177,8 +177,8 @@ def implicit_step(faces, u, dt, tau, nu, rho_f, phi=None, beta=None, beta_v=None
     converges in a few updates at any Δt and is the true linearisation for small steps.
     Boundary conditions: u = 0 at the wall face, τ_f = `tau` through the top face. `phi`, `beta`,
     `beta_v` [M] default to 0 (no particles); φ̂ = min(φ, 0.8). With `added_mass` C_m (None:
-    off) the fluid also carries the grains' added mass, ρ_f (1 + C_m φ̂/(1 − φ̂)) ∂u/∂t (the reaction to the
-    fluid-acceleration part of the added-mass force; docs/model-notes.md 21).
+    off) the fluid also carries the grains' added mass, ρ_f (1 + C_m φ̂/(1 − φ̂)) ∂u/∂t (the
+    reaction to the fluid-acceleration part of the added-mass force; docs/model-notes.md 21).
     """
     faces = jnp.asarray(faces, u.dtype)
     width = jnp.diff(faces)

@@ -35,6 +35,7 @@ def _transport(dry_bed, dtype):
     return np.asarray(out)
 
 
+@pytest.mark.slow  # ≈ 30 s: the default suite ran 918 s with it on 2026-12-18, over 15 min
 def test_float32_transport_equals_float64_within_its_noise(dry_bed):
     """Q and the bottom stress: the float32 mean over three kick seeds within 3 standard errors
     of the float64 mean (measured with four seeds: Q 0.369 against 0.362, seed-to-seed sd

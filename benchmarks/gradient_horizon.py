@@ -5,16 +5,16 @@
 (--of M failed on 2026-12-14 (3df42c4) with LLVM "Cannot allocate memory": each compiled M gradient
 program holds ≈ 10 000 memory mappings and the seeds had one program each, 3 seeds × 4 horizons
 past vm.max_map_count = 65 530. Since the seeds share their shapes (one program per horizon)
-it runs: 26 600 mappings at the end, 2026-12-15, docs/figures/gradient_horizon_M_vertex.json. On this
-10 d bed the finite difference of M is dominated by jumps of the detected z_r — σ of the FD
+it runs: 26 600 mappings at the end, 2026-12-15, docs/figures/gradient_horizon_M_vertex.json.
+On this 10 d bed the finite difference of M is dominated by jumps of the detected z_r — σ of the FD
 3.06 at 1 unit against |AD| 0.07 — so "agree" there is vacuous, not a trusted horizon.)
 
 For each horizon, the seeds' mean of dQ/dΘ (and dM/dΘ) by reverse mode against a central
 difference (±2 %) of the seeds' mean diagnostic (js.sensitivity with horizons: z_r by the
 continuous "centroid" interface, agreement and conclusiveness from the σ of the per-seed
 differences); writes docs/figures/gradient_horizon_<of>.json (or --out). 2026-12-16: Q trusted
-to 1 unit (gradient_horizon_Q_paired.json), M to 0.5 (gradient_horizon_M_paired.json). notebooks/sweep_and_threshold.py makes the same
-measurement on a larger bed with a plot.
+to 1 unit (gradient_horizon_Q_paired.json), M to 0.5 (gradient_horizon_M_paired.json).
+notebooks/sweep_and_threshold.py makes the same measurement on a larger bed with a plot.
 """
 
 import argparse

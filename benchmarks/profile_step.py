@@ -93,7 +93,8 @@ def main():
     kernel = resolve(numerics.kernel)  # the table builder the run uses
     build = jax.jit(lambda s: rebuild(s.particles, s.contacts, kernel=kernel)[0])
     best = best_of(build, 10)
-    print(f"{'one neighbour rebuild (' + kernel + ')':44s} {best * 1e3:7.3f} ms  = {best / full:.2f} steps")
+    label = f"one neighbour rebuild ({kernel})"
+    print(f"{label:44s} {best * 1e3:7.3f} ms  = {best / full:.2f} steps")
     if args.case == "coupled":
         def update(s):
             k = step_module.make_constants(arr, numerics, s.particles, dt)

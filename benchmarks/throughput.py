@@ -1,6 +1,6 @@
 """Particle-steps per second of the dry DEM and of the fluid-coupled bed (a benchmark, not a test).
 
-    python benchmarks/throughput.py                    # both sizes, float32 and float64, dry + coupled
+    python benchmarks/throughput.py            # both sizes, float32 and float64, dry + coupled
     python benchmarks/throughput.py --sizes large --dtypes float32 --cases coupled --steps 4000
     python benchmarks/throughput.py --cases batch --members 8     # js.sweep's program vs a loop
     python benchmarks/throughput.py --sizes 1k,4k,large,60k --repeats 2   # cost against N

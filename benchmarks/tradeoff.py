@@ -1,7 +1,7 @@
 """What each Numerics knob and physics switch costs and what error it brings (issue 7; a
 benchmark, not a test).
 
-    python benchmarks/tradeoff.py                         # both regimes, every knob (≈ 1 h, 2 cores)
+    python benchmarks/tradeoff.py                      # both regimes, every knob (≈ 1 h, 2 cores)
     python benchmarks/tradeoff.py --regimes turbulent-bedload --knobs dt,stiffness
     python benchmarks/tradeoff.py --knobs presets --reference-from results/tradeoff-….json
     python benchmarks/tradeoff.py --quick                 # tiny sizes: checks that the script runs

@@ -36,9 +36,9 @@ def __getattr__(name):
         return getattr(importlib.import_module(".checkpoint", __name__), name)
     raise AttributeError(f"module 'jaxsed' has no attribute {name!r}")
 
-__all__ = ["Scene", "Numerics", "presets", "plot", "campaign", "init", "init_particles", "simulate", "Solution",
-           "SimulationError", "SimState", "fluid_profile", "profiles", "bagnold", "Profiles",
-           "ProfileSums", "BagnoldInterface", "save_checkpoint", "load_checkpoint", "Particles",
-           "Contacts", "ErrorCode", "sweep", "SweepResult", "threshold", "ThresholdFit",
-           "sensitivity", "Sensitivity", "run_to_steady", "SteadyCriteria", "SteadyRun",
-           "SteadyVerdict"]
+__all__ = ["Scene", "Numerics", "presets", "plot", "campaign", "init", "init_particles", "simulate",
+           "Solution", "SimulationError", "SimState", "fluid_profile", "profiles", "bagnold",
+           "Profiles", "ProfileSums", "BagnoldInterface", "save_checkpoint", "load_checkpoint",
+           "Particles", "Contacts", "ErrorCode", "sweep", "SweepResult", "threshold",
+           "ThresholdFit", "sensitivity", "Sensitivity", "run_to_steady", "SteadyCriteria",
+           "SteadyRun", "SteadyVerdict"]

@@ -84,7 +84,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--kick", type=float, default=None,
                      help="upward kick (sqrt(g̃ d)) of 5 %% of the surface grains at t = 0 "
                           "(default 3 for saltation presets, s > 100, else 0)")
-    run.add_argument("--dtype", default=None, help="float32 or float64 (default: the numerics preset's, float64 but for fast)")
+    run.add_argument("--dtype", default=None, help="float32 or float64 (default: the numerics "
+                     "preset's, float64 but for fast)")
     run.add_argument("--checkpoint-every", type=float, default=5.0,
                      help="simulated time between checkpoints (DIR/checkpoints, atomic)")
     run.add_argument("--keep", type=int, default=3, help="checkpoints kept (the latest K)")
@@ -114,14 +115,14 @@ def _spinup(text: str):
     try:
         return float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: give 'auto' or a time")
+        raise argparse.ArgumentTypeError(f"{text!r}: give 'auto' or a time") from None
 
 
 def _shard(text: str) -> tuple[int, int]:
     try:
         index, count = (int(v) for v in text.split("/"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: give I/N, e.g. 0/4")
+        raise argparse.ArgumentTypeError(f"{text!r}: give I/N, e.g. 0/4") from None
     if not (count >= 1 and 0 <= index < count):
         raise argparse.ArgumentTypeError(f"{text!r}: allowed is 0 <= I < N")
     return index, count
@@ -131,7 +132,8 @@ def _numbers(text: str) -> list[float]:
     try:
         values = [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of numbers")
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a comma-separated list of numbers") from None
     if not values:
         raise argparse.ArgumentTypeError("an empty list")
     return values
@@ -158,7 +160,8 @@ def _sweep_parser(sub) -> None:
     sweep.add_argument("--average", type=float, default=None,
                        help="average over the last T time units (default: all of --duration)")
     sweep.add_argument("--save-every", type=float, default=1.0, help="sampling interval")
-    sweep.add_argument("--dtype", default=None, help="float32 or float64 (default: the numerics preset's, float64 but for fast)")
+    sweep.add_argument("--dtype", default=None, help="float32 or float64 (default: the numerics "
+                       "preset's, float64 but for fast)")
     sweep.add_argument("--out", default=None, help="output folder (default sweeps/<time>)")
     _process_options(sweep)
 

@@ -2,7 +2,8 @@
 
 Grains feel, at their centre height z_n, the frozen fluid of the last update:
 
-    drag      F_d = c_n u_r,  u_r = u_x(z_n) x̂ − v_n,  c_n = (π/8) ρ_f d_n² (sqrt(C_∞|u_r|) + sqrt(R_d ν/d_n))²
+    drag      F_d = c_n u_r,  u_r = u_x(z_n) x̂ − v_n,
+              c_n = (π/8) ρ_f d_n² (sqrt(C_∞|u_r|) + sqrt(R_d ν/d_n))²
     F_A       = ∫_sphere ∂τ_f/∂z dV x̂   (4.2 over the grain's volume, not at its centre)
     added mass: (m_n + C_m ρ_f V_n) dv/dt = … + C_m ρ_f V_n ∂u_x/∂t (z_n) x̂   (4.4; the mass is in
               StepConstants.inv_mass)
@@ -12,7 +13,8 @@ with u_x linearly interpolated between the wall (u = 0), the cell centres and th
 implicit step (5.5) of Δt_f = fluid_every · Δt with the drag density of the grains at that instant
 (glued grains included), implicit in the change of u:
 
-    F_k = β_k (u_k^(n+1) − u_k^n) + Σ_n c_n (u^n(z_n) − v_x,n) V_nk/V_n / (AΔz),   β_k = Σ_n c_n V_nk/V_n / (AΔz)
+    F_k = β_k (u_k^(n+1) − u_k^n) + Σ_n c_n (u^n(z_n) − v_x,n) V_nk/V_n / (AΔz),
+    β_k = Σ_n c_n V_nk/V_n / (AΔz)
 
 MODEL.md 5.1's βV = Σ c_n v_x,n V_nk/V_n/(AΔz) (F_k = β_k u_k − βV_k) would evaluate the drag with
 the cell velocity u_k instead of u(z_n): near the bed surface, where u is convex, the fluid then

@@ -18,9 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["FluidGrid", "stretched_faces", "mixing_length", "particle_free_profile", "implicit_step",
-           "drag_factor", "velocity_gradient", "C_INF", "R_D",
-           "KAPPA", "R_C", "L_SEED"]
+__all__ = ["FluidGrid", "stretched_faces", "mixing_length", "particle_free_profile",
+           "implicit_step", "drag_factor", "velocity_gradient", "C_INF", "R_D", "KAPPA", "R_C",
+           "L_SEED"]
 
 KAPPA = 0.4
 """von Kármán constant of the mixing length (MODEL.md 5.3)."""

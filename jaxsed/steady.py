@@ -7,20 +7,21 @@ A run is steady (docs/model-notes.md 18) when, over the last `SteadyCriteria.win
 (a) the mean stress reaching the bottom (bottom impulse over the span / (L · span)) is Θ within
     `stress_tol` — the column carries the imposed stress down to the bed;
 (b) the window means of Q, of the transported mass M (the Bagnold M of each window's own profile
-    sums, at the continuous "centroid" interface) and of the fluid's momentum ∫ ρ_f u dz show no linear trend beyond their noise: the
-    fitted slope times the span is within the Student-t 95 % bound of its standard error (from
-    the residuals), and within `drift_tol` of the quantity's mean, for each of them;
+    sums, at the continuous "centroid" interface) and of the fluid's momentum ∫ ρ_f u dz show no
+    linear trend beyond their noise: the fitted slope times the span is within the Student-t 95 %
+    bound of its standard error (from the residuals), and within `drift_tol` of the quantity's mean,
+    for each of them;
 (c) transport is alive (no `simulate(dead_after=…)` death).
 
 Spin-up uses a light fluid (Numerics.fluid_inertia × `spinup_inertia`: the column reaches a new
 steady state ~1/spinup_inertia times sooner, model notes 12), and so does the averaged phase by
 default (`average_inertia`): a quasi-steady column, which carries Θ to the bed at every window,
-where the model's inertia keeps the column lagging the transport of a short domain for hundreds
-of time units after any change (`average_inertia=1` averages with it). On a 40 d bed the two
-relaxed states differ (Q by 25–30 %): model notes 18, to be settled at paper scale. The averaged phase runs in windows whose sums are kept apart; after it, the integrated
-autocorrelation time τ_Q of the Q samples is measured and consecutive windows are merged into
-batches of at least BATCH_CORRELATION_TIMES · τ_Q; the standard error of each Bagnold field is
-the batch means' standard deviation / sqrt(batches).
+where the model's inertia keeps the column lagging the transport of a short domain for hundreds of
+time units after any change (`average_inertia=1` averages with it). On a 40 d bed the two relaxed
+states differ (model notes 18, to be settled at paper scale). The averaged phase runs in windows
+whose sums are kept apart; after it, the integrated autocorrelation time τ_Q of the Q samples is
+measured and consecutive windows are merged into batches of at least BATCH_CORRELATION_TIMES · τ_Q;
+the standard error of each Bagnold field is the batch means' standard deviation / sqrt(batches).
 """
 
 from __future__ import annotations

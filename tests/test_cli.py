@@ -19,8 +19,8 @@ def test_presets_lists_the_four_regimes(capsys):
 
 def test_tiny_run_writes_summary_samples_and_plot(tmp_path):
     out = tmp_path / "run"
-    assert main(["run", "--length", "12", "--bed-layers", "3", "--duration", "0.5", "--spinup", "0.2",
-                 "--out", str(out), "--no-progress"]) == 0
+    assert main(["run", "--length", "12", "--bed-layers", "3", "--duration", "0.5",
+                 "--spinup", "0.2", "--out", str(out), "--no-progress"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["particles"] == 36 and summary["status"] == 0
     assert np.isfinite(summary["particle_steps_per_second"])
@@ -109,7 +109,8 @@ def test_a_stopped_run_prints_one_message_with_the_fix(tmp_path, capsys, monkeyp
     err = capsys.readouterr().err
     assert "Traceback" not in err and "overlap beyond" in err
     fix = err.strip().splitlines()[-1]
-    assert fix.startswith("resume with the fix: jaxsed run --resume ") and "--stiffness 20000" in fix
+    assert fix.startswith("resume with the fix: jaxsed run --resume ")
+    assert "--stiffness 20000" in fix
     assert main(fix.split("jaxsed ", 1)[1].split() + ["--no-progress"]) == 0
     assert "stiffness = 20000.0 from here on" in capsys.readouterr().out
 
@@ -225,7 +226,8 @@ def test_tiny_sweep_writes_json_with_every_run_and_the_fit(tmp_path):
         assert run["status"] == 0 and np.isfinite(run["bagnold"]["M"])
     fit = summary["threshold"]
     if all(run["alive"] for run in summary["runs"]):  # three live Θ: the line is fitted
-        assert np.isfinite(fit["theta_t"]) and fit["slope"] > 0 and fit["errors_from"] == "residuals"
+        assert np.isfinite(fit["theta_t"]) and fit["slope"] > 0
+        assert fit["errors_from"] == "residuals"
     else:  # the error names the rejected members
         assert "rejected" in fit["error"] and "transport died" in fit["error"]
     assert summary["particle_steps_per_second"] > 0 and summary["devices"] >= 1

@@ -163,7 +163,8 @@ def test_static_bed_stays_put_and_the_profile_is_logarithmic(static_bed):
 
     (slope, z_d, log_z0), _ = curve_fit(log_law, z[fit], u[fit], p0=(1.0, surface - 1.0, -3.0))
     kappa = float(scene.u_star) / slope
-    print(f"fitted kappa {kappa:.4f}, z_d = surface {z_d - surface:+.3f}, z0 = {np.exp(log_z0):.4f}")
+    print(f"fitted kappa {kappa:.4f}, z_d = surface {z_d - surface:+.3f}, "
+          f"z0 = {np.exp(log_z0):.4f}")
     assert kappa == pytest.approx(KAPPA, rel=0.03)
     assert np.max(np.abs(log_law(z[fit], slope, z_d, log_z0) - u[fit])) < 0.01 * u[fit].max()
 

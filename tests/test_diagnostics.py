@@ -139,10 +139,11 @@ def transport(dry_bed):
 
 def test_transport_profiles_balance_the_weight(transport):
     """P_zz(z) = −∫_z^∞ ρ_p φ ⟨a_z⟩ dz' (a = non-contact accelerations) within 0.5 % of the bed
-    pressure at every height above the glued layer, and within 3 % of max(P_zz(z), P_zz(z_r)) in
-    the transport layer, from z_r − 1 d up (P_zz(z_r) ≈ M g̃ ≈ 0.17; measured 1.3 %); the horizontal balance there within 5 % of τ (measured 3.3 %:
-    15 time units of a still-developing flow, the slow test holds the steady run); and the
-    Bagnold interface sits in the transport layer with P_zz(z_r) ≈ M g̃."""
+    pressure at every height above the glued layer, and within 3 % of max(P_zz(z), P_zz(z_r)) in the
+    transport layer, from z_r − 1 d up (P_zz(z_r) ≈ M g̃ ≈ 0.17; measured 1.3 %); the horizontal
+    balance there within 5 % of τ (measured 3.3 %: 15 time units of a still-developing flow, the
+    slow test holds the steady run); and the Bagnold interface sits in the transport layer with
+    P_zz(z_r) ≈ M g̃."""
     scene, sol = transport
     prof, bag = sol.profiles, js.bagnold(sol.profiles, scene)
     z, phi, h = (np.asarray(a) for a in (prof.z, prof.phi, prof.dz))
@@ -236,8 +237,8 @@ def test_gradients_match_finite_differences(transport):
     assert all(bool(jnp.all(jnp.isfinite(j))) for j in jac)
     for arg, j in enumerate(jac):
         step = 1e-6 * max(1.0, abs(float(args[arg])))
-        plus = list(args); plus[arg] = args[arg] + step
-        minus = list(args); minus[arg] = args[arg] - step
+        plus, minus = list(args), list(args)
+        plus[arg], minus[arg] = args[arg] + step, args[arg] - step
         fd = (diagnostics(*plus) - diagnostics(*minus)) / (2 * step)
         np.testing.assert_allclose(j, fd, rtol=1e-4, atol=1e-9)
     assert float(jnp.abs(jac[0][0])) > 0  # the direction moves M: the test compares something

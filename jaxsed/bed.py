@@ -56,7 +56,7 @@ def _as_1d(name: str, value, n: int | None, default: float | None = None) -> np.
 
 
 def init_particles(scene: Scene, numerics: Numerics | None = None, x=None, z=None, vx=None,
-                   vz=None, omega=None, diameter=None, fixed=None, seed: int = 0,
+                   vz=None, omega=None, diameter=None, fixed=None,
                    fluid_surface: float | str | None = "auto",
                    grid_diameter: float | None = None) -> SimState:
     """A `SimState` from explicit particles (any count, zero included; no bed is built).
@@ -109,7 +109,7 @@ def init_particles(scene: Scene, numerics: Numerics | None = None, x=None, z=Non
     contacts = new_contacts(particles, grid.cell_height, numerics.skin,
                             numerics.capacity_safety, kernel=native.resolve(numerics.kernel))
     state = SimState(particles=particles, contacts=contacts, fluid=None,
-                     t=jnp.zeros((), jnp.float64), key=jax.random.key(seed),
+                     t=jnp.zeros((), jnp.float64),
                      error=jnp.zeros((), jnp.int32), error_particle=jnp.full((), -1, jnp.int32),
                      error_time=jnp.full((), jnp.nan, jnp.float64),
                      max_overlap=jnp.zeros((), dtype), bottom_impulse=jnp.zeros((), jnp.float64))
@@ -292,7 +292,7 @@ def _deposit(scene, numerics, seed, max_settle_time, settle_friction, grid_diame
         scene.replace(fluid=False), numerics, x=np.concatenate([xg, xm]),
         z=np.concatenate([0.5 * dg, zm]),
         diameter=np.concatenate([dg, dm]),
-        fixed=np.concatenate([np.ones(xg.size, bool), np.zeros(n_mobile, bool)]), seed=seed,
+        fixed=np.concatenate([np.ones(xg.size, bool), np.zeros(n_mobile, bool)]),
         grid_diameter=grid_diameter)
     # the loose lattice has few neighbours: size the table for the packing it becomes instead of
     # growing it (and recompiling) on the way

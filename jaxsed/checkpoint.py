@@ -20,7 +20,6 @@ import pickle
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
@@ -31,7 +30,8 @@ from .state import SimState
 __all__ = ["Checkpoint", "save_checkpoint", "load_checkpoint", "read_checkpoint", "Manager",
            "CheckpointMismatch", "field_values"]
 
-FORMAT = 1
+FORMAT = 2
+"""Checkpoint layout version (2 since SimState lost its unused PRNG key, 2026-12-18)."""
 
 
 class CheckpointMismatch(ValueError):
@@ -59,18 +59,6 @@ def field_values(module) -> dict:
     return {name: plain(getattr(module, name)) for name in module.__dataclass_fields__}
 
 
-def _storable(tree):
-    """Typed PRNG keys as their raw uint32 data (orbax stores plain arrays)."""
-    def plain(x):
-        if not jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
-            return x
-        if isinstance(x, jax.ShapeDtypeStruct):
-            return jax.eval_shape(jax.random.key_data, x)
-        return jax.random.key_data(x)
-
-    return jax.tree.map(plain, tree)
-
-
 def _items(state: SimState, scene: Scene, numerics: Numerics, sums, extra):
     # saved from one device, so that a run split over devices restores under any device count
     tree = on_one_device({"state": state, "sums": sums})
@@ -78,7 +66,7 @@ def _items(state: SimState, scene: Scene, numerics: Numerics, sums, extra):
     meta = dict(format=FORMAT, scene=field_values(scene), numerics=field_values(numerics),
                 t=float(state.t), particles=int(state.particles.count), extra=extra or {},
                 skeleton=base64.b64encode(pickle.dumps(abstract)).decode("ascii"))
-    return ocp.args.Composite(arrays=ocp.args.StandardSave(_storable(tree)),
+    return ocp.args.Composite(arrays=ocp.args.StandardSave(tree),
                               meta=ocp.args.JsonSave(meta))
 
 
@@ -86,9 +74,7 @@ def _restore(meta: dict, read_arrays) -> Checkpoint:
     if meta.get("format") != FORMAT:
         raise CheckpointMismatch(f"checkpoint format {meta.get('format')!r} is not {FORMAT}")
     abstract = pickle.loads(base64.b64decode(meta["skeleton"]))
-    arrays = read_arrays(_storable(abstract))
-    tree = jax.tree.map(lambda target, x: jax.random.wrap_key_data(x) if jnp.issubdtype(
-        target.dtype, jax.dtypes.prng_key) else x, abstract, arrays)
+    tree = read_arrays(abstract)
     scene = dict(meta["scene"])
     if scene.get("scales") is not None:
         scene["scales"] = PhysicalScales(**scene["scales"])

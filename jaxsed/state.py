@@ -158,8 +158,6 @@ class SimState(eqx.Module):
     """Fluid column (None for a dry scene)."""
     t: jax.Array
     """float64 simulated time in sqrt(d/g̃)."""
-    key: jax.Array
-    """PRNG key carried with the state (for stochastic forcing)."""
     error: jax.Array
     """int32 OR of ErrorCode bits; 0 = healthy. The integration stops at the first error."""
     error_particle: jax.Array

@@ -11,8 +11,7 @@ from jaxsed.step import time_step
 
 
 def _leaves(tree):
-    return [np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
-                       else x) for x in jax.tree.leaves(tree)]
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
 
 
 def _names(tree):

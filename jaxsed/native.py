@@ -37,7 +37,8 @@ import jaxlib
 import numpy as np
 
 __all__ = ["CONTACT_SLOTS", "FLUID_FORCES", "GRID_FIELDS", "DRAG_FIELDS", "NEIGHBOR_TABLE",
-           "STEP_END", "MAX_FIELDS", "build", "load", "unavailable_reason", "resolve", "cell_lookup"]
+           "STEP_END", "MAX_FIELDS", "build", "load", "unavailable_reason", "resolve",
+           "cell_lookup"]
 
 SOURCE_DIR = Path(__file__).with_name("native")
 SOURCES = ("contact_slots.cc", "fluid_forces.cc", "grid_fields.cc", "neighbor_table.cc",
@@ -78,8 +79,8 @@ reorder the sums and drop the NaN checks); -fopenmp-simd honours `#pragma omp si
 reductions of native/step_end.cc) without OpenMP's runtime."""
 GCC_FLAGS = ("-mtune-ctrl=^use_gather_2parts,^use_gather_4parts,^use_gather",)
 """GCC only: load a vector of partners element by element instead of with AVX2 gather
-instructions, which are slow on the Xeons we run on (contact slots, 15 004 grains, float32, one
-thread: 1.27–1.44 ms with gathers, 0.69–0.72 ms without; benchmarks/RESULTS.md)."""
+instructions, which are slow on many x86 cores (the contact slots took about twice as long with
+gathers: benchmarks/RESULTS.md, "Native kernels")."""
 
 
 def _compiler() -> str | None:

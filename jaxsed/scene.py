@@ -24,12 +24,9 @@ NUMERICS_PRESETS: dict[str, dict] = {
     "default": dict(),
     "accurate": dict(dt_fraction=100.0, stiffness=20000.0, fluid_every=10),
 }
-"""Named speed/accuracy trades of `Numerics.preset`: the fields each sets. Measured
-(benchmarks/RESULTS.md, "Speed and accuracy"; turbulent bedload, L = 100 d, 2 cores, against a
-float64 Δt = t_c/100, k_n = 2e4, fluid-every-step reference, 3 seeds): "fast" 0.40 s per
-time unit, μ_b −11 ± 7 %, Q +2 ± 10 %, M +29 ± 17 % (unpaired; its Δt = t_c/20 alone, paired:
-Q +4 ± 3 %, M +14 ± 6 %); "default" 0.74 s, μ_b −7 ± 6 %, Q +7 ± 10 %, M +30 ± 17 % (mostly
-k_n = 5000 against 2e4); "accurate" 4.5 s, within the noise of 3 seeds."""
+"""Named speed/accuracy trades of `Numerics.preset`: the fields each sets. What each costs and
+how far its μ_b, Q and M lie from a float64, Δt = t_c/100, k_n = 2e4 reference is measured in
+benchmarks/RESULTS.md, "Speed and accuracy"."""
 
 
 def _concrete(value: Any) -> bool:
@@ -248,7 +245,7 @@ class Numerics(eqx.Module):
     """Time step in sqrt(d/g̃); None = t_c,min / dt_fraction (smallest pair's contact time)."""
     dt_fraction: float = eqx.field(static=True, default=50.0)
     """Steps per contact time of the smallest pair when dt is None (20 = fast, 50 = default, 100
-    = accurate: bedload Q +4 % / +5 % at 20 / 50 against 100, benchmarks/RESULTS.md)."""
+    = accurate; the error each brings: benchmarks/RESULTS.md, "Speed and accuracy")."""
     stiffness: float = eqx.field(static=True, default=5000.0)
     """Normal contact stiffness k_n in m̄ g̃/d (m̄ = π/6; D12: 5000). Stiffer = smaller overlaps,
     smaller Δt (Δt ∝ k_n^(-1/2))."""
@@ -256,7 +253,7 @@ class Numerics(eqx.Module):
     """Verlet skin in d: larger = fewer neighbour rebuilds but more candidate pairs per step."""
     capacity_safety: float = eqx.field(static=True, default=1.0)
     """Neighbour slots and cell windows are sized as the current maximum times this factor,
-    plus one. Every slot costs ≈ 10 % of a step, and an overflow only costs the re-run of one
+    plus one. Every slot costs time in every step, and an overflow only costs the re-run of one
     chunk (the driver grows the buffers by itself), so the default headroom is small."""
     max_overlap: float = eqx.field(static=True, default=0.35)
     """Overlap (in d) beyond which the run stops with a SimulationError."""
@@ -272,8 +269,8 @@ class Numerics(eqx.Module):
     """Height of the fluid grid's top above the highest grain (d, ≥ 10; MODEL.md 5.4: ≥ 10 d
     above every grain, ≥ 50 d above the bed). Above the grains τ_f = Θ in the steady state, so
     the height does not change it, but the column's spin-up time grows ∝ height (≈ 4 height/u*,
-    measured: ≈ 400 time units for 50 d at Θ = 0.1, s = 2.65; see fluid_inertia). When a grain
-    reaches the top the grid grows by itself."""
+    docs/model-notes.md 12; see fluid_inertia). When a grain reaches the top the grid grows by
+    itself."""
     fluid_inertia: float = eqx.field(static=True, default=1.0)
     """Factor on the fluid's inertia ρ_f ∂u/∂t in the fluid update (1 = the model). The column
     above the grains settles to a new bed roughness in ≈ 4 H/u* (H its height): hundreds of
@@ -281,8 +278,8 @@ class Numerics(eqx.Module):
     spins up and averages with 0.01 by default (docs/model-notes.md 12, 18)."""
     profile_every: int = eqx.field(static=True, default=100)
     """DEM steps between two samples of the time-averaged profiles (MODEL.md 7). A sample costs
-    ≈ 15 steps (coupled bed, 1 270 grains, float32: +60 % run time at 25, benchmarks/RESULTS.md);
-    samples closer than a few contact times (≈ 50 steps each) are strongly correlated anyway."""
+    as much as many DEM steps (benchmarks/RESULTS.md); samples closer than a few contact
+    times (≈ 50 steps each) are strongly correlated anyway."""
     profile_dz: float = eqx.field(static=True, default=0.025)
     """Height (d) of the bins the profiles are accumulated on; `js.profiles(…, dz)` merges them
     into any integer multiple (MODEL.md 7.1 uses 0.05 d)."""
@@ -295,7 +292,7 @@ class Numerics(eqx.Module):
     host devices sharing the cores (`jaxsed.sharding.host_devices`, `jaxsed run --devices`)."""
     kernel: str = eqx.field(static=True, default="auto")
     """Who evaluates the per-grain loops (the contact slots, the fluid's forces): "native" (C++
-    custom calls built on first use with the system's compiler, 1.6–3× faster on CPU;
+    custom calls built on first use with the system's compiler, faster on CPU: RESULTS.md;
     `jaxsed.native`), "xla" (the JAX formulation, any device) or "auto" (native on a CPU where
     it builds, else xla). Same equations; results agree to rounding; derivatives are always
     the XLA formulation's."""

@@ -72,13 +72,12 @@ constexpr int64_t kTile = 64;  // rows that skip their trailing empty slots toge
 
 // Rows [lo, hi) (at most kTile), then their wall contacts; returns the number of touching
 // slots plus 2^32 × the number of wall contacts. Each row runs through its slots with its sums
-// in registers (slots outer and the sums in memory took 9–11 % longer on the Zen 2 host in the
-// quieter of two runs, no longer in the other; benchmarks/RESULTS.md). The rows' loop is
-// `omp simd`, which GCC 12 vectorises for the viscous-friction laws only (the spring laws stay
-// scalar: vectorised with -fno-trapping-math they ran 5–13 % slower on that host). The slots
-// after the last one filled for some row of the tile are skipped (their springs set as the law
-// would: 0, or unchanged for viscous friction): the table is filled from slot 0, so most tiles
-// end in empty slots (≈ 25 % of the tile-slots of a bed). The spring laws, scalar, also skip
+// in registers (slots outer with the sums in memory was no faster: benchmarks/RESULTS.md,
+// "Native kernels"). The rows' loop is `omp simd`, which GCC 12 vectorises for the
+// viscous-friction laws only (the spring laws stay scalar: vectorised with -fno-trapping-math
+// they ran slower). The slots after the last one filled for some row of the tile are skipped
+// (their springs set as the law would: 0, or unchanged for viscous friction): the table is
+// filled from slot 0, so most tiles end in empty slots. The spring laws, scalar, also skip
 // each empty slot and each slot whose grains do not touch: the slot's +0 forces leave the
 // sums, which start at +0 and never become −0, as they were, bit for bit, and its spring is 0.
 // Most slots of a bed are empty or do not touch, and skipping them is what the scalar loop
@@ -150,7 +149,7 @@ int64_t Tile(const Slots<T>& a, int64_t lo, int64_t hi) {
       // 1/dist for every slot, as XLA's 1/(touching ? dist : 1) for the touching ones: a slot
       // that does not touch gets f_n = f_t = +0 and the spring of an open contact whatever its
       // n (the same signs of n, so the same signed zeros); the select was a branch around the
-      // division, mispredicted along the row (−4 to −5 % per contact call on the Zen 2 host).
+      // division, mispredicted along the row (a slower contact call: benchmarks/RESULTS.md).
       // The floor keeps n finite for an empty slot whose clamped partner is the grain itself;
       // only grains at one point, which XLA gives a NaN, differ.
       const T inv_dist = T(1) / std::max(dist, std::numeric_limits<T>::min());

@@ -17,7 +17,7 @@ from .coupling import fluid_profile  # noqa: E402
 from .diagnostics import BagnoldInterface, Profiles, ProfileSums, bagnold, profiles  # noqa: E402
 from .scene import Numerics, Scene  # noqa: E402
 from .simulate import SimulationError, Solution, simulate  # noqa: E402
-from .state import Contacts, ErrorCode, Particles, SimState  # noqa: E402
+from .state import Contacts, ErrorCode, Particles, SimState, describe_error  # noqa: E402
 from .steady import SteadyCriteria, SteadyRun, SteadyVerdict, run_to_steady  # noqa: E402
 from .batch import SweepResult, sweep  # noqa: E402
 from .threshold import ThresholdFit, threshold  # noqa: E402
@@ -39,6 +39,6 @@ def __getattr__(name):
 __all__ = ["Scene", "Numerics", "presets", "plot", "campaign", "init", "init_particles", "simulate",
            "Solution", "SimulationError", "SimState", "fluid_profile", "profiles", "bagnold",
            "Profiles", "ProfileSums", "BagnoldInterface", "save_checkpoint", "load_checkpoint",
-           "Particles", "Contacts", "ErrorCode", "sweep", "SweepResult", "threshold",
-           "ThresholdFit", "sensitivity", "Sensitivity", "run_to_steady", "SteadyCriteria",
-           "SteadyRun", "SteadyVerdict"]
+           "Particles", "Contacts", "ErrorCode", "describe_error", "sweep", "SweepResult",
+           "threshold", "ThresholdFit", "sensitivity", "Sensitivity", "run_to_steady",
+           "SteadyCriteria", "SteadyRun", "SteadyVerdict"]

@@ -44,7 +44,7 @@ from .diagnostics import (BagnoldInterface, accumulate, bagnold, check_interface
                           profiles)
 from .fields import grid_fields
 from .scene import Numerics, Scene
-from .state import SimState, describe_error
+from .state import SimState, SimulationError
 from .step import (_fluid_due, _rebuild, _update_fluid, make_constants, scene_arrays, step,
                    time_step)
 from .neighbors import needs_rebuild
@@ -108,7 +108,8 @@ def _with(scene_arr: Scene, params: dict) -> Scene:
 
 def _objective(params: dict, scene_arr: Scene, numerics: Numerics, state: SimState, dt,
                n_steps: int, sums, of: str, interface: str):
-    """(the `of` field of the Bagnold interface over the horizon, the final error code)."""
+    """(the `of` field of the Bagnold interface over the horizon, (the final error code, its
+    particle, its time))."""
     scene = _with(scene_arr, params)
     if "theta" in params and state.fluid is not None:
         # Θ acts at the top of the column and would reach the bed only after the column's
@@ -120,8 +121,10 @@ def _objective(params: dict, scene_arr: Scene, numerics: Numerics, state: SimSta
     bag = bagnold(prof, scene, interface=interface)
     if of == "M":  # centre-binned φ is piecewise constant in the heights: its gradient is 0
         above = jnp.clip(prof.z + 0.5 * prof.dz - bag.z_r, 0.0, prof.dz)
-        return jnp.sum(volume / jnp.maximum(acc.n_samples, 1.0) * above), final.error
-    return getattr(bag, of), final.error
+        value = jnp.sum(volume / jnp.maximum(acc.n_samples, 1.0) * above)
+    else:
+        value = getattr(bag, of)
+    return value, (final.error, final.error_particle, final.error_time)
 
 
 _grad = eqx.filter_jit(jax.value_and_grad(_objective, has_aux=True))
@@ -146,7 +149,7 @@ def diagnostic_and_gradient(scene: Scene, numerics: Numerics, state: SimState, h
                             wrt=("theta",), of: str = "Q", interface: str = "centroid"):
     """(value, {name: d value/d name}) of the `of` field of the Bagnold interface (z_r placed
     by `interface`, see `sensitivity`) of the profiles sampled over `horizon` from `state`, one
-    trajectory. Raises RuntimeError when the trajectory goes unstable within the horizon."""
+    trajectory. Raises SimulationError when the trajectory goes unstable within the horizon."""
     wrt, numerics = _check_wrt(wrt), Numerics() if numerics is None else numerics
     _check_of(of)
     check_interface(interface, "sensitivity")
@@ -180,9 +183,11 @@ def _evaluate(scene, numerics, states, horizon, wrt, of, gradient, deltas=None,
                 grads[n].append(float(g[n]))
         else:
             value, error = _value(*args)
-        if int(error):
-            raise RuntimeError(f"sensitivity: the run went unstable within the horizon "
-                               f"{horizon:g}: {describe_error(int(error))}")
+        code, particle, when = jax.device_get(error)
+        if int(code):
+            raise SimulationError(int(code), int(particle), float(when),
+                                  f" (sensitivity over the horizon {horizon:g}: its rollout has "
+                                  "fixed buffers and repairs nothing)")
         values.append(float(value))
     return np.asarray(values), {n: np.asarray(v) for n, v in grads.items()}, n_steps
 

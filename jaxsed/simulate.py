@@ -27,7 +27,7 @@ from .coupling import extend_column
 from .diagnostics import Profiles, ProfileSums, accumulate, new_sums, profiles
 from .neighbors import new_contacts, required_capacity
 from .scene import Numerics, Scene
-from .state import ErrorCode, SimState, describe_error
+from .state import ErrorCode, SimState, SimulationError, describe_error
 from .step import kinetic_energy, make_constants, run_steps, scene_arrays, time_step
 
 __all__ = ["simulate", "Solution", "SimulationError", "TransportWatch", "run_chunk", "chunk",
@@ -46,21 +46,6 @@ DEAD_Q = 1e-3
 """|Q| (ρ_p d √(g̃ d)) below which transport counts as stopped (with DEAD_KINETIC_ENERGY)."""
 
 
-class SimulationError(RuntimeError):
-    """A run went unstable. Attributes: `code` (ErrorCode bits), `particle`, `time`."""
-
-    def __init__(self, code: int, particle: int, time: float, detail: str = ""):
-        self.code, self.particle, self.time = code, particle, time
-        super().__init__(f"simulation stopped at t = {time:.6g} (particle {particle}): "
-                         f"{describe_error(code)}{detail}")
-
-    @classmethod
-    def from_state(cls, state: SimState, detail: str = "") -> "SimulationError":
-        code, particle, when = jax.device_get((state.error, state.error_particle,
-                                               state.error_time))
-        return cls(int(code), int(particle), float(when), detail)
-
-
 @dataclasses.dataclass
 class Solution:
     """What `simulate` returns."""
@@ -74,8 +59,8 @@ class Solution:
     per unit bed area; 0 without fluid), bottom_stress (the bottom impulse's rate per bed length
     over the interval since the previous sample, in ρ_p g̃ d: Θ in a steady state) and dead
     (1 from the time transport died on, see `died_at`)."""
-    status: int
-    """ErrorCode bits of the final state; 0 = completed."""
+    status: ErrorCode
+    """ErrorCode bits of the final state; 0 = completed (`message` spells them out)."""
     n_steps: int
     dt: float
     wall_time: float
@@ -91,6 +76,11 @@ class Solution:
     sums: ProfileSums | None = None
     """The raw float64 sums behind `profiles` (`js.profiles(sums, scene, dz)` re-bins them; pass
     them to `simulate(…, sums=)` to extend the average)."""
+
+    @property
+    def message(self) -> str:
+        """What `status` means, in words ("no error" for a completed run)."""
+        return describe_error(self.status)
 
 
 def chunk(scene: Scene, numerics: Numerics, state: SimState, n_steps, dt,
@@ -331,7 +321,7 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
             prof = profiles(sums, scene_arr, 0.05)
         except ValueError:
             prof = profiles(sums, scene_arr, None)
-    return Solution(state=state, samples=stacked, status=code, n_steps=done, dt=dt,
+    return Solution(state=state, samples=stacked, status=ErrorCode(code), n_steps=done, dt=dt,
                     wall_time=wall, particle_steps_per_second=p.count * done / max(wall, 1e-12),
                     died_at=died_at, profiles=prof, sums=sums)
 

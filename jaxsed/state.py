@@ -8,17 +8,22 @@ spacing of 1.2e-4 d, ≈ 10 % of a typical overlap — ../shared/PERF.md).
 
 from __future__ import annotations
 
+import enum
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from .fluid import FluidGrid
 
-__all__ = ["Particles", "Contacts", "FluidColumn", "SimState", "ErrorCode", "describe_error"]
+__all__ = ["Particles", "Contacts", "FluidColumn", "SimState", "ErrorCode", "describe_error",
+           "SimulationError"]
 
 
-class ErrorCode:
-    """Bits of `SimState.error` (OR-combined; 0 = healthy)."""
+class ErrorCode(enum.IntFlag):
+    """Bits of `SimState.error` and `Solution.status` (OR-combined; 0 = healthy). An `IntFlag`:
+    members combine with `|`, test with `&`, and compare equal to the plain ints stored in the
+    state's int32 arrays; `describe_error` spells a combination out."""
 
     NEIGHBOR_OVERFLOW = 1
     """A particle has more neighbours than the slots of the neighbour table."""
@@ -42,25 +47,43 @@ class ErrorCode:
 
 
 _ERROR_TEXT = {
-    ErrorCode.NEIGHBOR_OVERFLOW: "neighbour table overflow (grown and retried automatically)",
-    ErrorCode.WINDOW_OVERFLOW: "cell window overflow (grown and retried automatically)",
+    ErrorCode.NEIGHBOR_OVERFLOW: ("neighbour table overflow (`simulate` and `sweep` grow it and "
+                                  "retry; elsewhere raise Numerics.capacity_safety)"),
+    ErrorCode.WINDOW_OVERFLOW: ("cell window overflow (`simulate` and `sweep` grow it and retry; "
+                                "elsewhere raise Numerics.capacity_safety)"),
     ErrorCode.NON_FINITE: ("non-finite position or velocity: the step is too large for the "
                            "forces; reduce Numerics.dt / raise Numerics.dt_fraction"),
     ErrorCode.OVERLAP: ("overlap beyond Numerics.max_overlap: contacts too soft for the impact "
                         "speeds; raise Numerics.stiffness (and the step shrinks with it)"),
     ErrorCode.BELOW_WALL: ("a particle passed through the bottom wall: impacts too violent for "
                            "the stiffness or the step; raise Numerics.stiffness or dt_fraction"),
-    ErrorCode.FLUID_TOP: "a particle reached the top of the fluid grid (grown and retried "
-                         "automatically)",
+    ErrorCode.FLUID_TOP: ("a particle reached the top of the fluid grid (`simulate` and `sweep` "
+                          "grow it and retry; elsewhere raise Numerics.fluid_height)"),
     ErrorCode.TRANSPORT_DIED: "transport died: the bed came to rest (not an error; the run "
                               "stopped and the dead span was not averaged)",
 }
 
 
 def describe_error(code: int) -> str:
-    """Human-readable list of the problems encoded in `code`."""
-    parts = [text for bit, text in _ERROR_TEXT.items() if code & bit]
+    """Human-readable list of the problems encoded in `code` (ErrorCode bits; "no error" for 0)."""
+    parts = [text for bit, text in _ERROR_TEXT.items() if int(code) & bit]
     return "; ".join(parts) if parts else "no error"
+
+
+class SimulationError(RuntimeError):
+    """A run went unstable (`simulate`, `run_to_steady`, `sensitivity`: jaxsed's one exception
+    for it). Attributes: `code` (ErrorCode bits), `particle`, `time`."""
+
+    def __init__(self, code: int, particle: int, time: float, detail: str = ""):
+        self.code, self.particle, self.time = ErrorCode(code), particle, time
+        super().__init__(f"simulation stopped at t = {time:.6g} (particle {particle}): "
+                         f"{describe_error(code)}{detail}")
+
+    @classmethod
+    def from_state(cls, state: SimState, detail: str = "") -> SimulationError:
+        code, particle, when = jax.device_get((state.error, state.error_particle,
+                                               state.error_time))
+        return cls(int(code), int(particle), float(when), detail)
 
 
 class Particles(eqx.Module):

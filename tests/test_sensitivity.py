@@ -67,6 +67,18 @@ def test_the_trusted_horizon_is_the_longest_conclusive_agreement():
         dict(horizon=0.05, agree=True, conclusive=False), False)
 
 
+def test_an_unstable_rollout_raises_the_simulation_error_with_particle_and_time():
+    """The same head-on impact as test_simulate's: `sensitivity`'s rollout stops as `simulate`
+    does, with the same exception type, the culprit and the time, and no promise of a repair."""
+    scene = js.Scene(fluid=False, gravity=False, length=20.0)
+    state = js.init_particles(scene, NUMERICS, x=[5.0, 6.2, 12.0], z=[5.0, 5.0, 5.0],
+                              vx=[40.0, -40.0, 0.0])
+    with pytest.raises(js.SimulationError, match="repairs nothing") as info:
+        _evaluate(scene, NUMERICS, [state], 0.1, ("e",), "Q", gradient=False)
+    assert info.value.code == js.ErrorCode.OVERLAP and info.value.particle in (0, 1)
+    assert 0.0 < info.value.time < 0.1
+
+
 def test_bad_arguments_are_named():
     with pytest.raises(ValueError, match="wrt"):
         js.sensitivity(SCENE, NUMERICS, wrt=("nonsense",), states=[None])

@@ -91,7 +91,9 @@ def test_instability_raises_with_time_particle_and_advice():
         js.simulate(scene, state, 0.1, numerics)
     assert info.value.code & js.ErrorCode.OVERLAP and 0.0 < info.value.time < 0.1
     sol = js.simulate(scene, state, 0.1, numerics, throw=False)
-    assert sol.status & js.ErrorCode.OVERLAP
+    assert isinstance(sol.status, js.ErrorCode) and sol.status & js.ErrorCode.OVERLAP
+    assert sol.message == js.describe_error(sol.status)
+    assert "raise Numerics.stiffness" in sol.message
     assert float(sol.state.t) < 0.1  # stopped where it went wrong
 
 

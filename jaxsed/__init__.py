@@ -3,8 +3,9 @@
 The model of Durán, Andreotti & Claudin (2012) as corrected by Pähtz & Durán (MODEL.md). Units:
 length d, density ρ_p, acceleration g̃ = (1 − 1/s) g.
 
-64-bit types are enabled on import: float64 dynamics and the float64 accumulators of long time
-averages need them. The precision of a run is chosen by `Numerics.dtype`, never globally.
+64-bit types are enabled on import, for the whole process (README: what that costs your own
+code): float64 dynamics and the float64 accumulators of long time averages need them. The
+precision of a run is chosen by `Numerics.dtype`.
 """
 
 import jax

@@ -46,7 +46,8 @@ from .coupling import extend_column
 from .diagnostics import BagnoldInterface, Profiles, ProfileSums, bagnold, new_sums, profiles
 from .fields import bed_surface
 from .fluid import FluidGrid
-from .neighbors import new_contacts, required_capacity
+from .neighbors import new_contacts
+from .repair import grown_buffers, grown_top, run_repaired
 from .scene import Numerics, Scene
 from .simulate import SAMPLE_FIELDS, chunk, run_chunk
 from .state import ErrorCode, SimState, describe_error
@@ -198,25 +199,16 @@ def _grow(scene: Scene, numerics: Numerics, state: SimState, failed: SimState,
     """`state` with the buffers and the fluid grid every member of `failed` needs."""
     b = codes.shape[0]
     members = [member(state, i) for i in range(b)]
-    failed_members = [member(failed, i) for i in range(b)]
+    failed_particles = [member(failed, i).particles for i in range(b)]
     if np.any(codes & ErrorCode.FLUID_TOP):
-        top = max(float(jnp.max(f.particles.z + 0.5 * f.particles.diameter))
-                  for f in failed_members) + numerics.fluid_height
+        top = grown_top(failed_particles, numerics.fluid_height)
         members = [eqx.tree_at(lambda q: q.fluid, m, extend_column(
             m.fluid, top, float(scene.theta[i]), float(scene.nu[i]), float(scene.rho_f[i]),
             scene.turbulence)) for i, m in enumerate(members)]
         log.info("jaxsed sweep: fluid grid grown to top %.4g; chunk re-run", top)
-    window, capacity = members[0].contacts.window, members[0].contacts.capacity
+    window, capacity = grown_buffers(members[0].contacts, codes, failed_particles,
+                                     native.resolve(numerics.kernel))
     if np.any(codes & (ErrorCode.NEIGHBOR_OVERFLOW | ErrorCode.WINDOW_OVERFLOW)):
-        c = members[0].contacts
-        kernel = native.resolve(numerics.kernel)
-        need = [required_capacity(f.particles, c.cell_height, c.skin, kernel)
-                for f in failed_members]
-        grow_window = np.any(codes & ErrorCode.WINDOW_OVERFLOW)
-        grow_slots = np.any(codes & ErrorCode.NEIGHBOR_OVERFLOW)
-        window = max(math.ceil(max(w for w, _ in need) * 1.5), window + 1) if grow_window \
-            else window
-        capacity = max(max(k for _, k in need) + 2, capacity + 1) if grow_slots else capacity
         log.info("jaxsed sweep: neighbour buffers grown to (window %d, slots %d); chunk re-run",
                  window, capacity)
     return _stack(_equal_shapes(members, numerics, (window, capacity)))
@@ -235,21 +227,18 @@ def _member_chunks(scene_b, numerics, state, n, dt, damping, sums, sampling):
 
 def run_batch(scene_b: Scene, numerics: Numerics, state: SimState, n: int, dt: float,
               sums: ProfileSums, sampling: bool, sharding=None, vectorize: bool = True):
-    """One chunk of the batch with overflow repair: (state, sample, sums, codes [B]).
-    `vectorize` False runs the members one after the other instead of as one vmapped program."""
-    run = _batch_chunk if vectorize else _member_chunks
-    while True:
-        new_state, sample, new_sums_ = run(
-            scene_b, numerics, _shard(state, sharding), jnp.asarray(n, jnp.int32),
-            jnp.asarray(dt, numerics.dtype), None, _shard(sums, sharding), jnp.asarray(sampling))
-        codes = np.asarray(jax.device_get(new_state.error))
-        repairable = (codes & ErrorCode.CAPACITY).astype(bool) & ~(
-            codes & ~ErrorCode.CAPACITY).astype(bool)
-        if repairable.any():
-            state = _grow(scene_b, numerics, state, new_state,
-                          np.where(repairable, codes, 0))
-            continue
-        return new_state, sample, new_sums_, codes
+    """One chunk of the batch with overflow repair (`jaxsed.repair`): (state, sample, sums,
+    codes [B]). `vectorize` False runs the members one after the other instead of as one
+    vmapped program."""
+    chunk_of = _batch_chunk if vectorize else _member_chunks
+
+    def run(state):
+        return chunk_of(scene_b, numerics, _shard(state, sharding), jnp.asarray(n, jnp.int32),
+                        jnp.asarray(dt, numerics.dtype), None, _shard(sums, sharding),
+                        jnp.asarray(sampling))
+
+    return run_repaired(run, state, lambda state, failed, codes: _grow(
+        scene_b, numerics, state, failed, codes))
 
 
 def _sharding(devices):

@@ -25,7 +25,8 @@ from . import native, sharding
 from .contacts import contact_forces
 from .coupling import extend_column
 from .diagnostics import Profiles, ProfileSums, accumulate, new_sums, profiles
-from .neighbors import new_contacts, required_capacity
+from .neighbors import new_contacts
+from .repair import grown_buffers, grown_top, run_repaired
 from .scene import Numerics, Scene
 from .state import ErrorCode, SimState, SimulationError, describe_error
 from .step import kinetic_energy, make_constants, run_steps, scene_arrays, time_step
@@ -175,8 +176,7 @@ def _check_state(state: SimState, numerics: Numerics):
 def grow_fluid(scene: Scene, state: SimState, numerics: Numerics, failed: SimState) -> SimState:
     """`state` with a fluid grid reaching `fluid_height` above the highest grain of `failed`
     (where FLUID_TOP was raised); the old cells are kept as they are."""
-    p = failed.particles
-    top = float(jnp.max(p.z + 0.5 * p.diameter)) + numerics.fluid_height
+    top = grown_top([failed.particles], numerics.fluid_height)
     column = extend_column(state.fluid, top, scene.theta, scene.nu, scene.rho_f, scene.turbulence)
     log.info("jaxsed: fluid grid grown from top %.4g (%d cells) to %.4g (%d cells); chunk re-run",
              state.fluid.grid.top, state.fluid.grid.n_cells, column.grid.top, column.grid.n_cells)
@@ -186,16 +186,10 @@ def grow_fluid(scene: Scene, state: SimState, numerics: Numerics, failed: SimSta
 def grow_capacity(state: SimState, numerics: Numerics, code: int,
                   failed: SimState | None = None) -> SimState:
     """`state` with neighbour buffers large enough for the configuration `failed` where the
-    overflow `code` was raised (history kept), with one slot and 50 % window to spare."""
+    overflow `code` was raised (history kept), with the margins of `jaxsed.repair`."""
     c = state.contacts
     kernel = native.resolve(numerics.kernel)
-    window, count = c.window, c.capacity
-    if failed is not None:
-        window, count = required_capacity(failed.particles, c.cell_height, c.skin, kernel)
-    at_least = (max(math.ceil(window * 1.5), c.window + 1) if code & ErrorCode.WINDOW_OVERFLOW
-                else c.window,
-                max(count + 2, c.capacity + 1) if code & ErrorCode.NEIGHBOR_OVERFLOW
-                else c.capacity)
+    at_least = grown_buffers(c, code, [] if failed is None else [failed.particles], kernel)
     contacts = new_contacts(state.particles, c.cell_height, c.skin, numerics.capacity_safety,
                             previous=c, at_least=at_least, kernel=kernel)
     log.info("jaxsed: neighbour buffers grown from (window %d, slots %d) to (%d, %d); chunk re-run",
@@ -206,26 +200,27 @@ def grow_capacity(state: SimState, numerics: Numerics, code: int,
 def run_checked(scene_arr: Scene, numerics: Numerics, state: SimState, n: int, dt: float,
                 damping: float | None = None, sums: ProfileSums | None = None,
                 sampling: bool = True):
-    """One chunk with overflow repair; returns (state, sample, sums, error code of the result).
-    A chunk split over devices gets its state replicated on them and hands it back on one
-    device, so that everything outside the chunk sees ordinary arrays."""
-    while True:
+    """One chunk with overflow repair (`jaxsed.repair`); returns (state, sample, sums, error
+    code of the result). A chunk split over devices gets its state replicated on them and hands
+    it back on one device, so that everything outside the chunk sees ordinary arrays."""
+    def run(state):
+        inputs = (state, sums)
         if numerics.devices > 1:
-            state, sums = sharding.on_mesh((state, sums), numerics.devices)
-        new_state, sample, new_sums_ = run_chunk(scene_arr, numerics, state,
-                                                 jnp.asarray(n, jnp.int32),
-                                                 jnp.asarray(dt, numerics.dtype), damping, sums,
-                                                 jnp.asarray(sampling))
-        if numerics.devices > 1:
-            new_state, new_sums_ = sharding.on_one_device((new_state, new_sums_))
-        code = int(jax.device_get(new_state.error))
-        if code & ErrorCode.CAPACITY and not code & ~ErrorCode.CAPACITY:
-            if code & ErrorCode.FLUID_TOP:
-                state = grow_fluid(scene_arr, state, numerics, new_state)
-            if code & (ErrorCode.NEIGHBOR_OVERFLOW | ErrorCode.WINDOW_OVERFLOW):
-                state = grow_capacity(state, numerics, code, failed=new_state)
-            continue
-        return new_state, sample, new_sums_, code
+            inputs = sharding.on_mesh(inputs, numerics.devices)
+        out = run_chunk(scene_arr, numerics, inputs[0], jnp.asarray(n, jnp.int32),
+                        jnp.asarray(dt, numerics.dtype), damping, inputs[1],
+                        jnp.asarray(sampling))
+        return sharding.on_one_device(out) if numerics.devices > 1 else out
+
+    def repair(state, failed, code):
+        code = int(code)
+        if code & ErrorCode.FLUID_TOP:
+            state = grow_fluid(scene_arr, state, numerics, failed)
+        if code & (ErrorCode.NEIGHBOR_OVERFLOW | ErrorCode.WINDOW_OVERFLOW):
+            state = grow_capacity(state, numerics, code, failed=failed)
+        return state
+
+    return run_repaired(run, state, repair)
 
 
 def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics | None = None,

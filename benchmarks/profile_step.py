@@ -98,7 +98,7 @@ def main():
     if args.case == "coupled":
         def update(s):
             k = step_module.make_constants(arr, numerics, s.particles, dt)
-            return step_module._update_fluid(k, s).fluid
+            return step_module.fluid_update(k, s).fluid
         best = best_of(jax.jit(update), 10)
         print(f"{'one fluid update':44s} {best * 1e3:7.3f} ms  = {best / full:.2f} steps")
 

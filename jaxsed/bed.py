@@ -23,7 +23,7 @@ from .fluid import FluidGrid
 from .neighbors import Grid, new_contacts
 from .scene import Numerics, Scene
 from .state import Particles, SimState
-from .step import _update_fluid, accelerations, make_constants, scene_arrays, time_step
+from .step import accelerations, fluid_update, make_constants, scene_arrays, time_step
 
 __all__ = ["init_particles", "init", "settled_bed", "fluid_grid_for", "settle", "tile",
            "glued_row", "with_fluid", "kick", "default_kick_speed", "cast",
@@ -182,7 +182,7 @@ def _fluid_updates(scene: Scene, numerics: Numerics, state: SimState, dt, n: int
     impulse, ax = state.bottom_impulse, state.particles.ax
     # the grains are held: no acceleration for the fluid to pay (Scene.added_mass_reaction)
     state = eqx.tree_at(lambda s: s.particles.ax, state, jnp.zeros_like(ax))
-    state = jax.lax.fori_loop(0, n, lambda _, s: _update_fluid(k, s), state)
+    state = jax.lax.fori_loop(0, n, lambda _, s: fluid_update(k, s), state)
     # nothing is transmitted before t = 0, and the adjustment is not a fluid acceleration
     return eqx.tree_at(lambda s: (s.bottom_impulse, s.fluid.du_dt, s.particles.ax), state,
                        (impulse, jnp.zeros_like(state.fluid.du_dt), ax))

@@ -45,9 +45,7 @@ from .diagnostics import (BagnoldInterface, accumulate, bagnold, check_interface
 from .fields import grid_fields
 from .scene import Numerics, Scene
 from .state import SimState, SimulationError
-from .step import (_fluid_due, _rebuild, _update_fluid, make_constants, scene_arrays, step,
-                   time_step)
-from .neighbors import needs_rebuild
+from .step import maintain, make_constants, scene_arrays, step, time_step
 
 __all__ = ["sensitivity", "Sensitivity", "diagnostic_and_gradient", "rollout"]
 
@@ -65,7 +63,6 @@ def rollout(scene: Scene, numerics: Numerics, state: SimState, dt, n_steps: int,
     samples of φ on the bins of `sums` by sphere–slab overlap — smooth in the heights, unlike
     the centre-binned φ of the sums). Differentiable in reverse mode (no while loops)."""
     k = make_constants(scene, numerics, state.particles, dt)
-    fluid = k.fluid is not None
     every = numerics.profile_every
     segment = segment or max(1, int(math.isqrt(n_steps)))
     n_outer = -(-n_steps // segment)  # the last segment's steps past n_steps do nothing
@@ -79,10 +76,7 @@ def rollout(scene: Scene, numerics: Numerics, state: SimState, dt, n_steps: int,
 
     def advance(carry):
         s, acc, i = carry
-        s = jax.lax.cond(needs_rebuild(s.contacts), lambda q: _rebuild(k, q), lambda q: q, s)
-        if fluid:
-            s = jax.lax.cond(_fluid_due(k, s), lambda q: _update_fluid(k, q), lambda q: q, s)
-        s = step(k, s)
+        s = step(k, maintain(k, s, differentiable=True))
         acc = jax.lax.cond((i + 1) % every == 0, lambda a: sample(a, s), lambda a: a, acc)
         return s, acc, i + 1
 

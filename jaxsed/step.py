@@ -32,7 +32,7 @@ from .scene import Numerics, Scene
 from .state import ErrorCode, FluidColumn, Particles, SimState
 
 __all__ = ["StepConstants", "make_constants", "time_step", "accelerations", "run_steps",
-           "kinetic_energy"]
+           "maintain", "fluid_update", "kinetic_energy"]
 
 
 class StepConstants(eqx.Module):
@@ -349,7 +349,7 @@ def step(k: StepConstants, state: SimState) -> SimState:
     return state
 
 
-def _update_fluid(k: StepConstants, state: SimState) -> SimState:
+def fluid_update(k: StepConstants, state: SimState) -> SimState:
     """One implicit fluid step; the fluid's wall stress joins the bottom impulse for Δt_f."""
     p = state.particles if state.particles.count else None
     column, wall_stress = update_fluid(k.fluid, state.fluid, p, k.mass,
@@ -371,6 +371,23 @@ def _rebuild(k: StepConstants, state: SimState) -> SimState:
     else:
         contacts, error = rebuild(p, state.contacts, kernel=k.contact.kernel)
     return eqx.tree_at(lambda s: (s.contacts, s.error), state, (contacts, state.error | error))
+
+
+def maintain(k: StepConstants, state: SimState, differentiable: bool = False) -> SimState:
+    """What falls due before a step, in this order: the neighbour rebuild (skin exceeded), then
+    the fluid update (every `Numerics.fluid_every` steps, MODEL.md 5.5). Every loop over steps
+    runs it before each step: `run_steps` (one-pass while loops, `_when`) and the checkpointed
+    scan of `js.sensitivity` (`differentiable`: `cond`s, which reverse mode can differentiate)."""
+    when = _cond if differentiable else _when
+    state = when(needs_rebuild(state.contacts), lambda q: _rebuild(k, q), state)
+    if k.fluid is not None:
+        state = when(_fluid_due(k, state), lambda q: fluid_update(k, q), state)
+    return state
+
+
+def _cond(pred, f, state):
+    """`f(state)` if `pred` else `state`, as a `cond` (differentiable in reverse mode)."""
+    return jax.lax.cond(pred, f, lambda q: q, state)
 
 
 def _when(pred, f, state):
@@ -404,12 +421,9 @@ def run_steps(k: StepConstants, state: SimState, n_steps) -> SimState:
         go = healthy(*carry) & ~needs_rebuild(s.contacts)
         return go & ~_fluid_due(k, s) if fluid else go
 
-    def outer(carry):
+    def outer(carry):  # the maintenance, then the steps until some is due again
         s, i = carry
-        s = _when(needs_rebuild(s.contacts), lambda q: _rebuild(k, q), s)
-        if fluid:
-            s = _when(_fluid_due(k, s), lambda q: _update_fluid(k, q), s)
-        return jax.lax.while_loop(stepping, inner, (s, i))
+        return jax.lax.while_loop(stepping, inner, (maintain(k, s), i))
 
     state, _ = jax.lax.while_loop(lambda cr: healthy(*cr), outer, (state, jnp.zeros((), jnp.int32)))
     return state
@@ -425,7 +439,7 @@ def _fluid_only(k: StepConstants, state: SimState, n_steps) -> SimState:
     every, since = k.fluid.every, state.fluid.since_update
     first = jnp.maximum(every - since, 0)  # index of the step preceded by the first update
     count = jnp.where(first < n_steps, 1 + (n_steps - 1 - first) // every, 0)
-    state = jax.lax.fori_loop(0, count, lambda _, s: _update_fluid(k, s), state)
+    state = jax.lax.fori_loop(0, count, lambda _, s: fluid_update(k, s), state)
     last = first + every * (count - 1)
     since = jnp.where(count > 0, n_steps - last, since + n_steps)
     return eqx.tree_at(lambda s: s.fluid.since_update, state, since.astype(jnp.int32))

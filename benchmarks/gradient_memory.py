@@ -19,7 +19,7 @@ import jax.numpy as jnp
 
 import jaxsed as js
 from jaxsed.diagnostics import new_sums
-from jaxsed.sensitivity import _with, rollout
+from jaxsed.gradients import _with, rollout
 from jaxsed.step import scene_arrays, time_step
 
 from throughput import machine  # noqa: E402  (benchmarks/ is the working directory's sibling)

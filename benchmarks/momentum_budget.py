@@ -27,7 +27,7 @@ import jaxsed as js
 from jaxsed.bed import with_fluid
 from jaxsed.coupling import stress_force
 from jaxsed.fields import bed_surface, grid_fields
-from jaxsed.simulate import run_checked
+from jaxsed.driver import run_checked
 from jaxsed.step import scene_arrays, time_step
 
 LENGTH = 40.0

@@ -7,7 +7,7 @@
     python benchmarks/throughput.py --sizes large --kernels native,xla    # the two contact kernels
 
 The large bed is the paper's: L = 1181 d, 12.7 particles per unit length (≈ 15 000 particles),
-built by settling an 1181/11 d bed and tiling it 11 times (jaxsed.bed.tile). The small one has
+built by settling an 1181/11 d bed and tiling it 11 times (js.tile). The small one has
 L = 100 d; SIZES lists the others (1 000 to 60 000 grains, for the growth of cost with N).
 Each bed is "shaken": every mobile grain gets a random kick (v_x ~ N(0, 0.5), v_z ~ U(0, 1)) so
 that contacts open and close and the neighbour table is rebuilt, then runs under gravity.
@@ -48,7 +48,7 @@ from jaxsed.diagnostics import new_sums
 from jaxsed.fields import bed_surface
 from jaxsed.native import resolve
 from jaxsed.sharding import host_devices
-from jaxsed.simulate import run_chunk
+from jaxsed.driver import run_chunk
 from jaxsed.step import scene_arrays, time_step
 
 SIZES = {"1k": (79.0, 1), "small": (100.0, 1), "4k": (315.0, 3), "large": (1181.0, 11),

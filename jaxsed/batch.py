@@ -49,11 +49,11 @@ from .fluid import FluidGrid
 from .neighbors import new_contacts
 from .repair import grown_buffers, grown_top, run_repaired
 from .scene import Numerics, Scene
-from .simulate import SAMPLE_FIELDS, chunk, run_chunk
+from .driver import SAMPLE_FIELDS, chunk, run_chunk
 from .state import ErrorCode, SimState, describe_error
 from .step import scene_arrays, time_step
 
-__all__ = ["sweep", "SweepResult", "batch_states", "member", "run_batch"]
+__all__ = ["sweep", "SweepResult", "batch_states", "member", "run_batch", "equal_shapes"]
 
 log = logging.getLogger("jaxsed")
 
@@ -117,7 +117,7 @@ def _stack(trees):
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
 
 
-def _equal_shapes(states: list[SimState], numerics: Numerics,
+def equal_shapes(states: list[SimState], numerics: Numerics,
                   at_least: tuple[int, int] = (0, 0)) -> list[SimState]:
     """The states with one neighbour-table size (the largest of any)."""
     window = max([at_least[0]] + [s.contacts.window for s in states])
@@ -171,7 +171,7 @@ def batch_states(scenes: Sequence[Scene], numerics: Numerics, seeds: Sequence[in
         out.append(kick(s, fraction=0.05, speed=speed, seed=int(seed)) if speed > 0 else s)
     needed = agree_max([max(s.contacts.window for s in out), max(s.contacts.capacity
                                                                  for s in out)])
-    return _stack(_equal_shapes(out, numerics, (int(needed[0]), int(needed[1]))))
+    return _stack(equal_shapes(out, numerics, (int(needed[0]), int(needed[1]))))
 
 
 def common_bins(scene: Scene, numerics: Numerics, states: Sequence[SimState]) -> FluidGrid:
@@ -211,7 +211,7 @@ def _grow(scene: Scene, numerics: Numerics, state: SimState, failed: SimState,
     if np.any(codes & (ErrorCode.NEIGHBOR_OVERFLOW | ErrorCode.WINDOW_OVERFLOW)):
         log.info("jaxsed sweep: neighbour buffers grown to (window %d, slots %d); chunk re-run",
                  window, capacity)
-    return _stack(_equal_shapes(members, numerics, (window, capacity)))
+    return _stack(equal_shapes(members, numerics, (window, capacity)))
 
 
 def _shard(tree, sharding):

@@ -315,7 +315,7 @@ def settle(scene: Scene, numerics: Numerics, state: SimState, max_time: float = 
     Raises RuntimeError if it is still above after `max_time`. `friction` replaces the scene's
     μ_c while settling (None: keep it).
     """
-    from .simulate import SimulationError, run_checked
+    from .driver import SimulationError, run_checked
 
     dt = time_step(scene, numerics, float(jnp.min(state.particles.diameter)))
     n = max(1, int(round(0.5 / dt)))

@@ -51,7 +51,7 @@ from .presets import get as preset_scene
 from .presets import numerics_for
 from .scene import Numerics, Scene
 from .steady import SteadyCriteria, batch_stderr, load_progress, run_to_steady, save_progress
-from .threshold import threshold
+from .transport_threshold import threshold
 
 __all__ = ["Spec", "Point", "load_spec", "points", "run_point", "run_campaign", "collect",
            "CampaignError", "RUN_KEYS"]

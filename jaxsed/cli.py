@@ -703,7 +703,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     if args.command == "campaign":
         return _campaign(args)
-    from jaxsed.simulate import SimulationError
+    from jaxsed.driver import SimulationError
 
     try:
         return _sweep(args) if args.command == "sweep" else _run(args)

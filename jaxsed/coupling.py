@@ -35,7 +35,7 @@ from .fluid import (KAPPA, FluidGrid, drag_factor, implicit_step, mixing_length,
 from .state import FluidColumn, Particles
 
 __all__ = ["FluidForcing", "fluid_forces", "update_fluid", "new_column", "extend_column",
-           "fluid_profile"]
+           "fluid_profile", "velocity_at"]
 
 EPS_SPEED = 1e-12
 """ε of |u_r| = sqrt(u_r² + ε²): keeps the gradient of the drag finite at u_r = 0 (MODEL.md 4.3)."""
@@ -93,6 +93,12 @@ def _segments(grid: FluidGrid, z):
 def _interpolate(grid: FluidGrid, values, lower, weight):
     nodes = _node_values(grid, values)
     return nodes[lower] + weight * (nodes[lower + 1] - nodes[lower])
+
+
+def velocity_at(column: FluidColumn, z):
+    """u_x at heights z, linearly interpolated as the grains feel it (wall, centres, top)."""
+    _, lower, weight = _segments(column.grid, z)
+    return _interpolate(column.grid, column.u, lower, weight)
 
 
 def _slip_and_drag(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter):

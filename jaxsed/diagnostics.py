@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .contacts import pair_forces
-from .coupling import _interpolate, _segments
+from .coupling import velocity_at
 from .fields import bed_surface
 from .fluid import FluidGrid
 from .scene import Numerics, Scene
@@ -215,8 +215,7 @@ def _fluid_integrals(bins: FluidGrid, faces, state: SimState):
     sub = (np.arange(4) + 0.5) / 4.0
     z = faces[:-1, None] + jnp.diff(faces)[:, None] * jnp.asarray(sub)[None, :]
     z = jnp.minimum(z, grid.top).astype(column.u.dtype)
-    _, lower, weight = _segments(grid, z.reshape(-1))
-    u = _interpolate(grid, column.u, lower, weight).reshape(z.shape)
+    u = velocity_at(column, z.reshape(-1)).reshape(z.shape)
     grid_faces = jnp.asarray(grid.faces, column.tau.dtype)
     tau = jnp.interp(z.reshape(-1), grid_faces, column.tau).reshape(z.shape)
     width = jnp.diff(faces)

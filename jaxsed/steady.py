@@ -36,7 +36,7 @@ import numpy as np
 
 from .diagnostics import BagnoldInterface, ProfileSums, bagnold, profiles
 from .scene import Numerics, Scene
-from .simulate import Solution, TransportWatch, simulate
+from .driver import Solution, TransportWatch, simulate
 from .state import SimState
 
 __all__ = ["SteadyCriteria", "SteadyVerdict", "SteadyRun", "SteadyProgress", "run_to_steady",

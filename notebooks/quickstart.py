@@ -77,7 +77,7 @@ fig
 # %%
 folder = Path(tempfile.mkdtemp()) / "checkpoint"
 js.save_checkpoint(folder, sol.state, scene, numerics, sums=sol.sums)
-restored = js.checkpoint.read_checkpoint(folder, scene, numerics)
+restored = js.read_checkpoint(folder, scene, numerics)
 more = js.simulate(scene, restored.state, DURATION / 4, numerics, sums=restored.sums)
 print(f"continued to t = {float(more.state.t):.2f}; the average now has "
       f"{int(more.sums.n_samples)} samples (was {int(sol.sums.n_samples)})")

@@ -5,7 +5,7 @@ import pytest
 
 import jaxsed as js
 from jaxsed.neighbors import build_table, needs_rebuild, new_contacts
-from jaxsed.simulate import grow_capacity
+from jaxsed.driver import grow_capacity
 from jaxsed.state import ErrorCode
 
 

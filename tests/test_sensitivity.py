@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import jaxsed as js
-from jaxsed.sensitivity import _evaluate, diagnostic_and_gradient
+from jaxsed.gradients import _evaluate, diagnostic_and_gradient
 
 SCENE = js.presets.get("turbulent-bedload", length=10.0, theta=0.3)
 NUMERICS = js.Numerics(dtype="float64", profile_every=10)
@@ -38,7 +38,7 @@ def test_seeds_share_one_program_and_the_horizon_is_checked():
     """js.sensitivity end to end: the seeds' states share their shapes, so one gradient
     program serves every seed, and one value program both finite differences; the short
     horizon agrees."""
-    from jaxsed.sensitivity import _grad, _value
+    from jaxsed.gradients import _grad, _value
 
     _grad._cached.clear_cache()
     _value._cached.clear_cache()
@@ -54,7 +54,7 @@ def test_seeds_share_one_program_and_the_horizon_is_checked():
 def test_the_trusted_horizon_is_the_longest_conclusive_agreement():
     """Agreement inside the noise (|FD| ≤ 2 σ) is no evidence: such horizons are skipped, the
     first disagreement ends the search, and no conclusive horizon means untrusted."""
-    from jaxsed.sensitivity import trusted_row
+    from jaxsed.gradients import trusted_row
 
     def row(h, agree, conclusive):
         return dict(horizon=h, agree=agree, conclusive=conclusive)
@@ -96,8 +96,8 @@ def test_the_differentiable_rollout_is_the_trajectory_simulate_computes(moving_b
     import jax.numpy as jnp
 
     from jaxsed.diagnostics import new_sums
-    from jaxsed.sensitivity import rollout
-    from jaxsed.simulate import run_chunk
+    from jaxsed.gradients import rollout
+    from jaxsed.driver import run_chunk
     from jaxsed.step import scene_arrays, time_step
 
     arr = scene_arrays(SCENE, NUMERICS.dtype)

@@ -8,7 +8,7 @@ import pytest
 
 import jaxsed as js
 from jaxsed.contact_law import MEAN_MASS
-from jaxsed.simulate import run_chunk
+from jaxsed.driver import run_chunk
 from jaxsed.state import ErrorCode
 from jaxsed.step import scene_arrays, time_step
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxsed as js
-from jaxsed.simulate import DEAD_KINETIC_ENERGY
+from jaxsed.driver import DEAD_KINETIC_ENERGY
 from jaxsed.state import ErrorCode
 from jaxsed.steady import (SteadyCriteria, Window, batch_stderr, combine, correlation_time,
                            steady_verdict)

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .batch import _equal_shapes, batch_states, common_bins, member, sweep
+from .batch import equal_shapes, batch_states, common_bins, member, sweep
 from .diagnostics import (BagnoldInterface, accumulate, bagnold, check_interface, new_sums,
                           profiles)
 from .fields import grid_fields
@@ -249,7 +249,7 @@ def sensitivity(scene: Scene, numerics: Numerics | None = None, wrt=("theta",), 
             states = sweep(scene, numerics, seeds=seeds, duration=spinup, save_every=None,
                            progress=False, initial=states, vectorize=False).state
         states = [member(states, i) for i in range(len(seeds))]
-    states = _equal_shapes(list(states), numerics)
+    states = equal_shapes(list(states), numerics)
     table = []
     for h in measured:
         values, grads, n_steps = _evaluate(scene, numerics, states, h, wrt, of, gradient=True,

@@ -267,7 +267,7 @@ def sweep(scene: Scene, numerics: Numerics | None = None, theta=None, e=None,
           progress: bool | None = None, initial: SimState | None = None,
           vectorize: bool | None = None) -> SweepResult:
     """Run every member of theta × e × seeds (None: the scene's value) for `spinup` (light fluid,
-    Numerics.fluid_inertia = 0.01, not averaged) then `duration`, averaging the profiles over
+    `Numerics.light_fluid`, not averaged) then `duration`, averaging the profiles over
     its last `average` (None = all of it), as one vmapped program split over `devices` (None =
     all visible devices). Unstable members are reported in `status`, dead ones in `alive`
     (mean Q of the samples in the last 20 % of the run below `dead_below` ρ_p d sqrt(g̃ d)).
@@ -338,7 +338,7 @@ def sweep(scene: Scene, numerics: Numerics | None = None, theta=None, e=None,
     n_spin = int(round(spinup / dt))
     averaged = n_main if average is None else min(n_main, int(round(average / dt)))
     per_chunk = n_main if save_every is None else max(1, int(round(save_every / dt)))
-    light = numerics.replace(fluid_inertia=0.01) if scene.fluid else numerics
+    light = numerics.light_fluid() if scene.fluid else numerics
     phases = [(light, n_spin, None), (numerics, n_main - averaged, False),
               (numerics, averaged, True)]
     total = (n_spin + n_main) * dt

@@ -20,7 +20,7 @@ from . import native
 from .coupling import new_column
 from .fields import bed_surface
 from .fluid import FluidGrid
-from .neighbors import Grid, new_contacts
+from .neighbors import NeighborColumns, new_contacts
 from .scene import Numerics, Scene
 from .state import Particles, SimState
 from .step import accelerations, fluid_update, make_constants, scene_arrays, time_step
@@ -95,7 +95,7 @@ def init_particles(scene: Scene, numerics: Numerics | None = None, x=None, z=Non
             raise ValueError(f"init_particles: grid_diameter = {grid_diameter!r} is below the "
                              f"largest diameter {max_d!r}")
         max_d = grid_diameter
-    grid = Grid(scene.length, max_d, numerics.skin)
+    grid = NeighborColumns(scene.length, max_d, numerics.skin)
     x = np.mod(x, scene.length)
     cell = np.minimum(np.floor(x / grid.cell_width).astype(np.int32), grid.n_cells - 1)
     dtype = jnp.dtype(numerics.dtype)

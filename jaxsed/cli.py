@@ -454,6 +454,7 @@ def _run_steady(args, js) -> int:
 def _run_fixed(args, js) -> int:
     """--spinup T: the fixed schedule, checkpointed by segments (--resume)."""
     from jaxsed.checkpoint import Manager
+    from jaxsed.scene import LIGHT_FLUID
 
     if args.resume is not None:
         out = Path(args.out if args.resume is True else args.resume)
@@ -467,7 +468,7 @@ def _run_fixed(args, js) -> int:
     args.run_folder = out
     manager = Manager(out / "checkpoints", keep=args.keep)
     progress = False if args.no_progress else None
-    light = numerics.replace(fluid_inertia=0.01)
+    light = numerics.light_fluid()
     pieces = ([("spinup", a, b) for a, b in _segments(schedule["spinup"],
                                                        schedule["checkpoint_every"])]
               + [("main", a, b) for a, b in _segments(schedule["duration"],
@@ -480,7 +481,7 @@ def _run_fixed(args, js) -> int:
             if phase == "spinup":
                 if a == 0.0:
                     print(f"spin-up: {schedule['spinup']:g} time units with the fluid inertia "
-                          f"x 0.01 (fixed: not checked for steadiness)")
+                          f"x {LIGHT_FLUID:g} (fixed: not checked for steadiness)")
                 sol = js.simulate(scene, state, b - a, light, save_every=schedule["save_every"],
                                   progress=progress, average=0)
             else:

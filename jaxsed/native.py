@@ -44,7 +44,7 @@ SOURCE_DIR = Path(__file__).with_name("native")
 SOURCES = ("contact_slots.cc", "fluid_forces.cc", "grid_fields.cc", "neighbor_table.cc",
            "step_end.cc")
 """The kernels' sources, compiled into one library."""
-HEADERS = ("parallel.h", "grid.h")
+HEADERS = ("parallel.h", "fluid_grid.h")
 CONTACT_SLOTS = {"float32": "jaxsed_contact_slots_f32", "float64": "jaxsed_contact_slots_f64"}
 """FFI target name of the contact slot loop for each precision."""
 FLUID_FORCES = {"float32": "jaxsed_fluid_forces_f32", "float64": "jaxsed_fluid_forces_f64"}
@@ -200,7 +200,7 @@ def resolve(choice: str) -> str:
 
 
 def cell_lookup(grid):
-    """(table, attributes) that the kernels' `jaxsed::CellOf` (native/grid.h) reads for
+    """(table, attributes) that the kernels' `jaxsed::CellOf` (native/fluid_grid.h) reads for
     `FluidGrid.cell_of`: the int32 table of cells at resolution dz (a dummy entry on a uniform
     grid) and the call attributes `dz` and `stretched`; the upper faces go with it in the
     precision of the heights looked up."""

@@ -20,14 +20,15 @@ import jax.numpy as jnp
 from . import native
 from .state import Contacts, ErrorCode, Particles
 
-__all__ = ["Grid", "branch", "build_table", "rebuild", "needs_rebuild",
+__all__ = ["NeighborColumns", "branch", "build_table", "rebuild", "needs_rebuild",
            "required_capacity", "new_contacts"]
 
 _KEY_SPACE = 2**31 - 1
 
 
-class Grid:
-    """Geometry of the neighbour grid: `n_cells` columns of `cell_width` (≥ cutoff) along x."""
+class NeighborColumns:
+    """Geometry of the neighbour table's cells: `n_cells` columns of `cell_width` (≥ cutoff)
+    along x (not the fluid's `FluidGrid`)."""
 
     def __init__(self, length: float, max_diameter: float, skin: float):
         cutoff = max_diameter + skin

@@ -14,7 +14,7 @@ from typing import Any
 import equinox as eqx
 import jax
 
-__all__ = ["Scene", "Numerics", "PhysicalScales", "NUMERICS_PRESETS"]
+__all__ = ["Scene", "Numerics", "PhysicalScales", "NUMERICS_PRESETS", "LIGHT_FLUID"]
 
 TANGENTIAL_LAWS = ("spring", "viscous")
 DTYPES = ("float32", "float64")
@@ -349,3 +349,17 @@ class Numerics(eqx.Module):
             raise ValueError(f"Numerics has no field(s) {sorted(unknown)}")
         values.update(changes)
         return Numerics(**values)
+
+    def light_fluid(self, factor: float | None = None) -> "Numerics":
+        """A copy whose fluid inertia is `factor` (default LIGHT_FLUID) times this one's: the
+        spin-up recipe of `run_to_steady`, `sweep` and `jaxsed run --spinup` (the column settles
+        ~1/factor times sooner, docs/model-notes.md 12)."""
+        factor = LIGHT_FLUID if factor is None else factor
+        if not 0 < factor <= 1:
+            raise ValueError(f"light_fluid: factor = {factor!r} is invalid: allowed is 0 < factor "
+                             "<= 1")
+        return self.replace(fluid_inertia=self.fluid_inertia * factor)
+
+
+LIGHT_FLUID = 0.01
+"""Default factor of `Numerics.light_fluid`: the fluid's inertia while spinning up."""

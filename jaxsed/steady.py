@@ -35,7 +35,7 @@ import jax
 import numpy as np
 
 from .diagnostics import BagnoldInterface, ProfileSums, bagnold, profiles
-from .scene import Numerics, Scene
+from .scene import LIGHT_FLUID, Numerics, Scene
 from .driver import Solution, TransportWatch, simulate
 from .state import SimState
 
@@ -348,7 +348,7 @@ class SteadyProgress:
 
 def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = None, *,
                   average: float = 50.0, criteria: SteadyCriteria | None = None,
-                  spinup_inertia: float = 0.01, average_inertia: float = 0.01,
+                  spinup_inertia: float = LIGHT_FLUID, average_inertia: float = LIGHT_FLUID,
                   save_every: float = 0.5,
                   progress: bool | None = None, on_window=None,
                   resume: SteadyProgress | None = None, on_progress=None) -> SteadyRun:
@@ -371,8 +371,7 @@ def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = Non
             raise ValueError(f"{name} = {value!r} is invalid: allowed is 0 < {name} <= 1")
     if not scene.fluid or float(scene.theta) <= 0:
         raise ValueError("run_to_steady: needs a fluid-driven scene (Scene.fluid and theta > 0)")
-    light = numerics.replace(fluid_inertia=numerics.fluid_inertia * spinup_inertia)
-    averaging = numerics.replace(fluid_inertia=numerics.fluid_inertia * average_inertia)
+    light, averaging = numerics.light_fluid(spinup_inertia), numerics.light_fluid(average_inertia)
     p = SteadyProgress(state, [], [], []) if resume is None else resume
     tic = time.perf_counter() - p.wall
     watch = TransportWatch(criteria.dead_after)

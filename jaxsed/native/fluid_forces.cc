@@ -10,7 +10,7 @@
 #include <cmath>
 #include <cstdint>
 
-#include "grid.h"
+#include "fluid_grid.h"
 #include "parallel.h"
 #include "xla/ffi/api/ffi.h"
 

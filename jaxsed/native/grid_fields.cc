@@ -15,7 +15,7 @@
 #include <cstdint>
 #include <vector>
 
-#include "grid.h"
+#include "fluid_grid.h"
 #include "parallel.h"
 #include "xla/ffi/api/ffi.h"
 

@@ -1,7 +1,7 @@
 // The fluid grid's cell look-up and the frozen fluid at a grain, shared by the kernels that
 // read or fill the fluid column.
-#ifndef JAXSED_NATIVE_GRID_H_
-#define JAXSED_NATIVE_GRID_H_
+#ifndef JAXSED_NATIVE_FLUID_GRID_H_
+#define JAXSED_NATIVE_FLUID_GRID_H_
 
 #include <cmath>
 #include <cstdint>
@@ -53,4 +53,4 @@ inline Slip<T> SlipAndDrag(T zn, T vx, T vz, T d, int32_t cell, const T* __restr
 
 }  // namespace jaxsed
 
-#endif  // JAXSED_NATIVE_GRID_H_
+#endif  // JAXSED_NATIVE_FLUID_GRID_H_

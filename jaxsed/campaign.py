@@ -12,6 +12,7 @@ schedule::
     window = 5.0            # SteadyCriteria.window
     windows = 6             # SteadyCriteria.windows
     numerics = {}           # Numerics fields (stiffness: js.presets.impact_stiffness if absent)
+    average_inertia = 0.01  # the fluid's inertia factor while averaging (1 = the model's)
 
     [[condition]]
     preset = "turbulent-bedload"   # optional base scene; any Scene field overrides it
@@ -49,7 +50,7 @@ from .checkpoint import field_values
 from .diagnostics import BagnoldInterface
 from .presets import get as preset_scene
 from .presets import numerics_for
-from .scene import Numerics, Scene
+from .scene import LIGHT_FLUID, Numerics, Scene
 from .steady import SteadyCriteria, batch_stderr, load_progress, run_to_steady, save_progress
 from .transport_threshold import threshold
 
@@ -59,7 +60,8 @@ __all__ = ["Spec", "Point", "load_spec", "points", "run_point", "run_campaign", 
 log = logging.getLogger("jaxsed")
 
 RUN_KEYS = {"length": 200.0, "seeds": 2, "dtype": "float64", "average": 100.0,
-            "max_spinup": 300.0, "window": 5.0, "windows": 6, "numerics": {}, "kick": None}
+            "max_spinup": 300.0, "window": 5.0, "windows": 6, "numerics": {}, "kick": None,
+            "average_inertia": LIGHT_FLUID}
 """The keys of a spec's run block, with their defaults (each may be overridden per condition)."""
 
 PROFILE_FIELDS = ("z", "dz", "phi", "vx", "ux", "P_zz", "P_zx", "Pt_zz", "gamma_dot", "mu",
@@ -82,6 +84,8 @@ class Point:
     average: float
     criteria: SteadyCriteria
     kick: float
+    average_inertia: float = LIGHT_FLUID
+    """The fluid's inertia factor while averaging (`run_to_steady`; 1 = the model's)."""
 
     @property
     def key(self) -> str:
@@ -159,7 +163,8 @@ def points(spec: Spec) -> list[Point]:
                                       max_time=float(run["max_spinup"]))
             for seed in seeds:
                 out.append(Point(label, float(theta), seed, scene, numerics,
-                                 float(run["average"]), criteria, speed))
+                                 float(run["average"]), criteria, speed,
+                                 float(run["average_inertia"])))
     return out
 
 
@@ -224,7 +229,8 @@ def run_point(point: Point, out, progress: bool | None = False, say=print) -> di
             f"M = {window.M:.4g}, bottom stress {window.bottom_stress / point.theta:.3f} theta")
 
     run = run_to_steady(point.scene, state, point.numerics, average=point.average,
-                        criteria=point.criteria, progress=progress, on_window=report,
+                        criteria=point.criteria, average_inertia=point.average_inertia,
+                        progress=progress, on_window=report,
                         resume=resume,
                         on_progress=lambda p: save_progress(work, p, point.scene, point.numerics))
     summary = run.summary()
@@ -233,7 +239,7 @@ def run_point(point: Point, out, progress: bool | None = False, say=print) -> di
         length=float(point.scene.length), scene=field_values(point.scene),
         numerics=field_values(point.numerics),
         schedule=dict(average=point.average, criteria=dataclasses.asdict(point.criteria),
-                      kick=point.kick),
+                      kick=point.kick, average_inertia=point.average_inertia),
         steady=summary["steady"], bagnold=summary["bagnold"],
         bagnold_stderr=summary["bagnold_stderr"], batches=summary["batches"],
         batch_length=summary["batch_length"], batch_values=run.batch_values,

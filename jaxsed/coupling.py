@@ -65,6 +65,8 @@ class FluidForcing(eqx.Module):
     """Who evaluates the forces on the grains: "xla" or "native" (`jaxsed.native`)."""
     added_mass_reaction: bool = eqx.field(static=True, default=False)
     """The fluid pays the added-mass force (Scene.added_mass_reaction; with `added_mass` only)."""
+    archimedes_at_centre: bool = eqx.field(static=True, default=False)
+    """F_A at the grain's centre (Scene.archimedes_at_centre), not over its volume."""
 
 
 def _node_heights(grid: FluidGrid) -> np.ndarray:
@@ -148,10 +150,18 @@ def stress_force(grid: FluidGrid, tau, z, radius):
     return (2.0 * jnp.pi * ((b1 - a1) - z64 * (b0 - a0))).astype(z.dtype)
 
 
+def centre_stress_force(grid: FluidGrid, tau, z, volume):
+    """F_A of (4.2) as MODEL.md writes it: V_n ∂τ_f/∂z at the grain's centre, τ_f linear in
+    each cell between its face values (Scene.archimedes_at_centre)."""
+    slope = jnp.diff(tau) / jnp.diff(jnp.asarray(grid.faces, tau.dtype))
+    return (volume * slope[grid.cell_of(z)]).astype(z.dtype)
+
+
 def _fluid_forces_xla(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter, volume):
     grid = column.grid
     _, lower, weight, slip, c = _slip_and_drag(ff, column, z, vx, vz, diameter)
-    fx = c * slip + stress_force(grid, column.tau, z, 0.5 * diameter)
+    fx = c * slip + (centre_stress_force(grid, column.tau, z, volume) if ff.archimedes_at_centre
+                     else stress_force(grid, column.tau, z, 0.5 * diameter))
     if ff.added_mass is not None:
         fx = fx + ff.added_mass * volume * _interpolate(grid, column.du_dt, lower, weight)
     return fx, -c * vz
@@ -188,8 +198,9 @@ def _fluid_forces_native_jvp(primals, tangents):
 def fluid_forces(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter, volume):
     """(F_x, F_z) of the fluid on each grain at height z moving at (vx, vz): drag, F_A (over
     the grain's volume, `stress_force`) and the fluid-acceleration part of the added-mass
-    force; by XLA or by the native kernel (`FluidForcing.kernel`)."""
-    forces = _fluid_forces_native if ff.kernel == "native" else _fluid_forces_xla
+    force; by XLA or by the native kernel (`FluidForcing.kernel`; XLA for F_A at the centre)."""
+    native_ok = ff.kernel == "native" and not ff.archimedes_at_centre
+    forces = _fluid_forces_native if native_ok else _fluid_forces_xla
     return forces(ff, column, z, vx, vz, diameter, volume)
 
 

@@ -122,6 +122,11 @@ class Scene(eqx.Module):
     they are (the CFD–DEM convention). False (the published model, MODEL.md 5.1): the fluid pays
     the drag and F_A; the entrained fluid C_m ρ_f V_n v_n travels with its grain. Lowers Q by a
     third to a half in turbulent bedload (docs/model-notes.md 21). Only with `added_mass`."""
+    archimedes_at_centre: bool = eqx.field(static=True, default=False)
+    """F_A = V_n ∂τ_f/∂z at the grain's centre (MODEL.md 4.2 as written) instead of over its
+    volume (the default: consistent with the fluid seeing the grains by sphere–slab overlap,
+    docs/model-notes.md 9). The native kernel does the volume integral only: with this switch
+    the fluid's forces on the grains run in XLA."""
     gravity: bool = eqx.field(static=True, default=True)
     """Buoyant weight −m g̃ ẑ (switch off only for unit scenes such as a binary collision)."""
     rotation: bool = eqx.field(static=True, default=True)
@@ -194,7 +199,7 @@ class Scene(eqx.Module):
             raise ValueError(f"Scene.scales = {self.scales!r} is invalid: allowed is None or a "
                              "PhysicalScales (build it with Scene.from_physical)")
         for name in ("fluid", "turbulence", "added_mass", "added_mass_reaction", "gravity",
-                     "rotation", "clamp_normal", "duran_constant_damping"):
+                     "rotation", "clamp_normal", "duran_constant_damping", "archimedes_at_centre"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"Scene.{name} = {getattr(self, name)!r} is invalid: "
                                  "must be a bool")

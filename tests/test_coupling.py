@@ -222,6 +222,28 @@ def test_stress_force_is_the_volume_integral_of_the_stress_gradient(dtype):
     np.testing.assert_allclose(got, volume * 0.003, rtol=1e-7 if dtype == "float64" else 1e-5)
 
 
+def test_archimedes_at_the_centre_is_the_gradient_in_the_centre_cell():
+    """Scene.archimedes_at_centre: F_A = V ∂τ_f/∂z of the cell holding the centre, which for a
+    linear τ_f equals the volume integral and across a kink does not (the bed surface)."""
+    import jax.numpy as jnp
+
+    from jaxsed.coupling import centre_stress_force, stress_force
+    from jaxsed.fluid import FluidGrid
+
+    grid = FluidGrid.covering(0.05, 15.0, 100.0)
+    faces = grid.faces
+    z, radius = jnp.asarray([3.0, 10.02, 60.0]), jnp.asarray([0.5, 0.5, 0.5])
+    volume = 4 / 3 * np.pi * radius**3
+    linear = jnp.asarray(0.003 * faces)
+    np.testing.assert_allclose(centre_stress_force(grid, linear, z, volume),
+                               stress_force(grid, linear, z, radius), rtol=1e-9)
+    kink = jnp.asarray(0.1 * np.clip(faces - 10.0, 0.0, 1.0))  # τ_f rises over 10 … 11 d
+    centre = np.asarray(centre_stress_force(grid, kink, z, volume))
+    np.testing.assert_allclose(centre, [0.0, float(volume[1]) * 0.1, 0.0], atol=1e-12)
+    spread = float(stress_force(grid, kink, z, radius)[1])
+    assert 0.3 * centre[1] < spread < 0.9 * centre[1]  # half the grain lies below the kink
+
+
 def test_momentum_of_grains_and_fluid_balances_the_stress_on_the_bottom(dry_bed):
     """Over a window of transport (turbulent bedload, Θ = 0.1), the horizontal momentum of the
     fluid (∫ ρ_f u dz · L) and of the grains (Σ m v_x) changes at the rate τ L minus the force

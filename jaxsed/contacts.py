@@ -250,15 +250,20 @@ def _contact_forces_native(cp: ContactParams, p: Particles, c: Contacts, radius,
     vector = jax.ShapeDtypeStruct(p.z.shape, dtype)
     shapes = (vector, vector, vector, vector, jax.ShapeDtypeStruct(c.xi.shape, dtype), vector,
               jax.ShapeDtypeStruct((), jnp.int32))
+    inputs = dict(  # in the kernel's argument order (native/contact_slots.cc)
+        cell=p.cell, x_local=p.x_local, z=p.z, vx=p.vx, vz=p.vz, spin=spin,
+        q_cell=q.cell, q_x_local=q.x_local, q_z=q.z, q_vx=q.vx, q_vz=q.vz,
+        q_spin=jnp.zeros_like(q.z) if q.spin is None else q.spin,
+        nbr=c.nbr, reach=c.reach, sqrt_m_red=c.sqrt_m_red, xi=c.xi, scalars=scalars,
+        radius=radius.astype(dtype), fixed=p.fixed, sqrt_k_m_wall=cp.sqrt_k_m_wall.astype(dtype),
+        xi_wall=c.xi_wall)
     # the springs are updated in place (xi, xi_wall → the fifth, sixth results): no copies
+    order = list(inputs)
     call = jax.ffi.ffi_call(name, shapes, vmap_method="sequential",
-                            input_output_aliases={15: 4, 20: 5})
+                            input_output_aliases={order.index("xi"): 4,
+                                                  order.index("xi_wall"): 5})
     fx, fz, torque, overlap, xi, xi_wall, n_contacts = call(
-        p.cell, p.x_local, p.z, p.vx, p.vz, spin,
-        q.cell, q.x_local, q.z, q.vx, q.vz, jnp.zeros_like(q.z) if q.spin is None else q.spin,
-        c.nbr, c.reach, c.sqrt_m_red, c.xi, scalars, radius.astype(dtype), p.fixed,
-        cp.sqrt_k_m_wall.astype(dtype), c.xi_wall,
-        n_cells=np.int64(p.n_cells), rotation=cp.rotation, clamp=cp.clamp_normal,
+        *inputs.values(), n_cells=np.int64(p.n_cells), rotation=cp.rotation, clamp=cp.clamp_normal,
         spring=cp.tangential == "spring", gamma_const=cp.gamma_const is not None)
     return ContactResult(fx=fx, fz=fz, torque=torque, xi=xi, xi_wall=xi_wall, overlap=overlap,
                          n_contacts=n_contacts)

@@ -5,6 +5,7 @@
     python benchmarks/throughput.py --cases batch --members 8     # js.sweep's program vs a loop
     python benchmarks/throughput.py --sizes 1k,4k,large,60k --repeats 2   # cost against N
     python benchmarks/throughput.py --sizes large --kernels native,xla    # the two contact kernels
+    python benchmarks/throughput.py --cases collapse,saltation --sizes 4k,large  # campaign cases
 
 The large bed is the paper's: L = 1181 d, 12.7 particles per unit length (≈ 15 000 particles),
 built by settling an 1181/11 d bed and tiling it 11 times (js.tile). The small one has
@@ -22,6 +23,14 @@ off (fluid_every larger than the chunk: the grains still feel the frozen fluid e
 the cost of the profile sampling (issue 4, every Numerics.profile_every steps) by the same chunk
 with it on. The four chunks run in interleaved rounds and each share is the median of the
 rounds' paired differences, so that the host's drift between minutes does not bias it.
+
+Two cases are the campaign's harder ones (issue 25): "collapse", the grains of a bed on the loose
+lattice `js.init` deposits from, falling into a packing (dry; contacts closing everywhere, many
+rebuilds), timed over the whole fall (COLLAPSE_TIME, whatever `--steps`); and "saltation", turbulent
+saltation (s = 2000, Ga = 5, Θ = SALTATION_THETA, the stiffness of `presets.numerics_for`) after
+SALTATION_SPINUP time units from a kicked bed, with the profile sampling on (every
+Numerics.profile_every steps, as a campaign samples), its cloud's height reported. Every case
+reports its rebuilds per 1 000 steps beside its rate.
 """
 
 from __future__ import annotations
@@ -43,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxsed as js
-from jaxsed.bed import tile, with_fluid
+from jaxsed.bed import default_kick_speed, kick, loose_bed, tile, with_fluid
 from jaxsed.diagnostics import new_sums
 from jaxsed.fields import bed_surface
 from jaxsed.native import resolve
@@ -96,6 +105,81 @@ def coupled_bed(size: str, dtype: str):
     state = with_fluid(scene, numerics, bed, bed_surface(bed, length), relax=True)
     state = js.simulate(scene, state, 2.0, numerics, progress=False).state
     return dry_scene, scene, state, time.perf_counter() - tic
+
+
+SALTATION_THETA = 0.1
+SALTATION_SPINUP = 30.0
+"""Time units of light-fluid spin-up before the saltation case is timed (its cloud forms)."""
+COLLAPSE_TIME = 3.0
+"""Time units the collapse case runs: the loose lattice's top row (≈ 4 d up) lands in ≈ 3."""
+
+
+@functools.cache
+def saltation_bed(size: str, dtype: str):
+    """(scene, numerics, state in saltation after SALTATION_SPINUP, build seconds), once."""
+    length, copies = SIZES[size]
+    scene = js.presets.get("turbulent-saltation", theta=SALTATION_THETA, length=length)
+    numerics = js.presets.numerics_for(scene, js.Numerics(dtype=dtype))
+    tic = time.perf_counter()
+    _, bed = settled_bed(length, copies, numerics)
+    state = with_fluid(scene, numerics, bed, bed_surface(bed, length), relax=True)
+    state = kick(state, fraction=0.05, speed=default_kick_speed(scene), seed=0)
+    state = js.simulate(scene, state, SALTATION_SPINUP, numerics.light_fluid(), average=0,
+                        progress=False).state
+    return scene, numerics, state, time.perf_counter() - tic
+
+
+def measure_case(case: str, size: str, dtype: str, steps: int, repeats: int, devices: int = 1,
+                 kernel: str = "auto") -> dict:
+    """The rate of "collapse" or "saltation" (module docstring): each repeat runs the same
+    chunk from the same start."""
+    length, _ = SIZES[size]
+    if case == "collapse":
+        scene = js.Scene(fluid=False, length=length)
+        numerics = js.Numerics(dtype=dtype, devices=devices, kernel=kernel)
+        tic = time.perf_counter()
+        start = loose_bed(scene, numerics, seed=0)
+        build, sums, extra = time.perf_counter() - tic, None, {}
+    else:
+        scene, numerics, start, build = saltation_bed(size, dtype)
+        numerics = numerics.replace(devices=devices, kernel=kernel)
+        sums = new_sums(scene, numerics, start)
+        p = start.particles
+        height = np.asarray(p.z)[~np.asarray(p.fixed)] - bed_surface(start, length)
+        extra = dict(theta=SALTATION_THETA, spinup=SALTATION_SPINUP,
+                     cloud_height_99=float(np.percentile(height, 99)),
+                     cloud_height_max=float(height.max()), profile_every=numerics.profile_every)
+    dt = jnp.asarray(time_step(scene, numerics, float(jnp.min(start.particles.diameter))), dtype)
+    if case == "collapse":
+        steps = int(round(COLLAPSE_TIME / float(dt)))
+    arr, n = scene_arrays(scene, dtype), jnp.asarray(steps, jnp.int32)
+
+    def chunk():
+        out, *_ = run_chunk(arr, numerics, start, n, dt, None, sums)
+        jax.block_until_ready(out)
+        assert int(out.error) == 0, js.describe_error(int(out.error))
+        return out
+
+    tic = time.perf_counter()
+    out = chunk()
+    first_call = time.perf_counter() - tic
+    walls = []
+    for _ in range(repeats):
+        tic = time.perf_counter()
+        chunk()
+        walls.append(time.perf_counter() - tic)
+    count = start.particles.count
+    rates = [count * steps / w for w in walls]
+    rebuilds = int(out.contacts.n_rebuilds) - int(start.contacts.n_rebuilds)
+    return dict(case=case, size=size, dtype=dtype, devices=devices, particles=count,
+                kernel=resolve(kernel), length=length, steps=steps, dt=float(dt),
+                stiffness=numerics.stiffness, particle_steps_per_second=statistics.median(rates),
+                all_rates=rates, rebuilds_per_run=[rebuilds],
+                rebuilds_per_1000_steps=1000.0 * rebuilds / steps,
+                compile_seconds=first_call - statistics.median(walls), bed_build_seconds=build,
+                neighbour_slots=start.contacts.capacity, window=start.contacts.window,
+                program_memory_mib=program_memory_mib(arr, numerics, start, n, dt, sums),
+                peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, **extra)
 
 
 def measure(size: str, dtype: str, steps: int, repeats: int, devices: int = 1,
@@ -335,19 +419,27 @@ def main():
             for dtype, devices, kernel in [(t, d, k) for t in args.dtypes.split(",")
                                            for d in device_counts
                                            for k in args.kernels.split(",")]:
-                run = measure if case == "dry" else measure_coupled
-                r = run(size, dtype, args.steps, args.repeats, devices, kernel)
+                if case in ("collapse", "saltation"):
+                    r = measure_case(case, size, dtype, args.steps, args.repeats, devices,
+                                     kernel)
+                else:
+                    run = measure if case == "dry" else measure_coupled
+                    r = run(size, dtype, args.steps, args.repeats, devices, kernel)
                 r.setdefault("case", case)
+                r.setdefault("rebuilds_per_1000_steps",
+                             1000.0 * statistics.mean(r["rebuilds_per_run"]) / r["steps"])
                 results.append(r)
                 extra = (f"  fluid update {100 * r['fluid_update_share']:.1f} %, fluid forces "
                          f"{100 * r['fluid_forces_share']:.1f} % of the step; profile "
                          f"sampling +{100 * r['profiles_overhead']:.1f} %"
-                         if case == "coupled" else "")
+                         if case == "coupled" else
+                         f"  cloud 99 % below {r['cloud_height_99']:.1f} d (max "
+                         f"{r['cloud_height_max']:.1f} d)" if case == "saltation" else "")
                 print(f"{case:7s} {size:6s} {dtype:8s} devices {devices} {r['kernel']:6s} "
                       f"N={r['particles']:6d}  "
                       f"{r['particle_steps_per_second']:.3g} particle-steps/s  "
-                      f"compile {r['compile_seconds']:.1f} s  rebuilds/run "
-                      f"{r['rebuilds_per_run']}  slots {r['neighbour_slots']}  program "
+                      f"compile {r['compile_seconds']:.1f} s  rebuilds/1000 steps "
+                      f"{r['rebuilds_per_1000_steps']:.1f}  slots {r['neighbour_slots']}  program "
                       f"{r['program_memory_mib']:.0f} MiB, peak RSS "
                       f"{r['peak_rss_mib']:.0f} MiB{extra}", flush=True)
     Path(args.out).mkdir(parents=True, exist_ok=True)

@@ -26,7 +26,7 @@ from .state import Particles, SimState
 from .step import accelerations, fluid_update, make_constants, scene_arrays, time_step
 
 __all__ = ["init_particles", "init", "settled_bed", "fluid_grid_for", "settle", "tile",
-           "glued_row", "with_fluid", "kick", "default_kick_speed", "cast",
+           "glued_row", "loose_bed", "with_fluid", "kick", "default_kick_speed", "cast",
            "SETTLED_KINETIC_ENERGY"]
 
 log = logging.getLogger("jaxsed")
@@ -281,6 +281,18 @@ def settled_bed(scene: Scene, numerics: Numerics, seed: int = 0, max_settle_time
 
 
 def _deposit(scene, numerics, seed, max_settle_time, settle_friction, grid_diameter):
+    state = loose_bed(scene, numerics, seed, grid_diameter)
+    # frictionless grains pack densely but then creep like a liquid; friction stops the creep
+    state = settle(scene, numerics, state, max_settle_time, friction=settle_friction,
+                   until=DENSE_KINETIC_ENERGY)
+    return settle(scene, numerics, state, max_settle_time)
+
+
+def loose_bed(scene: Scene, numerics: Numerics, seed: int = 0,
+              grid_diameter: float | None = None) -> SimState:
+    """What `init` deposits from (dry, at rest): the glued row and N = bed_layers × length
+    grains on a loose hexagonal lattice above it, the neighbour table sized for the packing
+    they fall into (DENSE_CAPACITY)."""
     rng = np.random.default_rng(seed)
     xg, dg = glued_row(scene.length, scene.polydispersity, rng)
     n_total = int(round(scene.bed_layers * scene.length))
@@ -300,10 +312,7 @@ def _deposit(scene, numerics, seed, max_settle_time, settle_friction, grid_diame
     state = eqx.tree_at(lambda s: s.contacts, state, new_contacts(
         state.particles, c.cell_height, c.skin, numerics.capacity_safety, previous=c,
         at_least=DENSE_CAPACITY, kernel=native.resolve(numerics.kernel)))
-    # frictionless grains pack densely but then creep like a liquid; friction stops the creep
-    state = settle(scene, numerics, state, max_settle_time, friction=settle_friction,
-                   until=DENSE_KINETIC_ENERGY)
-    return settle(scene, numerics, state, max_settle_time)
+    return state
 
 
 def settle(scene: Scene, numerics: Numerics, state: SimState, max_time: float = 400.0,

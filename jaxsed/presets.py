@@ -18,6 +18,10 @@ IMPACT_SPEED_PER_U_STAR = 6.0
 largest overlap of runs at Θ = 0.04-0.3 on 20-200 d (2.4-5.8 u*, docs/model-notes.md 19)."""
 IMPACT_OVERLAP = 0.25
 """Overlap (d) of the head-on impact at that speed: the stiffness `impact_stiffness` sets."""
+IMPACT_THETA_FLOOR = 0.1
+"""Θ below which the fastest impacts no longer slow down with u*: at Θ = 0.03 a 200 d run
+passed 8.4 u* (= 65 sqrt(g̃ d)) at t = 112, as fast as at Θ = 0.1 (docs/model-notes.md 19), so
+the stiffness is that of Θ = 0.1 there."""
 
 _PRESETS: dict[str, tuple[dict, str]] = {
     "viscous-bedload": (
@@ -59,14 +63,16 @@ def get(name: str, **overrides) -> Scene:
 
 def impact_stiffness(scene: Scene) -> float:
     """The contact stiffness (m̄ g̃/d) at which the fastest impacts of `scene` overlap by
-    IMPACT_OVERLAP: k_n = (m̄/2) (v_i / δ_i)², v_i = IMPACT_SPEED_PER_U_STAR · sqrt(s Θ), for
-    turbulent saltation (s > 100, Ga > 1), never below the default 5000; 5000 elsewhere, where
+    IMPACT_OVERLAP: k_n = (m̄/2) (v_i / δ_i)², v_i = IMPACT_SPEED_PER_U_STAR · sqrt(s Θ) with Θ
+    no lower than IMPACT_THETA_FLOOR, for turbulent saltation (s > 100, Ga > 1), never below the
+    default 5000; 5000 elsewhere, where
     the grains never approach the fluid's speed (overlaps ≤ 0.05 d at the top of each bedload and
     viscous-saltation range, docs/model-notes.md 19). Δt follows (∝ k_n^(-1/2))."""
     default = Numerics().stiffness
     if not (float(scene.s) > 100 and float(scene.Ga) > 1):
         return default
-    speed = IMPACT_SPEED_PER_U_STAR * math.sqrt(float(scene.s) * float(scene.theta))
+    theta = max(float(scene.theta), IMPACT_THETA_FLOOR)
+    speed = IMPACT_SPEED_PER_U_STAR * math.sqrt(float(scene.s) * theta)
     return max(default, 0.5 * (speed / IMPACT_OVERLAP) ** 2)
 
 

@@ -1,10 +1,10 @@
 """`js.simulate`: the host driver that runs jitted chunks, samples, checks errors, grows buffers.
 
 One chunk = the steps between two samples. After each chunk the driver reads the error code once
-(one device sync per chunk). Capacity overflows are repaired here: the chunk is re-run from its
-start with larger buffers (contact history carried), so a run that overflowed gives the same result
-as one that never did. Any other error raises `SimulationError` naming the time, the particle and
-what to change — or, with ``throw=False``, is returned in ``Solution.status``.
+(one device sync per chunk). Capacity overflows are repaired (`jaxsed.repair`): the chunk is re-run
+from its start with larger buffers (contact history carried), so a run that overflowed gives the
+same result as one that never did. Any other error raises `SimulationError` naming the time, the
+particle and what to change — or, with ``throw=False``, is returned in ``Solution.status``.
 """
 
 from __future__ import annotations

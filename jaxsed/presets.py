@@ -19,9 +19,8 @@ largest overlap of runs at Θ = 0.04-0.3 on 20-200 d (2.4-5.8 u*, docs/model-not
 IMPACT_OVERLAP = 0.25
 """Overlap (d) of the head-on impact at that speed: the stiffness `impact_stiffness` sets."""
 IMPACT_THETA_FLOOR = 0.1
-"""Θ below which the fastest impacts no longer slow down with u*: at Θ = 0.03 a 200 d run
-passed 8.4 u* (= 65 sqrt(g̃ d)) at t = 112, as fast as at Θ = 0.1 (docs/model-notes.md 19), so
-the stiffness is that of Θ = 0.1 there."""
+"""Θ below which the fastest impacts no longer slow down with u* (docs/model-notes.md 19): the
+stiffness there is that of Θ = 0.1."""
 
 _PRESETS: dict[str, tuple[dict, str]] = {
     "viscous-bedload": (

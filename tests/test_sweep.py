@@ -159,6 +159,9 @@ SHARDED = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # ≈ 76 s of a worker (a subprocess that builds and compiles): the default
+# suite ran 923 s with it on 2026-12-18, over 15 min; test_sharding's split run keeps the
+# device split of one run in the default suite
 def test_sharded_over_two_devices_equals_one_device():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
                JAX_PLATFORMS="cpu")

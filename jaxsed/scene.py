@@ -125,8 +125,9 @@ class Scene(eqx.Module):
     archimedes_at_centre: bool = eqx.field(static=True, default=False)
     """F_A = V_n ∂τ_f/∂z at the grain's centre (MODEL.md 4.2 as written) instead of over its
     volume (the default: consistent with the fluid seeing the grains by sphere–slab overlap,
-    docs/model-notes.md 9). The native kernel does the volume integral only: with this switch
-    the fluid's forces on the grains run in XLA."""
+    docs/model-notes.md 9; at the centre the mixture gains ≈ 1.6 % of τ L per unit time). The
+    native kernel does the volume integral only: with this switch the fluid's forces on the
+    grains run in XLA."""
     gravity: bool = eqx.field(static=True, default=True)
     """Buoyant weight −m g̃ ẑ (switch off only for unit scenes such as a binary collision)."""
     rotation: bool = eqx.field(static=True, default=True)

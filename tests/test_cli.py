@@ -214,6 +214,8 @@ def test_numerics_preset_option_with_overrides():
         assert _numerics(_parser().parse_args(command), js) == js.Numerics()
 
 
+@pytest.mark.slow  # ≈ 49 s of a worker; the default suite ran 874 s and 911 s without this mark
+# on the idle host (2026-12-18), against the 15-minute rule; js.sweep keeps its tests by default
 def test_tiny_sweep_writes_json_with_every_run_and_the_fit(tmp_path):
     out = tmp_path / "sweep"
     assert main(["sweep", "--theta", "0.2,0.3,0.4", "--length", "10", "--bed-layers", "3",

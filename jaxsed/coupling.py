@@ -34,8 +34,8 @@ from .fluid import (KAPPA, FluidGrid, drag_factor, implicit_step, mixing_length,
                     particle_free_profile, velocity_gradient)
 from .state import FluidColumn, Particles
 
-__all__ = ["FluidForcing", "fluid_forces", "update_fluid", "new_column", "extend_column",
-           "fluid_profile", "velocity_at"]
+__all__ = ["FluidForcing", "fluid_forces", "inertia_factor", "update_fluid", "new_column",
+           "extend_column", "fluid_profile", "velocity_at"]
 
 EPS_SPEED = 1e-12
 """ε of |u_r| = sqrt(u_r² + ε²): keeps the gradient of the drag finite at u_r = 0 (MODEL.md 4.3)."""
@@ -67,6 +67,8 @@ class FluidForcing(eqx.Module):
     """The fluid pays the added-mass force (Scene.added_mass_reaction; with `added_mass` only)."""
     archimedes_at_centre: bool = eqx.field(static=True, default=False)
     """F_A at the grain's centre (Scene.archimedes_at_centre), not over its volume."""
+    inertia_above_grains: bool = eqx.field(static=True, default=False)
+    """`inertia` only above the highest cell with a grain (Numerics.fluid_inertia_above_grains)."""
 
 
 def _node_heights(grid: FluidGrid) -> np.ndarray:
@@ -235,6 +237,16 @@ def _drag_fields_native_jvp(primals, tangents):
     return jax.jvp(_drag_fields_xla, primals, tangents)
 
 
+def inertia_factor(ff: FluidForcing, phi, dtype):
+    """The factor on ρ_f ∂u/∂t of each fluid cell: `ff.inertia` everywhere, or, with
+    `ff.inertia_above_grains`, 1 (the model) at and below the highest cell with φ̂ > 0 and
+    `ff.inertia` only in the particle-free column above it."""
+    if not ff.inertia_above_grains or phi is None or ff.inertia == 1:
+        return ff.inertia
+    below_top_grain = jnp.flip(jnp.cumsum(jnp.flip(phi > 0))) > 0
+    return jnp.where(below_top_grain, 1.0, ff.inertia).astype(dtype)
+
+
 def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, volume,
                  total=None):
     """One implicit fluid step (MODEL.md 5.5) with the grains' drag densities; returns the new
@@ -262,11 +274,12 @@ def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, vol
             # is the source C_m ρ_f A_k (docs/model-notes.md 21)
             beta_v = beta_v + ff.added_mass * fields[3]
     virtual = ff.added_mass / ff.rho_f if reaction and phi is not None else None  # C_m = 1/2
-    u, tau = implicit_step(faces, column.u, ff.dt_fluid / ff.inertia, ff.theta, ff.nu,
+    factor = inertia_factor(ff, phi, column.u.dtype)
+    u, tau = implicit_step(faces, column.u, ff.dt_fluid / factor, ff.theta, ff.nu,
                            ff.rho_f, phi, beta, beta_v, ff.exponent, ff.turbulence, virtual)
     # the light fluid's inertia scales every ρ_f ∂_t u, also the one the added-mass force feels:
     # unscaled, a 100× faster column pumped a resting bed's rocking (docs/model-notes.md 12)
-    du_dt = ff.inertia * (u - column.u) / ff.dt_fluid
+    du_dt = factor * (u - column.u) / ff.dt_fluid
     column = eqx.tree_at(lambda f: (f.u, f.tau, f.du_dt, f.since_update), column,
                          (u, tau, du_dt, jnp.zeros_like(column.since_update)))
     return column, tau[0]

@@ -282,6 +282,11 @@ class Numerics(eqx.Module):
     above the grains settles to a new bed roughness in ≈ 4 H/u* (H its height): hundreds of
     time units; a factor 0.01 reaches the same steady state ~100× sooner. `js.run_to_steady`
     spins up and averages with 0.01 by default (docs/model-notes.md 12, 18)."""
+    fluid_inertia_above_grains: bool = eqx.field(static=True, default=False)
+    """Apply `fluid_inertia` only above the highest fluid cell a grain reaches into (the
+    particle-free column, whose steady state does not depend on its inertia); the cells with
+    grains keep the model's inertia, so the bed and transport layer see the model's fluid
+    (docs/model-notes.md 18)."""
     profile_every: int = eqx.field(static=True, default=100)
     """DEM steps between two samples of the time-averaged profiles (MODEL.md 7). A sample costs
     as much as many DEM steps (benchmarks/RESULTS.md); samples closer than a few contact

@@ -298,3 +298,21 @@ def test_a_column_without_grains_starts_on_the_law_of_the_wall():
     # the stress reaches the wall at once (0.75 % short: the analytic start is a little off the
     # discrete steady state, which the column approaches over its H/u* time)
     assert np.allclose(np.asarray(sol.state.fluid.tau), 1.0, rtol=0.01)
+
+
+def test_the_light_fluid_can_be_kept_to_the_column_above_the_grains():
+    """Numerics.fluid_inertia_above_grains: the model's inertia (factor 1) in every cell at or
+    below the highest one with a grain, the light factor only above it; without grains the whole
+    column is light, and without the switch every cell is."""
+    from jaxsed.coupling import FluidForcing, inertia_factor
+
+    def forcing(above):
+        return FluidForcing(nu=1.0, rho_f=1.0, theta=0.1, added_mass=None, dt_fluid=1.0,
+                            inertia=0.01, every=1, length=10.0, exponent=0.0, turbulence=True,
+                            inertia_above_grains=above)
+
+    phi = np.array([0.6, 0.55, 0.1, 0.0, 0.02, 0.0, 0.0, 0.0], np.float32)
+    np.testing.assert_allclose(np.asarray(inertia_factor(forcing(True), phi, np.float32)),
+                               [1, 1, 1, 1, 1, 0.01, 0.01, 0.01], rtol=1e-7)
+    assert inertia_factor(forcing(True), None, np.float32) == 0.01
+    assert inertia_factor(forcing(False), phi, np.float32) == 0.01

@@ -39,6 +39,7 @@ import argparse
 import datetime
 import functools
 import json
+import math
 import os
 import platform
 import resource
@@ -300,20 +301,23 @@ def measure_coupled(size: str, dtype: str, steps: int, repeats: int, devices: in
 
 
 def measure_batch(members: int, length: float, copies: int, dtype: str, steps: int,
-                  repeats: int) -> dict:
+                  repeats: int, sequential: bool = True, kernel: str = "auto") -> dict:
     """A batch of `members` coupled beds as one vmapped chunk (js.sweep's program) against the
-    same members run one after the other. Members differ in Θ and in a velocity jitter, so
-    their neighbour rebuilds fall at different steps (the batched while loop waits for the
-    slowest member: the honest case)."""
+    same members run one after the other (unless not `sequential`). Members differ in Θ and in
+    a velocity jitter, so their neighbour rebuilds fall at different steps (the batched while
+    loop waits for the slowest member: the honest case); each starts from the column relaxed
+    over the bed at the first member's Θ."""
     from jaxsed.batch import _batch_chunk, _stack
 
-    numerics = js.Numerics(dtype=dtype, fluid_every=10)
+    numerics = js.Numerics(dtype=dtype, fluid_every=10, kernel=kernel)
     _, bed = settled_bed(length, copies, numerics)
     thetas = np.linspace(0.08, 0.15, members)
     states, scenes = [], []
+    first = js.presets.get("turbulent-bedload", theta=float(thetas[0]), length=length)
+    relaxed = with_fluid(first, numerics, bed, bed_surface(bed, length), relax=True)
     for i, theta in enumerate(thetas):
         scene = js.presets.get("turbulent-bedload", theta=float(theta), length=length)
-        state = with_fluid(scene, numerics, bed, bed_surface(bed, length), relax=True)
+        state = relaxed
         rng = np.random.default_rng(i)
         mobile = ~np.asarray(state.particles.fixed)
         jitter = np.where(mobile, rng.normal(0.0, 0.05, state.particles.count), 0.0)
@@ -330,12 +334,13 @@ def measure_batch(members: int, length: float, copies: int, dtype: str, steps: i
         out, *_ = _batch_chunk(batch_scene, numerics, batch_state, n, dt, None, None, False)
         return jax.block_until_ready(out)
 
-    def sequential():
+    def one_by_one():
         return [jax.block_until_ready(run_chunk(sc, numerics, st, n, dt)[0])
                 for sc, st in zip(scenes, states)]
 
     timings = {}
-    for name, run in (("batched", batched), ("sequential", sequential)):
+    runs = (("batched", batched), ("sequential", one_by_one))[:2 if sequential else 1]
+    for name, run in runs:
         tic = time.perf_counter()
         run()
         first = time.perf_counter() - tic
@@ -348,13 +353,14 @@ def measure_batch(members: int, length: float, copies: int, dtype: str, steps: i
         errors = [np.asarray(o.error) for o in (out if isinstance(out, list) else [out])]
         assert not any(np.any(e) for e in errors), (name, errors)
     work = members * bed.particles.count * steps
+    loop = timings.get("sequential", (math.nan, math.nan))
     return dict(case="batch", dtype=dtype, members=members, particles=bed.particles.count,
-                length=length, steps=steps, dt=float(dt),
+                length=length, steps=steps, dt=float(dt), kernel=resolve(kernel),
                 particle_steps_per_second=work / timings["batched"][0],
-                sequential_particle_steps_per_second=work / timings["sequential"][0],
-                speedup=timings["sequential"][0] / timings["batched"][0],
+                sequential_particle_steps_per_second=work / loop[0],
+                speedup=loop[0] / timings["batched"][0],
                 compile_seconds=timings["batched"][1],
-                sequential_compile_seconds=timings["sequential"][1],
+                sequential_compile_seconds=loop[1],
                 rebuilds_per_run=[], neighbour_slots=bed.contacts.capacity,
                 peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 

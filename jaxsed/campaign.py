@@ -283,10 +283,20 @@ def _run_one(args):
     return _guarded(*args)
 
 
+def default_jobs() -> int:
+    """Points a campaign runs at once by default: one per core this process may use. Measured
+    (benchmarks/many_runs.py, 4 000 grains, coupled with sampling, float32, 2-core host,
+    2026-12-20): one run alone 1.2e7 particle-steps/s; one run per core 2.4e7 summed (×2.00);
+    one per core each pinned to its core 2.1e7 (×1.72: XLA's threads then share one core)."""
+    cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    return len(cores) if cores else (os.cpu_count() or 1)
+
+
 def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1,
                  say=print) -> list[dict]:
     """Run every unfinished point of `spec` in shard (i, n) (points k with k mod n = i),
-    `jobs` at a time (one process each); returns the shard's results. Progress: one line per
+    `jobs` at a time (one process each; one per core gives the machine's most particle-steps
+    per second, `default_jobs`); returns the shard's results. Progress: one line per
     point started, window and point finished, with the points left and an estimate of the time
     they need."""
     index, count = shard
@@ -346,10 +356,12 @@ def collect(out, write: bool = True) -> dict:
     """Pool the finished points of `out` per (condition, Θ) into results.json's structure:
     {"conditions": [{"condition", "s", "Ga", "e", "threshold": js.threshold's fit of every
     steady, live seed (or {"error"}), "points": [{"theta", "length", "seeds", "steady",
-    "died_at", "averaged", field, field_err, …}]}]}. A field's value is the mean of every
-    seed's batch values and its error the standard error over all batches (batches of one
-    point are independent by construction, seeds are independent); a point any of whose seeds
-    was not steady is kept but marked "steady": false."""
+    "died_at", "averaged", field, field_err, …}]}]}. A field's value is the mean over the seeds
+    of each one's value from its whole average (not the mean of its batches' values: in a dilute
+    saltation cloud a 45-unit batch's z_r lands in the cloud where the whole average finds the
+    bed, docs/reproduction/README.md), its error the standard error over all batches (batches
+    of one point are independent by construction, seeds are independent); a point any of whose
+    seeds was not steady is kept but marked "steady": false."""
     out = Path(out)
     groups: dict = {}
     for path in sorted((out / "points").glob("*/*.json")):
@@ -366,9 +378,10 @@ def collect(out, write: bool = True) -> dict:
                        died_at=[r["steady"]["died_at"] for r in runs],
                        averaged=sum(r["averaged_time"] for r in runs))
             for f in fields:
-                values = [_number(v) for r in runs for v in r["batch_values"].get(f, [])]
-                row[f] = float(np.mean(values)) if values else math.nan
-                row[f + "_err"] = batch_stderr(values)
+                whole = [_number((r["bagnold"] or {}).get(f)) for r in runs]
+                row[f] = float(np.mean(whole))
+                row[f + "_err"] = batch_stderr(
+                    [_number(v) for r in runs for v in r["batch_values"].get(f, [])])
             rows.append(row)
         members = [r for runs in by_theta.values() for r in runs]
         try:

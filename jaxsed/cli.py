@@ -102,8 +102,9 @@ def _parser() -> argparse.ArgumentParser:
     campaign.add_argument("--out", required=True, help="the campaign folder (rerun to resume)")
     campaign.add_argument("--shard", default="0/1", type=_shard,
                           help="I/N: run the points k with k mod N = I (a job array's index)")
-    campaign.add_argument("--jobs", type=int, default=1,
-                          help="points run at once, one process each (default 1)")
+    campaign.add_argument("--jobs", type=int, default=None,
+                          help="points run at once, one process each (default: one per core, "
+                               "the most particle-steps per second the machine gives)")
     campaign.add_argument("--no-compile-cache", action="store_true",
                           help="do not keep compiled programs in ~/.cache/jaxsed")
     return parser
@@ -653,7 +654,8 @@ def _campaign(args) -> int:
     failed = None
     try:
         spec = campaign.load_spec(args.spec)
-        results = campaign.run_campaign(spec, args.out, shard=args.shard, jobs=args.jobs)
+        jobs = campaign.default_jobs() if args.jobs is None else args.jobs
+        results = campaign.run_campaign(spec, args.out, shard=args.shard, jobs=jobs)
     except (ValueError, FileNotFoundError) as error:
         print(f"jaxsed: error: {error}", file=sys.stderr)
         return 2

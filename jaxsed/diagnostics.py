@@ -23,6 +23,7 @@ down to the wall. Units: ρ_p = d = g̃ = 1, so stresses are in ρ_p g̃ d and �
 
 from __future__ import annotations
 
+import functools
 import math
 
 import equinox as eqx
@@ -30,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import native
 from .contacts import pair_forces
 from .coupling import velocity_at
 from .fields import bed_surface
@@ -145,6 +147,63 @@ def _segment_sums(bins: FluidGrid, faces, z_lo, z_hi, weights):
     return spread + _bin_scatter(bins, bins.cell_of(z_lo), jnp.where(point, weights, 0.0))
 
 
+def _contact_rows_xla(bins: FluidGrid, z, vx, vz, partner, fx, fz, dx, dz, wall_fx, wall_fz):
+    """The contact part of a sample: [8, B] contact-stress and flux rows spread over each
+    contact's segment (MODEL.md 7.2's box kernel), [4, B] collisional rows at the owner's bin;
+    the bottom wall as a partner at (x_m, 0). Heights and velocities in float64, the slots'
+    forces and branch vectors [K, N] in the run's precision (`contacts.PairForces`)."""
+    faces = jnp.asarray(bins.faces, jnp.float64)
+    f64 = lambda a: a.astype(jnp.float64)
+    count = z.shape[0]
+    inside = (z >= 0.0) & (z < bins.top)
+    j = jnp.minimum(partner, count - 1)
+    valid = (partner < count) & inside[None, :] & inside[j]
+    fx, fz = f64(fx), f64(fz)
+    rx, rz = -f64(dx), -f64(dz)  # x^m − x^n, m = the slot's owner, n = its partner
+    vbx, vbz = 0.5 * (vx[None] + vx[j]), 0.5 * (vz[None] + vz[j])
+    zm = jnp.broadcast_to(z[None], rz.shape)
+    lo, hi = jnp.minimum(zm, zm - rz), jnp.maximum(zm, zm - rz)
+    pair = jnp.stack([fx * rx, fz * rz, fx * rz, fz * rx,
+                      fx * vbx * rz, fx * vbz * rz, fz * vbx * rz, fz * vbz * rz])
+    pair = jnp.where(valid[None], pair, 0.0)
+    # the wall as partner at (x_m, 0): r = (0, z_m), v^n = 0, counted once (both orderings)
+    wx, wz = f64(wall_fx) * 2.0, f64(wall_fz) * 2.0
+    wall = jnp.where(inside, 1.0, 0.0) * jnp.stack(
+        [0.0 * z, wz * z, wx * z, 0.0 * z, wx * 0.5 * vx * z, wx * 0.5 * vz * z,
+         wz * 0.5 * vx * z, wz * 0.5 * vz * z])
+    n_pair = pair.shape[0]
+    contact = _segment_sums(bins, faces, jnp.concatenate([lo.reshape(-1), 0.0 * z]),
+                            jnp.concatenate([hi.reshape(-1), z]),
+                            jnp.concatenate([pair.reshape(n_pair, -1), wall], axis=1))
+    dvx, dvz = vx[None] - vx[j], vz[None] - vz[j]
+    coll = jnp.where(valid[None], jnp.stack([fx * dvx, fx * dvz, fz * dvx, fz * dvz]), 0.0)
+    wall_coll = jnp.stack([wx * vx, wx * vz, wz * vx, wz * vz]) * 0.5
+    collision = _bin_scatter(bins, bins.cell_of(z),
+                             jnp.sum(coll, axis=1) + jnp.where(inside, wall_coll, 0.0))
+    return contact, collision
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _contact_rows_native(bins: FluidGrid, z, vx, vz, partner, fx, fz, dx, dz, wall_fx, wall_fz):
+    """`_contact_rows_xla` as one CPU custom call (`native/contact_sample.cc`); derivatives: the
+    XLA formulation's."""
+    native.load()
+    table, lookup = native.cell_lookup(bins)
+    n_cells = bins.n_cells
+    call = jax.ffi.ffi_call(native.CONTACT_SAMPLE[jnp.dtype(fx.dtype).name],
+                            (jax.ShapeDtypeStruct((8, n_cells), jnp.float64),
+                             jax.ShapeDtypeStruct((4, n_cells), jnp.float64)),
+                            vmap_method="sequential")
+    faces = jnp.asarray(bins.faces, jnp.float64)
+    return call(z, vx, vz, partner.astype(jnp.int32), fx, fz, dx, dz, wall_fx, wall_fz, table,
+                faces[1:], faces, **lookup)
+
+
+@_contact_rows_native.defjvp
+def _contact_rows_native_jvp(bins, primals, tangents):
+    return jax.jvp(functools.partial(_contact_rows_xla, bins), primals, tangents)
+
+
 def _non_contact_accelerations(k: StepConstants, state: SimState):
     """a^n of MODEL.md 7.2: every non-contact force per dry mass, with the added-mass reaction
     −C_m ρ_f V (dv/dt − ∂_t u) at the actual acceleration (its ∂_t u part is in body_forces)."""
@@ -174,30 +233,9 @@ def accumulate(sums: ProfileSums, k: StepConstants, state: SimState) -> ProfileS
     particle = _bin_scatter(bins, cell, per_particle * jnp.where(inside, volume, 0.0)[None])
 
     pf = pair_forces(k.contact, p, state.contacts, k.radius)
-    j = jnp.minimum(pf.partner, p.count - 1)
-    valid = (pf.partner < p.count) & inside[None, :] & inside[j]
-    fx, fz = f64(pf.fx), f64(pf.fz)
-    rx, rz = -f64(pf.dx), -f64(pf.dz)  # x^m − x^n, m = the slot's owner, n = its partner
-    vbx, vbz = 0.5 * (vx[None] + vx[j]), 0.5 * (vz[None] + vz[j])
-    zm = jnp.broadcast_to(z[None], rz.shape)
-    lo, hi = jnp.minimum(zm, zm - rz), jnp.maximum(zm, zm - rz)
-    pair = jnp.stack([fx * rx, fz * rz, fx * rz, fz * rx,
-                      fx * vbx * rz, fx * vbz * rz, fz * vbx * rz, fz * vbz * rz])
-    pair = jnp.where(valid[None], pair, 0.0)
-    # the wall as partner at (x_m, 0): r = (0, z_m), v^n = 0, counted once (both orderings)
-    wx, wz = f64(pf.wall_fx) * 2.0, f64(pf.wall_fz) * 2.0
-    wall = jnp.where(inside, 1.0, 0.0) * jnp.stack(
-        [0.0 * z, wz * z, wx * z, 0.0 * z, wx * 0.5 * vx * z, wx * 0.5 * vz * z,
-         wz * 0.5 * vx * z, wz * 0.5 * vz * z])
-    n_pair = pair.shape[0]
-    contact = _segment_sums(bins, faces, jnp.concatenate([lo.reshape(-1), 0.0 * z]),
-                            jnp.concatenate([hi.reshape(-1), z]),
-                            jnp.concatenate([pair.reshape(n_pair, -1), wall], axis=1))
-
-    dvx, dvz = vx[None] - vx[j], vz[None] - vz[j]
-    coll = jnp.where(valid[None], jnp.stack([fx * dvx, fx * dvz, fz * dvx, fz * dvz]), 0.0)
-    wall_coll = jnp.stack([wx * vx, wx * vz, wz * vx, wz * vz]) * 0.5
-    collision = _bin_scatter(bins, cell, jnp.sum(coll, axis=1) + jnp.where(inside, wall_coll, 0.0))
+    rows = _contact_rows_native if k.contact.kernel == "native" else _contact_rows_xla
+    contact, collision = rows(bins, z, vx, vz, pf.partner, pf.fx, pf.fz, pf.dx, pf.dz,
+                              pf.wall_fx, pf.wall_fz)
 
     fluid = sums.fluid
     if state.fluid is not None:

@@ -1,6 +1,6 @@
 """Native CPU kernels: C++ sources in `jaxsed/native/`, built on first use, called through XLA FFI.
 
-Six kernels, compiled into one library, each splitting its grains over XLA's thread pool
+Seven kernels, compiled into one library, each splitting its grains over XLA's thread pool
 (`native/parallel.h`): the contact slot loop (`native/contact_slots.cc`, the same law as
 `contacts._slot_sums_xla`), the fluid's force on each grain (`native/fluid_forces.cc`, as
 `coupling._fluid_forces_xla`), the grains' fields on the fluid grid (`native/grid_fields.cc`,
@@ -8,7 +8,8 @@ as `fields._grid_fields_xla`) and, in the same file, the drag fields of the flui
 `coupling._drag_fields_xla`: the drag factors and the fields in one pass), the neighbour
 table's rebuild (`native/neighbor_table.cc`, as `neighbors.build_table` with the springs
 carried over), and the end of a step (`native/step_end.cc`, as `step._step_end_xla`: the final
-kick, the error bits and the step's reductions in one pass). Compiled with
+kick, the error bits and the step's reductions in one pass), and the contact part of a profile
+sample (`native/contact_sample.cc`, as `diagnostics._contact_rows_xla`). Compiled with
 the system's C++ compiler (`$CXX`, else `c++`, `g++` or `clang++`) against the XLA FFI headers
 that ship with jaxlib, for this machine's CPU (`-march=native`), into a cache keyed by the
 sources, the flags, the compiler, jaxlib and the CPU (`$JAXSED_CACHE`, else
@@ -37,12 +38,12 @@ import jaxlib
 import numpy as np
 
 __all__ = ["CONTACT_SLOTS", "FLUID_FORCES", "GRID_FIELDS", "DRAG_FIELDS", "NEIGHBOR_TABLE",
-           "STEP_END", "MAX_FIELDS", "build", "load", "unavailable_reason", "resolve",
-           "cell_lookup"]
+           "STEP_END", "CONTACT_SAMPLE", "MAX_FIELDS", "build", "load", "unavailable_reason",
+           "resolve", "cell_lookup"]
 
 SOURCE_DIR = Path(__file__).with_name("native")
 SOURCES = ("contact_slots.cc", "fluid_forces.cc", "grid_fields.cc", "neighbor_table.cc",
-           "step_end.cc")
+           "step_end.cc", "contact_sample.cc")
 """The kernels' sources, compiled into one library."""
 HEADERS = ("parallel.h", "fluid_grid.h")
 CONTACT_SLOTS = {"float32": "jaxsed_contact_slots_f32", "float64": "jaxsed_contact_slots_f64"}
@@ -60,7 +61,12 @@ DRAG_FIELDS = {"float32": "jaxsed_drag_fields_f32", "float64": "jaxsed_drag_fiel
 """FFI target name of the fluid update's drag fields (φ, β, drag) for each precision."""
 STEP_END = {"float32": "jaxsed_step_end_f32", "float64": "jaxsed_step_end_f64"}
 """FFI target name of the end of a step (final kick, error bits, reductions) per precision."""
-_SYMBOLS = {CONTACT_SLOTS["float32"]: "JaxsedContactSlotsF32",
+CONTACT_SAMPLE = {"float32": "jaxsed_contact_sample_f32",
+                  "float64": "jaxsed_contact_sample_f64"}
+"""FFI target name of a profile sample's contact rows, per precision of the slots' forces."""
+_SYMBOLS = {CONTACT_SAMPLE["float32"]: "JaxsedContactSampleF32",
+            CONTACT_SAMPLE["float64"]: "JaxsedContactSampleF64",
+            CONTACT_SLOTS["float32"]: "JaxsedContactSlotsF32",
             CONTACT_SLOTS["float64"]: "JaxsedContactSlotsF64",
             FLUID_FORCES["float32"]: "JaxsedFluidForcesF32",
             FLUID_FORCES["float64"]: "JaxsedFluidForcesF64",

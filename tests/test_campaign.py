@@ -36,7 +36,8 @@ def test_spec_errors_name_the_problem():
 def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkeypatch):
     spec_file = tmp_path / "spec.json"
     spec_file.write_text(json.dumps(SPEC))
-    assert main(["campaign", str(spec_file), "--out", str(tmp_path / "whole")]) == 0
+    assert main(["campaign", str(spec_file), "--out", str(tmp_path / "whole"),
+                 "--jobs", "1"]) == 0
 
     saves = []
     real_save = steady.save_progress
@@ -110,3 +111,21 @@ def test_a_failing_point_does_not_stop_the_others(tmp_path, monkeypatch):
     with pytest.raises(campaign.CampaignError, match="disk full") as info:
         campaign.run_campaign(spec, tmp_path, say=lambda line: None)
     assert ran == [first.key, second.key] and first.key in str(info.value)
+
+
+def test_seeds_pool_their_whole_averages_with_the_batches_errors(tmp_path):
+    """collect: a field's value is the mean of the seeds' whole-average values (not of their
+    batches': a noisy batch z_r must not move it), its error the batches' standard error."""
+    fields = list(js.BagnoldInterface.__dataclass_fields__)
+    scene = {"s": 2000.0, "Ga": 5.0, "e": 0.9}
+    (tmp_path / "points" / "c").mkdir(parents=True)
+    for seed, (whole, batches) in enumerate([(13.5, [15.0, 17.5]), (13.3, [13.4, 13.2])]):
+        point = dict(condition="c", theta=0.03, length=200.0, seed=seed, scene=scene,
+                     steady={"reached": True, "died_at": None}, averaged_time=100.0,
+                     bagnold={f: whole for f in fields},
+                     batch_values={f: batches for f in fields})
+        (tmp_path / "points" / "c" / f"theta0.03-L200-seed{seed}.json").write_text(
+            json.dumps(point))
+    row = campaign.collect(tmp_path, write=False)["conditions"][0]["points"][0]
+    assert row["z_r"] == pytest.approx(13.4) and row["seeds"] == [0, 1]
+    assert row["z_r_err"] == pytest.approx(np.std([15.0, 17.5, 13.4, 13.2], ddof=1) / 2)

@@ -494,6 +494,53 @@ def test_native_grid_fields_equal_xla_fields(dtype, stretch):
     np.testing.assert_array_equal(fields("native")(z, radius, many), fields("xla")(z, radius, many))
 
 
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_native_contact_sample_equals_xla_sample(dry_bed, dtype):
+    """The contact rows of a profile sample (diagnostics._contact_rows_*) of a shaken bed with a
+    grain above the bins' top: the eight stress and flux rows, the four collisional ones; their
+    derivatives (the XLA formulation's) and vmap."""
+    from jaxsed.contacts import pair_forces
+    from jaxsed.diagnostics import _contact_rows_native, _contact_rows_xla
+
+    scene = js.Scene(fluid=False, length=BED_LENGTH)
+    numerics = js.Numerics(dtype=dtype, kernel="xla")
+    state = cast(dry_bed, numerics)
+    rng = np.random.default_rng(2)
+    p = state.particles
+    mobile = ~np.asarray(p.fixed)
+    state = eqx.tree_at(lambda s: (s.particles.vx, s.particles.vz), state, (
+        p.vx + jnp.asarray(np.where(mobile, rng.normal(0, 0.3, p.count), 0.0), p.vx.dtype),
+        p.vz + jnp.asarray(np.where(mobile, rng.normal(0, 0.3, p.count), 0.0), p.vz.dtype)))
+    k = make_constants(scene_arrays(scene, dtype), numerics, state.particles,
+                       dt_of(scene, numerics, state))
+    pf = pair_forces(k.contact, state.particles, state.contacts, k.radius)
+    bins = FluidGrid.covering(0.025, 6.0, 8.0, 1.05)  # the top grains lie above the last bin
+    f64 = lambda a: jnp.asarray(a, jnp.float64)
+    z, vx, vz = (f64(getattr(state.particles, n)) for n in ("z", "vx", "vz"))
+    assert float(jnp.max(z)) > bins.top
+    args = (z, vx, vz, pf.partner, pf.fx, pf.fz, pf.dx, pf.dz, pf.wall_fx, pf.wall_fz)
+    xla = jax.jit(functools.partial(_contact_rows_xla, bins))(*args)
+    ours = jax.jit(functools.partial(_contact_rows_native, bins))(*args)
+    for a, b in zip(ours, xla):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(b))))
+        assert float(jnp.max(jnp.abs(b))) > 0
+
+    probe = [jnp.asarray(rng.normal(0, 1, r.shape)) for r in xla]
+
+    def loss(rows, *a):
+        return sum(jnp.sum(q * r) for q, r in zip(probe, rows(bins, *a)))
+
+    wrt = (0, 1, 2, 4, 5)  # heights, velocities, forces
+    g_x, g_n = (jax.grad(lambda *a, rows=rows: loss(rows, *a), argnums=wrt)(*args)
+                for rows in (_contact_rows_xla, _contact_rows_native))
+    for a, b in zip(g_n, g_x):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * float(jnp.max(jnp.abs(b))))
+    batched = jax.vmap(functools.partial(_contact_rows_native, bins),
+                       in_axes=(0,) + (None,) * 9)(jnp.stack([z, z + 0.01]), *args[1:])
+    np.testing.assert_array_equal(batched[0][1], _contact_rows_native(bins, z + 0.01,
+                                                                      *args[1:])[0])
+
+
 def test_kernel_choices(monkeypatch):
     with pytest.raises(ValueError, match="kernel"):
         js.Numerics(kernel="fortran")

@@ -13,6 +13,7 @@ schedule::
     windows = 6             # SteadyCriteria.windows
     numerics = {}           # Numerics fields (stiffness: js.presets.impact_stiffness if absent)
     average_inertia = 0.01  # the fluid's inertia factor while averaging (1 = the model's)
+    settle_friction = 0.0   # contact friction while the bed is deposited (js.init)
 
     [[condition]]
     preset = "turbulent-bedload"   # optional base scene; any Scene field overrides it
@@ -26,7 +27,8 @@ renamed), with the averaged profiles beside it (``.npz``, float32, up to 40 d ab
 rerun skips finished points and resumes a started one from its last checkpoint; the physics
 of a resumed point equals an uninterrupted one (the state is restored exactly). Split across
 machines with ``--shard i/n`` (point k belongs to shard k mod n: a SLURM job array, or any batch
-system), across the cores of one machine with ``--jobs``. `collect` pools the seeds of each
+system), across the cores of one machine with ``--jobs`` (one process per core by default:
+`default_jobs`). `collect` pools the seeds of each
 (condition, Θ) into ``results.json``.
 """
 
@@ -61,7 +63,7 @@ log = logging.getLogger("jaxsed")
 
 RUN_KEYS = {"length": 200.0, "seeds": 2, "dtype": "float64", "average": 100.0,
             "max_spinup": 300.0, "window": 5.0, "windows": 6, "numerics": {}, "kick": None,
-            "average_inertia": LIGHT_FLUID}
+            "average_inertia": LIGHT_FLUID, "settle_friction": 0.0}
 """The keys of a spec's run block, with their defaults (each may be overridden per condition)."""
 
 PROFILE_FIELDS = ("z", "dz", "phi", "vx", "ux", "P_zz", "P_zx", "Pt_zz", "gamma_dot", "mu",
@@ -86,6 +88,9 @@ class Point:
     kick: float
     average_inertia: float = LIGHT_FLUID
     """The fluid's inertia factor while averaging (`run_to_steady`; 1 = the model's)."""
+    settle_friction: float = 0.0
+    """Contact friction while the bed is deposited (`js.init`; 0: frictionless, then the
+    scene's friction, docs/model-notes.md 4)."""
 
     @property
     def key(self) -> str:
@@ -164,7 +169,8 @@ def points(spec: Spec) -> list[Point]:
             for seed in seeds:
                 out.append(Point(label, float(theta), seed, scene, numerics,
                                  float(run["average"]), criteria, speed,
-                                 float(run["average_inertia"])))
+                                 float(run["average_inertia"]),
+                                 float(run["settle_friction"])))
     return out
 
 
@@ -219,7 +225,8 @@ def run_point(point: Point, out, progress: bool | None = False, say=print) -> di
     resumed_at = None if resume is None else float(resume.state.t)
     state = None
     if resume is None:
-        state = init(point.scene, point.numerics, seed=point.seed)
+        state = init(point.scene, point.numerics, seed=point.seed,
+                     settle_friction=point.settle_friction)
         if point.kick > 0:
             state = kick(state, fraction=0.05, speed=point.kick, seed=point.seed)
     say(f"{point.key}: {'resumed at t = %.4g' % resumed_at if resume else 'started'}")
@@ -239,7 +246,8 @@ def run_point(point: Point, out, progress: bool | None = False, say=print) -> di
         length=float(point.scene.length), scene=field_values(point.scene),
         numerics=field_values(point.numerics),
         schedule=dict(average=point.average, criteria=dataclasses.asdict(point.criteria),
-                      kick=point.kick, average_inertia=point.average_inertia),
+                      kick=point.kick, average_inertia=point.average_inertia,
+                      settle_friction=point.settle_friction),
         steady=summary["steady"], bagnold=summary["bagnold"],
         bagnold_stderr=summary["bagnold_stderr"], batches=summary["batches"],
         batch_length=summary["batch_length"], batch_values=run.batch_values,

@@ -67,6 +67,8 @@ class FluidForcing(eqx.Module):
     """The fluid pays the added-mass force (Scene.added_mass_reaction; with `added_mass` only)."""
     archimedes_at_centre: bool = eqx.field(static=True, default=False)
     """F_A at the grain's centre (Scene.archimedes_at_centre), not over its volume."""
+    drag_at_cells: bool = eqx.field(static=True, default=False)
+    """The drag sink at the cells' velocities (Scene.drag_at_cells, MODEL.md 5.1 as written)."""
     inertia_above_grains: bool = eqx.field(static=True, default=False)
     """`inertia` only above the highest cell with a grain (Numerics.fluid_inertia_above_grains)."""
 
@@ -214,6 +216,12 @@ def _drag_fields_xla(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter,
                        ff.length)
 
 
+def _drag_velocity_field(ff: FluidForcing, column: FluidColumn, p: Particles, volume):
+    """[1, M] Σ_n c_n v_x,n V_nk/V_n/(AΔz), the (βV)_k of MODEL.md 5.1."""
+    *_, c = _slip_and_drag(ff, column, p.z, p.vx, p.vz, p.diameter)
+    return grid_fields(column.grid, p.z, 0.5 * p.diameter, (c * p.vx)[None], ff.length)
+
+
 @jax.custom_jvp
 def _drag_fields_native(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter, volume):
     """`_drag_fields_xla` as one CPU custom call (`jaxsed/native/grid_fields.cc`): the drag
@@ -257,17 +265,22 @@ def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, vol
     phi = beta = beta_v = None
     reaction = ff.added_mass is not None and ff.added_mass_reaction
     if p is not None and p.count:
-        drag_fields = _drag_fields_native if ff.kernel == "native" else _drag_fields_xla
+        native_ok = ff.kernel == "native" and not ff.drag_at_cells
+        drag_fields = _drag_fields_native if native_ok else _drag_fields_xla
         fields = drag_fields(ff, column, p.z, p.vx, p.vz, p.diameter, volume)
         if reaction:  # A_k = Σ_n V_n a_x,n V_nk/V_n/(AΔz): the grains' acceleration density
             fields = jnp.concatenate([fields, grid_fields(
                 grid, p.z, 0.5 * p.diameter, (volume * p.ax)[None], ff.length, ff.kernel)])
+        if ff.drag_at_cells:  # (βV)_k = Σ_n c_n v_x,n V_nk/V_n/(AΔz), the last row
+            fields = jnp.concatenate([fields, _drag_velocity_field(ff, column, p, volume)])
         fields = fields if total is None else total(fields)
         phi, beta, drag = fields[0], fields[1], fields[2]
         # F_k = β_k (u_k^new − u_k) + Σ_n c_n (u(z_n) − v_n) V_nk/V_n/(AΔz): implicit in the
         # change of u, and at the current u exactly the drag the grains feel (at their centres),
         # so no momentum is lost between the grains and the fluid
         beta_v = beta * column.u - drag
+        if ff.drag_at_cells:  # MODEL.md 5.1 as written: F_k = β_k u_k^new − (βV)_k
+            beta_v = fields[-1]
         if reaction:
             # the added-mass force C_m ρ_f V_n (∂_t u − a_n) on the grains, paid by the fluid:
             # its ∂_t u part joins the fluid's inertia (implicit_step's added_mass), its a_n part

@@ -128,6 +128,11 @@ class Scene(eqx.Module):
     docs/model-notes.md 9; at the centre the mixture gains ≈ 1.6 % of τ L per unit time). The
     native kernel does the volume integral only: with this switch the fluid's forces on the
     grains run in XLA."""
+    drag_at_cells: bool = eqx.field(static=True, default=False)
+    """The fluid's drag sink as MODEL.md 5.1 writes it, F_k = β_k u_k − (βV)_k: every grain's
+    drag re-evaluated with the velocity of each cell it overlaps, instead of the drag it feels
+    at its centre (the default, docs/model-notes.md 9: momentum-conserving; the cell form lost
+    15–18 % of τ L in a bedload balance). For comparison; its fluid update runs in XLA."""
     gravity: bool = eqx.field(static=True, default=True)
     """Buoyant weight −m g̃ ẑ (switch off only for unit scenes such as a binary collision)."""
     rotation: bool = eqx.field(static=True, default=True)
@@ -200,7 +205,8 @@ class Scene(eqx.Module):
             raise ValueError(f"Scene.scales = {self.scales!r} is invalid: allowed is None or a "
                              "PhysicalScales (build it with Scene.from_physical)")
         for name in ("fluid", "turbulence", "added_mass", "added_mass_reaction", "gravity",
-                     "rotation", "clamp_normal", "duran_constant_damping", "archimedes_at_centre"):
+                     "rotation", "clamp_normal", "duran_constant_damping", "archimedes_at_centre",
+                     "drag_at_cells"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"Scene.{name} = {getattr(self, name)!r} is invalid: "
                                  "must be a bool")

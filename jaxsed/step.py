@@ -118,7 +118,7 @@ def make_constants(scene: Scene, numerics: Numerics, p: Particles, dt,
             length=scene.length, exponent=scene.fluid_stress_exponent,
             turbulence=scene.turbulence, kernel=kernel,
             added_mass_reaction=scene.added_mass_reaction,
-            archimedes_at_centre=scene.archimedes_at_centre)
+            archimedes_at_centre=scene.archimedes_at_centre, drag_at_cells=scene.drag_at_cells)
     effective = mass if fluid is None or fluid.added_mass is None else mass * (
         1.0 + fluid.added_mass)
     inv_mass = jnp.where(p.fixed, 0.0, 1.0 / effective)

@@ -316,3 +316,35 @@ def test_the_light_fluid_can_be_kept_to_the_column_above_the_grains():
                                [1, 1, 1, 1, 1, 0.01, 0.01, 0.01], rtol=1e-7)
     assert inertia_factor(forcing(True), None, np.float32) == 0.01
     assert inertia_factor(forcing(False), phi, np.float32) == 0.01
+
+
+def test_the_drag_sink_can_be_taken_at_the_cells_velocities(dry_bed):
+    """Scene.drag_at_cells (MODEL.md 5.1 as written): the fluid's sink is β_k u_k^new − (βV)_k,
+    so over grains at rest ((βV) = 0) one update equals the implicit step with no drag source;
+    the default books Σ c_n (u(z_n) − v_n) at the current u instead, and differs."""
+    import equinox as eqx
+
+    from jaxsed.coupling import _drag_fields_xla, update_fluid
+    from jaxsed.fluid import implicit_step
+    from jaxsed.step import make_constants, scene_arrays, time_step
+
+    scene = js.Scene(s=2.65, Ga=20.0, theta=0.1, length=BED_LENGTH)
+    numerics = js.Numerics()
+    state = dressed(dry_bed, scene, numerics)
+    p = eqx.tree_at(lambda q: (q.vx, q.vz), state.particles,
+                    (0.0 * state.particles.vx, 0.0 * state.particles.vz))
+    dt = time_step(scene, numerics, float(np.min(np.asarray(p.diameter))))
+
+    def update(at_cells):
+        k = make_constants(scene_arrays(scene.replace(drag_at_cells=at_cells), "float64"),
+                           numerics, p, dt)
+        return k.fluid, update_fluid(k.fluid, state.fluid, p, k.mass)[0].u
+
+    ff, cells = update(True)
+    _, centres = update(False)
+    phi, beta, _ = _drag_fields_xla(ff, state.fluid, p.z, p.vx, p.vz, p.diameter, p.mass)
+    faces = np.asarray(state.fluid.grid.faces)
+    expected, _ = implicit_step(faces, state.fluid.u, ff.dt_fluid, ff.theta, ff.nu, ff.rho_f,
+                                phi, beta, 0.0 * beta, ff.exponent, ff.turbulence)
+    np.testing.assert_allclose(cells, expected, rtol=1e-12, atol=1e-14)
+    assert float(np.max(np.abs(np.asarray(cells - centres)))) > 1e-8

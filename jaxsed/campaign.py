@@ -316,6 +316,7 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
     out.mkdir(parents=True, exist_ok=True)
     mine = [p for k, p in enumerate(points(spec)) if k % count == index]
     todo = [p for p in mine if not _paths(out, p)[0].exists()]
+    jobs = min(jobs, max(1, len(todo)))  # no idle worker processes
     say(f"campaign {spec.name!r}: {len(mine)} points in shard {index}/{count}, "
         f"{len(mine) - len(todo)} done, {len(todo)} to run ({jobs} at a time)")
     tic, finished = time.perf_counter(), 0

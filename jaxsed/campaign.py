@@ -292,10 +292,9 @@ def _run_one(args):
 
 
 def default_jobs() -> int:
-    """Points a campaign runs at once by default: one per core this process may use. Measured
-    (benchmarks/many_runs.py, 4 000 grains, coupled with sampling, float32, 2-core host,
-    2026-12-20): one run alone 1.2e7 particle-steps/s; one run per core 2.4e7 summed (×2.00);
-    one per core each pinned to its core 2.1e7 (×1.72: XLA's threads then share one core)."""
+    """Points a campaign runs at once by default: one per core this process may use (the
+    machine's most particle-steps per second: benchmarks/many_runs.py, figures in
+    benchmarks/RESULTS.md)."""
     cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     return len(cores) if cores else (os.cpu_count() or 1)
 

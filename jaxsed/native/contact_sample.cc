@@ -63,7 +63,7 @@ inline void Segment(const Bins& b, double lo, double hi, const double* w, double
 
 template <typename T>
 struct Sample {
-  int64_t n, capacity, count;
+  int64_t n, capacity;
   const double *z, *vx, *vz;  // float64 (the sums' precision)
   const int32_t* partner;     // [K, N]
   const T *fx, *fz, *dx, *dz, *wall_fx, *wall_fz;
@@ -80,7 +80,7 @@ void Grains(const Bins& b, const Sample<T>& s, int64_t lo, int64_t hi, double* s
     for (int64_t k = 0; k < s.capacity; ++k) {
       const int64_t slot = k * s.n + m;
       const int32_t j = s.partner[slot];
-      if (j >= s.count) continue;
+      if (j >= s.n) continue;  // an empty slot
       const double zj = s.z[j];
       if (!(zj >= 0.0 && zj < b.top)) continue;
       const double fx = double(s.fx[slot]), fz = double(s.fz[slot]);
@@ -139,7 +139,7 @@ ffi::Error ContactSample(ffi::ThreadPool pool, ffi::Buffer<ffi::F64> z, ffi::Buf
   const Bins b{table.typed_data(), upper.typed_data(), faces.typed_data(), 1.0 / dz_bins,
                faces.typed_data()[cells], int32_t(table.element_count() - 1),
                int32_t(cells - 1), stretched};
-  const Sample<T> s{n, capacity, n, z.typed_data(), vx.typed_data(), vz.typed_data(),
+  const Sample<T> s{n, capacity, z.typed_data(), vx.typed_data(), vz.typed_data(),
                     partner.typed_data(), fx.typed_data(), fz.typed_data(), dx.typed_data(),
                     dz.typed_data(), wall_fx.typed_data(), wall_fz.typed_data()};
   const int64_t row = cells * kStride;

@@ -210,16 +210,11 @@ def fluid_forces(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter, vol
 
 def _drag_fields_xla(ff: FluidForcing, column: FluidColumn, z, vx, vz, diameter, volume):
     """[3, M] (φ, β, Σ_n c_n (u(z_n) − v_x,n) V_nk/V_n/(AΔz)) of the grains for the fluid
-    update: `grid_fields` of the rows V_n, c_n and c_n (u(z_n) − v_x,n)."""
+    update: `grid_fields` of the rows V_n, c_n and c_n (u(z_n) − v_x,n); with
+    `ff.drag_at_cells` a fourth, (βV)_k = Σ_n c_n v_x,n V_nk/V_n/(AΔz) (MODEL.md 5.1)."""
     *_, slip, c = _slip_and_drag(ff, column, z, vx, vz, diameter)
-    return grid_fields(column.grid, z, 0.5 * diameter, jnp.stack([volume, c, c * slip]),
-                       ff.length)
-
-
-def _drag_velocity_field(ff: FluidForcing, column: FluidColumn, p: Particles, volume):
-    """[1, M] Σ_n c_n v_x,n V_nk/V_n/(AΔz), the (βV)_k of MODEL.md 5.1."""
-    *_, c = _slip_and_drag(ff, column, p.z, p.vx, p.vz, p.diameter)
-    return grid_fields(column.grid, p.z, 0.5 * p.diameter, (c * p.vx)[None], ff.length)
+    rows = [volume, c, c * slip] + ([c * vx] if ff.drag_at_cells else [])
+    return grid_fields(column.grid, z, 0.5 * diameter, jnp.stack(rows), ff.length)
 
 
 @jax.custom_jvp
@@ -271,8 +266,6 @@ def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, vol
         if reaction:  # A_k = Σ_n V_n a_x,n V_nk/V_n/(AΔz): the grains' acceleration density
             fields = jnp.concatenate([fields, grid_fields(
                 grid, p.z, 0.5 * p.diameter, (volume * p.ax)[None], ff.length, ff.kernel)])
-        if ff.drag_at_cells:  # (βV)_k = Σ_n c_n v_x,n V_nk/V_n/(AΔz), the last row
-            fields = jnp.concatenate([fields, _drag_velocity_field(ff, column, p, volume)])
         fields = fields if total is None else total(fields)
         phi, beta, drag = fields[0], fields[1], fields[2]
         # F_k = β_k (u_k^new − u_k) + Σ_n c_n (u(z_n) − v_n) V_nk/V_n/(AΔz): implicit in the
@@ -280,12 +273,12 @@ def update_fluid(ff: FluidForcing, column: FluidColumn, p: Particles | None, vol
         # so no momentum is lost between the grains and the fluid
         beta_v = beta * column.u - drag
         if ff.drag_at_cells:  # MODEL.md 5.1 as written: F_k = β_k u_k^new − (βV)_k
-            beta_v = fields[-1]
+            beta_v = fields[3]
         if reaction:
             # the added-mass force C_m ρ_f V_n (∂_t u − a_n) on the grains, paid by the fluid:
             # its ∂_t u part joins the fluid's inertia (implicit_step's added_mass), its a_n part
             # is the source C_m ρ_f A_k (docs/model-notes.md 21)
-            beta_v = beta_v + ff.added_mass * fields[3]
+            beta_v = beta_v + ff.added_mass * fields[-1]
     virtual = ff.added_mass / ff.rho_f if reaction and phi is not None else None  # C_m = 1/2
     factor = inertia_factor(ff, phi, column.u.dtype)
     u, tau = implicit_step(faces, column.u, ff.dt_fluid / factor, ff.theta, ff.nu,

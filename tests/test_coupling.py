@@ -342,7 +342,7 @@ def test_the_drag_sink_can_be_taken_at_the_cells_velocities(dry_bed):
 
     ff, cells = update(True)
     _, centres = update(False)
-    phi, beta, _ = _drag_fields_xla(ff, state.fluid, p.z, p.vx, p.vz, p.diameter, p.mass)
+    phi, beta = _drag_fields_xla(ff, state.fluid, p.z, p.vx, p.vz, p.diameter, p.mass)[:2]
     faces = np.asarray(state.fluid.grid.faces)
     expected, _ = implicit_step(faces, state.fluid.u, ff.dt_fluid, ff.theta, ff.nu, ff.rho_f,
                                 phi, beta, 0.0 * beta, ff.exponent, ff.turbulence)

@@ -1,0 +1,63 @@
+"""Hop lengths of turbulent saltation (s = 2000, Ga = 5), to size the campaign's domain (issue 27).
+
+Each stage: the preset's bed on `--length`, spun up to its steady state (`js.run_to_steady`,
+averaging 20 units for z_r), then every mobile grain recorded every 0.02 units for `--record`
+units and its flights above z_r measured (jaxsed/hops.py). Writes theta<Θ>-L<L>.json here.
+
+    python docs/reproduction/saltation-hops/measure.py --theta 0.03 0.1 --length 100
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+import jaxsed as js
+from jaxsed.bed import default_kick_speed
+from jaxsed.hops import hop_statistics, record_trajectories
+from jaxsed.presets import numerics_for
+from jaxsed.scene import LIGHT_FLUID
+
+HERE = Path(__file__).resolve().parent
+
+
+def measure(theta: float, length: float, record: float, seed: int = 0,
+            max_spinup: float = 300.0) -> dict:
+    scene = js.presets.get("turbulent-saltation", theta=theta, length=length)
+    numerics = numerics_for(scene, js.Numerics(dtype="float32"))
+    state = js.kick(js.init(scene, numerics, seed=seed), fraction=0.05,
+                    speed=default_kick_speed(scene), seed=seed)
+    run = js.run_to_steady(scene, state, numerics, average=20.0,
+                           criteria=js.SteadyCriteria(max_time=max_spinup), progress=False)
+    light = numerics.light_fluid(LIGHT_FLUID)
+    interface = run.bagnold
+    if interface is None:  # not steady: z_r from a 20-unit average all the same
+        sol = js.simulate(scene, run.state, 20.0, light, progress=False)
+        run_state, interface = sol.state, js.bagnold(sol.profiles, scene)
+    else:
+        run_state = run.state
+    z_r = float(interface.z_r)
+    traj = record_trajectories(scene, run_state, record, light, every=0.02)
+    stats = hop_statistics(traj, z_r)
+    return dict(theta=theta, length=length, seed=seed, steady=bool(run.steady),
+                reason=run.reason, t_steady_from=float(run.spinup_time), z_r=z_r,
+                Q=float(interface.Q), M=float(interface.M), **stats.summary(),
+                particles=int(run_state.particles.count))
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--theta", type=float, nargs="+", default=[0.03, 0.1])
+    parser.add_argument("--length", type=float, default=100.0)
+    parser.add_argument("--record", type=float, default=40.0)
+    parser.add_argument("--max-spinup", type=float, default=300.0)
+    parser.add_argument("--out", type=Path, default=HERE)
+    args = parser.parse_args()
+    for theta in args.theta:
+        result = measure(theta, args.length, args.record, max_spinup=args.max_spinup)
+        path = args.out / f"theta{theta:g}-L{args.length:g}.json"
+        path.write_text(json.dumps(result, indent=1))
+        print(json.dumps(result, indent=1), flush=True)
+
+
+if __name__ == "__main__":
+    main()

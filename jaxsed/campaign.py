@@ -362,9 +362,10 @@ def _number(value) -> float:
 
 def collect(out, write: bool = True) -> dict:
     """Pool the finished points of `out` per (condition, Θ) into results.json's structure:
-    {"conditions": [{"condition", "s", "Ga", "e", "threshold": js.threshold's fit of every
-    steady, live seed (or {"error"}), "points": [{"theta", "length", "seeds", "steady",
-    "died_at", "averaged", field, field_err, …}]}]}. A field's value is the mean over the seeds
+    {"conditions": [{"condition", "s", "Ga", "e", "theta_t", "theta_t_err" (null without a
+    fit), "threshold": js.threshold's fit of every steady, live seed (or {"error"}), "points":
+    [{"theta", "length", "seeds", "steady", "died_at", "averaged", field, field_err, …,
+    "P_zx_r", "P_zx_r_err"}]}]}. A field's value is the mean over the seeds
     of each one's value from its whole average (not the mean of its batches' values: in a dilute
     saltation cloud a 45-unit batch's z_r lands in the cloud where the whole average finds the
     bed, docs/reproduction/README.md), its error the standard error over all batches (batches
@@ -390,6 +391,8 @@ def collect(out, write: bool = True) -> dict:
                 row[f] = float(np.mean(whole))
                 row[f + "_err"] = batch_stderr(
                     [_number(v) for r in runs for v in r["batch_values"].get(f, [])])
+            # P_zx(z_r) = τ_f(z_r) − τ (τ_f = τ + P_zx, as `bagnold` defines τ_f(z_r)), units of Θ
+            row["P_zx_r"], row["P_zx_r_err"] = row["tau_f_r"] - theta, row["tau_f_r_err"]
             rows.append(row)
         members = [r for runs in by_theta.values() for r in runs]
         try:
@@ -400,6 +403,7 @@ def collect(out, write: bool = True) -> dict:
         except ValueError as error:
             fit = {"error": str(error)}
         conditions.append(dict(condition=label, s=first["s"], Ga=first["Ga"], e=first["e"],
+                               theta_t=fit.get("theta_t"), theta_t_err=fit.get("theta_t_err"),
                                threshold=fit, points=rows))
     result = dict(conditions=conditions)
     if write:

@@ -1,0 +1,30 @@
+"""Draw the seed paper's figures and its verdict table from a campaign directory.
+
+    python docs/reproduction/figures.py docs/reproduction/paper
+
+Pools the finished points (`jaxsed.campaign.collect`: results.json), then writes fig2_profiles,
+fig3_interface, fig4_trends, fig5a_phi_r, fig8_friction and M_excess (PNG) and verdicts.md into
+the directory (jaxsed/paper.py says what each claim checks).
+"""
+
+import argparse
+from pathlib import Path
+
+from jaxsed import paper
+from jaxsed.campaign import collect
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("campaign", type=Path, help="the campaign's --out directory")
+    args = parser.parse_args()
+    results = collect(args.campaign)
+    for path in paper.draw_figures(args.campaign):
+        print(path)
+    table = args.campaign / "verdicts.md"
+    table.write_text(paper.verdict_table(results))
+    print(table)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,97 @@
+"""The paper's claims against a campaign's results, and the figures drawn from them."""
+
+import json
+
+import numpy as np
+import pytest
+
+from jaxsed import paper
+
+
+def _point(theta, **fields):
+    base = dict(theta=theta, length=300.0, seeds=[0], steady=True, died_at=[None], averaged=200.0,
+                Q_r_over_Q=0.9, mu_b=0.7, mu_t_b=0.7, mu_c_b=0.7, phi_r=0.05, Pt_over_P_r=0.1,
+                M=(theta - 0.05) / 0.7, z_r=10.0)
+    base.update(fields)
+    base.setdefault("tau_f_r", 0.05)
+    out = dict(base)
+    for f in list(base):
+        if f not in ("theta", "length", "seeds", "steady", "died_at", "averaged"):
+            out[f + "_err"] = 0.005
+    return out
+
+
+def _results(points, s=2.65, Ga=20.0, e=0.9, name="bedload"):
+    return dict(conditions=[dict(condition=name, s=s, Ga=Ga, e=e, theta_t=0.05, theta_t_err=0.002,
+                                 threshold=dict(theta_t=0.05, theta_t_err=0.002, slope=1 / 0.7,
+                                                slope_err=0.05),
+                                 points=points)])
+
+
+def _verdict(results, start):
+    (v,) = [v for v in paper.verdicts(results) if v.claim.startswith(start)]
+    return v
+
+
+def test_property3_ratio_and_its_error():
+    p = _point(0.2, tau_f_r=0.06)
+    ratio, err = paper.property3_ratio(p, 0.05, 0.002)
+    assert ratio == pytest.approx((0.2 - 0.05) / (0.2 - 0.06))
+    assert err == pytest.approx(np.hypot(0.002 / 0.14, ratio * 0.005 / 0.14))
+
+
+def test_a_value_beyond_two_errors_of_the_range_fails_and_one_within_holds():
+    ok = _results([_point(0.1), _point(0.15, mu_b=0.91)])  # 0.91 − 2 × 0.005 ≤ 0.9
+    assert _verdict(ok, "μ_b between").holds is True
+    bad = _results([_point(0.1), _point(0.15, mu_b=0.95)])
+    assert _verdict(bad, "μ_b between").holds is False
+
+
+def test_property3_at_high_stages_only_and_not_steady_points_left_out():
+    points = [_point(0.07, tau_f_r=0.069),  # Θ/Θ_t = 1.4: not a high stage (its ratio is 20)
+              _point(0.15), _point(0.3),  # τ_f(z_r) = Θ_t: the ratio is exactly 1
+              _point(0.4, steady=False, tau_f_r=0.35)]
+    v = _verdict(_results(points), "−(τ − τ_t)/P_zx(z_r) ≈ 1")
+    assert v.holds is True and "(2 Θ)" in v.value
+
+
+def test_viscous_bedload_claims_and_missing_threshold():
+    points = [_point(0.6, phi_r=0.45, mu_t_b=0.3, tau_f_r=0.3),
+              _point(0.9, phi_r=0.5, mu_t_b=0.35, tau_f_r=0.45)]
+    res = _results(points, Ga=0.1)
+    assert _verdict(res, "φ(z_r) ≳ 0.4").holds is True
+    assert _verdict(res, "μ^t_b/μ_b away from 1").holds is True
+    # τ_f(z_r) = 0.3, 0.45 ≫ Θ_t: (Θ − Θ_t)/(Θ − τ_f) = 1.83, 1.89, beyond 1 by ≫ 2 errors
+    assert _verdict(res, "τ_f(z_r) > τ_t beyond").holds is True
+    res["conditions"][0]["points"][0]["tau_f_r"] = 0.05  # τ_f = Θ_t: the ratio is 1
+    assert _verdict(res, "τ_f(z_r) > τ_t beyond").holds is False
+    res["conditions"][0]["theta_t"] = None
+    assert _verdict(res, "τ_f(z_r) ≈ τ_t").holds is None
+
+
+def test_restitution_claim_compares_the_two_thresholds():
+    a = _results([_point(0.1)])["conditions"][0]
+    b = dict(_results([_point(0.1)], e=0.01, name="lubricated")["conditions"][0], theta_t=0.07)
+    (v,) = [v for v in paper.verdicts(dict(conditions=[a, b])) if v.claim.startswith("e barely")]
+    assert v.holds is False  # 0.02 apart, error 0.0028
+
+
+def test_draw_figures_and_table_from_a_campaign_directory(tmp_path):
+    res = _results([_point(0.1), _point(0.2), _point(0.3)])
+    (tmp_path / "results.json").write_text(json.dumps(res))
+    folder = tmp_path / "points" / "bedload"
+    folder.mkdir(parents=True)
+    z = np.arange(0.0, 30.0, 0.02)
+    for theta in (0.1, 0.2, 0.3):
+        stem = folder / f"theta{theta:g}-L300-seed0"
+        stem.with_name(stem.name + ".json").write_text(json.dumps({"bagnold": {"z_r": 10.0}}))
+        bump = np.exp(-((z - 10.0) ** 2))
+        np.savez(stem.with_name(stem.name + ".npz"), z=z, P_zz=1 - bump, gamma_dot=bump,
+                 production_ii=bump, coll_ii=bump + 0.1)
+    written = paper.draw_figures(tmp_path)
+    assert sorted(p.name for p in written) == sorted(
+        ["fig2_profiles.png", "fig3_interface.png", "fig4_trends.png", "fig5a_phi_r.png",
+         "fig8_friction.png", "M_excess.png"])
+    assert all(p.stat().st_size > 10_000 for p in written)
+    table = paper.verdict_table(res)
+    assert "| bedload | 32.6 | 0.05 ± 0.002 | 3 of 3 |" in table

@@ -21,7 +21,10 @@ time units after any change (`average_inertia=1` averages with it). On a 40 d be
 states differ (model notes 18, to be settled at paper scale). The averaged phase runs in windows
 whose sums are kept apart; after it, the integrated autocorrelation time τ_Q of the Q samples is
 measured and consecutive windows are merged into batches of at least BATCH_CORRELATION_TIMES · τ_Q;
-the standard error of each Bagnold field is the batch means' standard deviation / sqrt(batches).
+the standard error of each Bagnold field is the jackknife's over those batches (each batch left
+out in turn: `jackknife_pseudovalues`), which for a field linear in the sums is the batch means'
+standard deviation / sqrt(batches), and which stays right for the interface of a dilute cloud,
+where a short batch's own z_r is not the whole average's (docs/model-notes.md 22).
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ from .state import SimState
 
 __all__ = ["SteadyCriteria", "SteadyVerdict", "SteadyRun", "SteadyProgress", "run_to_steady",
            "steady_verdict", "save_progress", "load_progress",
-           "combine", "correlation_time", "batch_stderr", "merge_sums",
+           "combine", "correlation_time", "batch_stderr", "jackknife_pseudovalues", "merge_sums",
            "BATCH_CORRELATION_TIMES"]
 
 log = logging.getLogger("jaxsed")
@@ -225,6 +228,19 @@ def batch_stderr(values: np.ndarray) -> float:
     return float(np.std(values, ddof=1) / math.sqrt(len(values)))
 
 
+def jackknife_pseudovalues(whole, leave_one_out) -> np.ndarray:
+    """Jackknife pseudo-values ψ_i = n θ̂ − (n − 1) θ̂_(i) of n batches, from the estimate θ̂ of
+    all of them (`whole`, shape (F,)) and those without batch i (`leave_one_out`, (n, F)).
+    Their mean is the bias-corrected estimate and `batch_stderr` of them the jackknife standard
+    error; for a statistic linear in the batches' sums they are the batches' own values. Unlike
+    a batch's own value, each θ̂_(i) rests on (n − 1)/n of the average, so a statistic that
+    needs the whole average to be stable (the interface of a dilute saltation cloud, where a
+    short batch's z_r lands in the cloud) gets an error bar of the right size."""
+    loo = np.asarray(leave_one_out, float)
+    n = loo.shape[0]
+    return n * np.asarray(whole, float)[None, :] - (n - 1) * loo
+
+
 @dataclasses.dataclass
 class SteadyRun:
     """What `run_to_steady` returns."""
@@ -238,12 +254,14 @@ class SteadyRun:
     bagnold: BagnoldInterface | None
     """Bagnold fields of the whole averaged phase."""
     bagnold_stderr: dict
-    """Standard error of every Bagnold field from the batch means (same keys as `bagnold`)."""
+    """Jackknife standard error of every Bagnold field over the batches (same keys as
+    `bagnold`)."""
     batches: int
     batch_length: float
     batch_values: dict
-    """{field: [the Bagnold field of each batch]} behind `bagnold_stderr` (`combine` pools them
-    over seeds)."""
+    """{field: [each batch's jackknife pseudo-value]} behind `bagnold_stderr`
+    (`jackknife_pseudovalues`; a batch's own value for a field linear in the sums); `combine`
+    and campaign.collect pool them over seeds."""
     correlation_time: float
     """Integrated autocorrelation time of Q over the averaged phase."""
     windows: list
@@ -468,15 +486,20 @@ def _summarise(scene, state, verdict, averaged, criteria, samples, spun, died_at
     groups = [averaged[i:i + per_batch] for i in range(0, len(averaged), per_batch)]
     if len(groups) > 1 and len(groups[-1]) < per_batch:  # a short tail joins the batch before
         groups[-2:] = [groups[-2] + groups[-1]]
-    values = []
-    for group in groups:
-        merged = merge_sums(w.sums for w in group)
-        bag = bagnold(profiles(merged, scene), scene)
-        values.append([float(getattr(bag, f)) for f in fields])
-    values = np.asarray(values)
-    errors = {f: batch_stderr(values[:, i]) for i, f in enumerate(fields)}
     total = merge_sums(w.sums for w in averaged)
     whole = bagnold(profiles(total, scene), scene)
+
+    def row(bag):
+        return [float(getattr(bag, f)) for f in fields]
+
+    if len(groups) > 1:
+        loo = [row(bagnold(profiles(merge_sums(w.sums for j, g in enumerate(groups) if j != i
+                                               for w in g), scene), scene))
+               for i in range(len(groups))]
+        values = jackknife_pseudovalues(row(whole), loo)
+    else:
+        values = np.asarray([row(whole)])
+    errors = {f: batch_stderr(values[:, i]) for i, f in enumerate(fields)}
     length = averaged[-1].t1 - averaged[0].t0
     return SteadyRun(state, verdict, held, whole, errors, len(groups),
                      per_batch * criteria.window,

@@ -11,7 +11,7 @@ import jaxsed as js
 from jaxsed.driver import DEAD_KINETIC_ENERGY
 from jaxsed.state import ErrorCode
 from jaxsed.steady import (SteadyCriteria, Window, batch_stderr, combine, correlation_time,
-                           steady_verdict)
+                           jackknife_pseudovalues, steady_verdict)
 
 THETA = 0.1
 CRITERIA = SteadyCriteria(window=5.0, windows=6)
@@ -203,3 +203,29 @@ def test_the_average_slides_past_a_drift_the_spin_up_could_not_see(static_bed, m
     fixed = js.run_to_steady(scene, state, numerics, average=10.0,
                              criteria=SteadyCriteria(window=1.0, max_time=60.0, slide=False))
     assert not fixed.steady and "Q drifts" in fixed.reason  # without sliding: a draft
+
+
+def test_jackknife_pseudovalues_are_the_batch_means_of_a_linear_statistic():
+    rng = np.random.default_rng(1)
+    x = rng.normal(2.0, 1.0, (6, 10))  # 6 equal batches
+    loo = [[np.delete(x, i, 0).mean()] for i in range(6)]
+    pseudo = jackknife_pseudovalues([x.mean()], loo)[:, 0]
+    assert np.allclose(pseudo, x.mean(axis=1), rtol=1e-12)
+
+
+def test_jackknife_error_holds_where_the_batches_own_values_blow_up():
+    """θ = 1/mean of N(1, 1) data in 8 batches of 5: a batch's own 1/mean is heavy-tailed (a
+    batch mean near 0), the whole one is not; the jackknife error tracks the whole estimate's
+    true scatter (mean ratio 0.93 at 4000 trials), the batch values' error does not."""
+    rng = np.random.default_rng(0)
+    whole, jack, own = [], [], []
+    for _ in range(1000):
+        x = rng.normal(1.0, 1.0, (8, 5))
+        whole.append(1.0 / x.mean())
+        loo = [[1.0 / np.delete(x, i, 0).mean()] for i in range(8)]
+        jack.append(batch_stderr(jackknife_pseudovalues([whole[-1]], loo)[:, 0]))
+        own.append(batch_stderr(1.0 / x.mean(axis=1)))
+    truth = np.std(whole)
+    assert 0.8 < np.mean(jack) / truth < 1.1
+    assert np.percentile(jack, 90) / truth < 2.0
+    assert np.percentile(own, 90) / truth > 3.0

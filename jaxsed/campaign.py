@@ -34,6 +34,7 @@ system), across the cores of one machine with ``--jobs`` (one process per core b
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import json
@@ -57,7 +58,7 @@ from .steady import SteadyCriteria, batch_stderr, load_progress, run_to_steady, 
 from .transport_threshold import threshold
 
 __all__ = ["Spec", "Point", "load_spec", "points", "run_point", "run_campaign", "collect",
-           "CampaignError", "RUN_KEYS"]
+           "CampaignError", "PointBusy", "RUN_KEYS"]
 
 log = logging.getLogger("jaxsed")
 
@@ -213,14 +214,47 @@ def _write_atomic(path: Path, write) -> None:
     os.replace(partial, path)
 
 
-def run_point(point: Point, out, progress: bool | None = False, say=print) -> dict:
-    """Run (or resume, or skip when finished) one point; returns its result dict."""
-    import jax
+class PointBusy(RuntimeError):
+    """Another process holds the point's lock (it is running it now)."""
 
+
+@contextlib.contextmanager
+def _point_lock(work: Path):
+    """Hold ``<work>.lock`` (an exclusive `fcntl.flock`, released when the process dies) while a
+    point runs: a second campaign on the same directory (a repeated command, overlapping
+    shards) skips the point instead of writing the same checkpoints."""
+    import fcntl
+
+    path = work.with_name(work.name + ".lock")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise PointBusy(f"{work.name} is being run by another process (lock {path})") from None
+        try:
+            yield
+        finally:
+            path.unlink(missing_ok=True)
+
+
+def run_point(point: Point, out, progress: bool | None = False, say=print) -> dict:
+    """Run (or resume, or skip when finished) one point; returns its result dict. Raises
+    `PointBusy` when another process is running it."""
     out = Path(out)
-    result_path, profile_path, work = _paths(out, point)
+    result_path, _, work = _paths(out, point)
     if result_path.exists():
         return json.loads(result_path.read_text())
+    with _point_lock(work):
+        if result_path.exists():  # finished by the process that held the lock
+            return json.loads(result_path.read_text())
+        return _run_locked(point, out, progress, say)
+
+
+def _run_locked(point: Point, out: Path, progress, say) -> dict:
+    import jax
+
+    result_path, profile_path, work = _paths(out, point)
     resume = load_progress(work, point.scene, point.numerics)
     resumed_at = None if resume is None else float(resume.state.t)
     state = None
@@ -281,6 +315,8 @@ def _guarded(point: Point, out, say=print) -> dict:
     disk) does not stop the others; its checkpoint stays for a rerun."""
     try:
         return run_point(point, out, say=say)
+    except PointBusy as busy:
+        return {"key": point.key, "busy": str(busy)}
     except Exception as error:  # noqa: BLE001 — reported by run_campaign, never swallowed
         log.exception("jaxsed campaign: point %s failed", point.key)
         return {"key": point.key, "error": f"{type(error).__name__}: {error}"}
@@ -289,6 +325,22 @@ def _guarded(point: Point, out, say=print) -> dict:
 def _run_one(args):
     """A worker process's entry (spawned: picklable arguments)."""
     return _guarded(*args)
+
+
+def _die_with_parent(parent: int) -> None:
+    """Worker initializer: on Linux, have the kernel SIGTERM this worker when the campaign
+    process that spawned it dies (prctl PR_SET_PDEATHSIG), however it dies — a killed campaign
+    leaves no orphan running its points (elsewhere the point locks keep a rerun off them)."""
+    import ctypes
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # the parent died before the call
+        os._exit(1)
 
 
 def default_jobs() -> int:
@@ -329,9 +381,11 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
             failed.append(result)
             say(f"campaign: {result['key']} FAILED: {result['error']} (its checkpoint is kept: "
                 f"rerun to resume it)")
+        if "busy" in result:
+            say(f"campaign: {result['key']} skipped: {result['busy']}")
         left = len(todo) - finished
         rate = (time.perf_counter() - tic) / finished
-        say(f"campaign: {finished}/{len(todo)} run, {left} left (≈ {left * rate / jobs / 60:.0f} "
+        say(f"campaign: {finished}/{len(todo)} run, {left} left (≈ {left * rate / 60:.0f} "
             f"min more at this pace)")
 
     if jobs == 1:
@@ -342,13 +396,16 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
         import multiprocessing
 
         context = multiprocessing.get_context("spawn")  # JAX does not survive a fork
-        with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context) as pool:
+        with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context,
+                                                    initializer=_die_with_parent,
+                                                    initargs=(os.getpid(),)) as pool:
             for result in pool.map(_run_one, [(p, out) for p in todo]):
                 done(result)
     if failed:
         raise CampaignError(f"{len(failed)} point(s) failed: " + "; ".join(
             f"{f['key']}: {f['error']}" for f in failed))
-    return [json.loads(_paths(out, p)[0].read_text()) for p in mine]
+    return [json.loads(path.read_text()) for path in (_paths(out, p)[0] for p in mine)
+            if path.exists()]  # a point another process runs has no file yet
 
 
 class CampaignError(RuntimeError):

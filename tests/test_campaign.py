@@ -129,3 +129,68 @@ def test_seeds_pool_their_whole_averages_with_the_batches_errors(tmp_path):
     row = campaign.collect(tmp_path, write=False)["conditions"][0]["points"][0]
     assert row["z_r"] == pytest.approx(13.4) and row["seeds"] == [0, 1]
     assert row["z_r_err"] == pytest.approx(np.std([15.0, 17.5, 13.4, 13.2], ddof=1) / 2)
+
+
+def test_a_point_another_process_runs_is_skipped_not_shared(tmp_path):
+    spec = campaign.load_spec(SPEC)
+    first, second = campaign.points(spec)
+    work = campaign._paths(tmp_path, first)[2]
+    with campaign._point_lock(work):
+        with pytest.raises(campaign.PointBusy, match="another process"):
+            campaign.run_point(first, tmp_path)
+        lines = []
+        results = campaign.run_campaign(dataclasses.replace(
+            spec, conditions=[{**spec.conditions[0], "theta": [first.theta]}]), tmp_path,
+            say=lines.append)
+    assert results == [] and any("skipped" in line for line in lines)
+    assert not work.with_name(work.name + ".lock").exists()  # released
+
+
+_ORPHAN = """
+import os, sys, time, concurrent.futures, multiprocessing
+from jaxsed import campaign
+
+if __name__ == "__main__":
+    context = multiprocessing.get_context("spawn")
+    pool = concurrent.futures.ProcessPoolExecutor(1, mp_context=context,
+        initializer=campaign._die_with_parent, initargs=(os.getpid(),))
+    pool.submit(time.sleep, 60)
+    time.sleep(3)  # the worker is up
+    print(" ".join(str(p) for p in pool._processes), flush=True)
+    time.sleep(60)
+"""
+
+
+def test_the_workers_of_a_killed_campaign_die_with_it(tmp_path):
+    """Killing the campaign process (SIGKILL: no clean-up of its own runs) kills its workers:
+    an orphan would go on writing a point's checkpoints beside the rerun's."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "parent.py"
+    script.write_text(_ORPHAN)
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    workers = [int(p) for p in parent.stdout.readline().split()]
+    assert workers
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+    deadline = time.time() + 10
+    alive = workers
+    while alive and time.time() < deadline:
+        time.sleep(0.2)
+        alive = [w for w in workers if _running(w)]
+    assert not alive
+
+
+def _running(pid):
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f"/proc/{pid}/stat") as stat:  # a zombie is dead, only not reaped
+        return stat.read().split()[2] != "Z"

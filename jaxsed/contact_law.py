@@ -97,6 +97,14 @@ def _clamped_damping_ratio(e):
     implicit function's, dζ/de = 1/(de/dζ), traced only when differentiating: every chunk
     program holds this function, and a Newton step carrying the gradient made it 344 lines of
     StableHLO instead of 109 (compiled alone: 0.40 s instead of 0.20 s)."""
+    return _bisect_damping_ratio(e)
+
+
+@jax.jit
+def _bisect_damping_ratio(e):
+    """The bisection of `_clamped_damping_ratio`, compiled once per shape and dtype: called
+    eagerly (time_step on every `simulate`), an unjitted loop was traced and compiled anew at
+    each call (0.3 s)."""
     log_e = jnp.log(e)
 
     def bisect(_, bounds):

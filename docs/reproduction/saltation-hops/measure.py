@@ -28,6 +28,9 @@ def measure(theta: float, length: float, record: float, seed: int = 0,
                     speed=default_kick_speed(scene), seed=seed)
     run = js.run_to_steady(scene, state, numerics, average=20.0,
                            criteria=js.SteadyCriteria(max_time=max_spinup), progress=False)
+    if run.died_at is not None:  # no cloud to measure
+        return dict(theta=theta, length=length, seed=seed, steady=False, reason=run.reason,
+                    died_at=float(run.died_at), particles=int(run.state.particles.count))
     light = numerics.light_fluid(LIGHT_FLUID)
     interface = run.bagnold
     if interface is None:  # not steady: z_r from a 20-unit average all the same

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Verdict", "load", "verdicts", "verdict_table", "draw_figures", "impact_number",
-           "property3_ratio"]
+__all__ = ["Verdict", "load", "verdicts", "verdict_table", "point_table", "draw_figures",
+           "impact_number", "property3_ratio"]
 
 REFERENCE = {(2.65, 0.1): "viscous bedload", (2.65, 20.0): "turbulent bedload",
              (2000.0, 5.0): "turbulent saltation"}
@@ -225,8 +225,43 @@ def _restitution_claims(results: dict) -> list[Verdict]:
     return out
 
 
+def _cell(p: dict, field: str) -> str:
+    value, err = p.get(field), p.get(field + "_err")
+    if value is None or not math.isfinite(value):
+        return "–"
+    return f"{value:.3g}" if err is None or not math.isfinite(err) else f"{value:.3g} ± {err:.2g}"
+
+
+def _outcome(p: dict) -> str:
+    died = [d for d in p["died_at"] if d is not None]
+    if died:
+        return "died at t = " + ", ".join(f"{d:.3g}" for d in died)
+    return "steady" if p["steady"] else "not steady"
+
+
+def point_table(results: dict) -> str:
+    """Every point of every condition (seeds pooled) as Markdown: the outcome and the fields
+    the claims use."""
+    fields = ("M", "Q", "mu_b", "Q_r_over_Q", "phi_r", "tau_f_r", "Pt_over_P_r")
+    lines = []
+    for cond in results["conditions"]:
+        lines += [f"**{cond['condition']}** (s = {cond['s']:g}, Ga = {cond['Ga']:g}, "
+                  f"e = {cond['e']:g}, √s Ga = {impact_number(cond):.3g})", "",
+                  "| Θ | L | seeds | averaged | outcome | " + " | ".join(fields) + " |",
+                  "|" + "---|" * (5 + len(fields))]
+        for p in cond["points"]:
+            live = p["steady"] or not any(d is not None for d in p["died_at"])
+            cells = [_cell(p, f) if live else "–" for f in fields]
+            lines.append(f"| {p['theta']:g} | {p['length']:g} | "
+                         f"{','.join(str(s) for s in p['seeds'])} | {p['averaged']:.0f} | "
+                         f"{_outcome(p)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 def verdict_table(results: dict) -> str:
-    """The verdicts as a Markdown table, with each condition's Θ_t first."""
+    """The verdicts as a Markdown table, with each condition's Θ_t first and every point
+    after."""
     lines = ["| condition | √s Ga | Θ_t (M → 0) | steady points |", "|---|---|---|---|"]
     for cond in results["conditions"]:
         t = cond.get("theta_t")
@@ -235,7 +270,7 @@ def verdict_table(results: dict) -> str:
                      f"{len(_usable(cond))} of {len(cond['points'])} |")
     lines += ["", "| claim | condition | ours | verdict |", "|---|---|---|---|"]
     lines += [f"| {v.claim} | {v.condition} | {v.value} | {v.mark} |" for v in verdicts(results)]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n\n## Points\n\n" + point_table(results)
 
 
 # ---- figures ---------------------------------------------------------------------------------

@@ -95,3 +95,4 @@ def test_draw_figures_and_table_from_a_campaign_directory(tmp_path):
     assert all(p.stat().st_size > 10_000 for p in written)
     table = paper.verdict_table(res)
     assert "| bedload | 32.6 | 0.05 ± 0.002 | 3 of 3 |" in table
+    assert "| 0.2 | 300 | 0 | 200 | steady | 0.214 ± 0.005 |" in table  # M = (Θ − 0.05)/0.7

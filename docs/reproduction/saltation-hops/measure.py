@@ -2,7 +2,9 @@
 
 Each stage: the preset's bed on `--length`, spun up to its steady state (`js.run_to_steady`,
 averaging 20 units for z_r), then every mobile grain recorded every 0.02 units for `--record`
-units and its flights above z_r measured (jaxsed/hops.py). Writes theta<Θ>-L<L>.json here.
+units and its flights measured (jaxsed/hops.py) above two levels: z_r, and 1 d above the bed
+surface (the highest bin at φ ≥ BED_PHI) — in a dilute cloud a short average can put z_r in
+the cloud (docs/model-notes.md 22). Writes theta<Θ>-L<L>.json here.
 
     python docs/reproduction/saltation-hops/measure.py --theta 0.03 0.1 --length 100
 """
@@ -11,6 +13,8 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
+
 import jaxsed as js
 from jaxsed.bed import default_kick_speed
 from jaxsed.hops import hop_statistics, record_trajectories
@@ -18,6 +22,8 @@ from jaxsed.presets import numerics_for
 from jaxsed.scene import LIGHT_FLUID
 
 HERE = Path(__file__).resolve().parent
+BED_PHI = 0.3
+"""φ at the bed surface: about half the random packing's 0.58."""
 
 
 def measure(theta: float, length: float, record: float, seed: int = 0,
@@ -35,15 +41,20 @@ def measure(theta: float, length: float, record: float, seed: int = 0,
     interface = run.bagnold
     if interface is None:  # not steady: z_r from a 20-unit average all the same
         sol = js.simulate(scene, run.state, 20.0, light, progress=False)
-        run_state, interface = sol.state, js.bagnold(sol.profiles, scene)
+        run_state, interface, prof = sol.state, js.bagnold(sol.profiles, scene), sol.profiles
     else:
-        run_state = run.state
+        run_state, prof = run.state, run.profiles(scene)
     z_r = float(interface.z_r)
+    # the bed surface: the highest bin still at half the random packing's φ
+    z, phi = np.asarray(prof.z), np.asarray(prof.phi)
+    surface = float(z[phi >= BED_PHI].max())
     traj = record_trajectories(scene, run_state, record, light, every=0.02)
-    stats = hop_statistics(traj, z_r)
+    levels = {"z_r": z_r, "surface + 1": surface + 1.0}
     return dict(theta=theta, length=length, seed=seed, steady=bool(run.steady),
                 reason=run.reason, t_steady_from=float(run.spinup_time), z_r=z_r,
-                Q=float(interface.Q), M=float(interface.M), **stats.summary(),
+                bed_surface=surface, Q=float(interface.Q), M=float(interface.M),
+                hops={name: hop_statistics(traj, level).summary()
+                      for name, level in levels.items()},
                 particles=int(run_state.particles.count))
 
 

@@ -1,7 +1,8 @@
 """jaxsed — DEM + RANS simulation of non-suspended sediment transport in JAX.
 
-The public surface is this package's namespace (`__all__`, with `js.presets`, `js.plot` and
-`js.campaign`); the modules behind it are the implementation and may change.
+The public surface is this package's namespace (`__all__`, with `js.presets`, `js.plot`,
+`js.campaign`, `js.hops` and `js.paper`); the modules behind it are the implementation and may
+change.
 
 The model of Durán, Andreotti & Claudin (2012) as corrected by Pähtz & Durán (MODEL.md). Units:
 length d, density ρ_p, acceleration g̃ = (1 − 1/s) g.
@@ -37,17 +38,17 @@ def __getattr__(name):
     """matplotlib (js.plot) and orbax (checkpoints, campaigns) are imported on first use only."""
     import importlib
 
-    if name in ("plot", "checkpoint", "campaign"):
+    if name in ("plot", "checkpoint", "campaign", "hops", "paper"):
         return importlib.import_module(f".{name}", __name__)
     if name in ("save_checkpoint", "load_checkpoint", "read_checkpoint", "CheckpointManager"):
         module = importlib.import_module(".checkpoint", __name__)
         return module.Manager if name == "CheckpointManager" else getattr(module, name)
     raise AttributeError(f"module 'jaxsed' has no attribute {name!r}")
 
-__all__ = ["Scene", "Numerics", "presets", "plot", "campaign", "init", "init_particles", "simulate",
-           "Solution", "SimulationError", "SimState", "fluid_profile", "profiles", "bagnold",
-           "Profiles", "ProfileSums", "BagnoldInterface", "save_checkpoint", "load_checkpoint",
-           "Particles", "Contacts", "ErrorCode", "describe_error", "sweep", "SweepResult",
-           "threshold", "ThresholdFit", "sensitivity", "Sensitivity", "run_to_steady",
-           "SteadyCriteria", "SteadyRun", "SteadyVerdict", "kick", "tile", "host_devices",
-           "read_checkpoint", "CheckpointManager", "enable_compile_cache"]
+__all__ = ["Scene", "Numerics", "presets", "plot", "campaign", "hops", "paper", "init",
+           "init_particles", "simulate", "Solution", "SimulationError", "SimState", "fluid_profile",
+           "profiles", "bagnold", "Profiles", "ProfileSums", "BagnoldInterface", "save_checkpoint",
+           "load_checkpoint", "Particles", "Contacts", "ErrorCode", "describe_error", "sweep",
+           "SweepResult", "threshold", "ThresholdFit", "sensitivity", "Sensitivity",
+           "run_to_steady", "SteadyCriteria", "SteadyRun", "SteadyVerdict", "kick", "tile",
+           "host_devices", "read_checkpoint", "CheckpointManager", "enable_compile_cache"]

@@ -10,19 +10,18 @@ the directory (jaxsed/paper.py says what each claim checks).
 import argparse
 from pathlib import Path
 
-from jaxsed import paper
-from jaxsed.campaign import collect
+import jaxsed as js
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("campaign", type=Path, help="the campaign's --out directory")
     args = parser.parse_args()
-    results = collect(args.campaign)
-    for path in paper.draw_figures(args.campaign):
+    results = js.campaign.collect(args.campaign)
+    for path in js.paper.draw_figures(args.campaign):
         print(path)
     table = args.campaign / "verdicts.md"
-    table.write_text(paper.verdict_table(results))
+    table.write_text(js.paper.verdict_table(results))
     print(table)
 
 

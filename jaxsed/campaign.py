@@ -421,8 +421,9 @@ def collect(out, write: bool = True) -> dict:
     """Pool the finished points of `out` per (condition, Θ) into results.json's structure:
     {"conditions": [{"condition", "s", "Ga", "e", "theta_t", "theta_t_err" (null without a
     fit), "threshold": js.threshold's fit of every steady, live seed (or {"error"}), "points":
-    [{"theta", "length", "seeds", "steady", "died_at", "averaged", field, field_err, …,
-    "P_zx_r", "P_zx_r_err"}]}]}. A field's value is the mean over the seeds
+    [{"theta", "length", "seeds", "steady", "died_at", "averaged", "wall_s" (the seeds' run
+    times summed), field, field_err, …, "P_zx_r", "P_zx_r_err"}]}], "point_time_s": the sum of
+    every point's wall time}. A field's value is the mean over the seeds
     of each one's value from its whole average (not the mean of its batches' values: in a dilute
     saltation cloud a 45-unit batch's z_r lands in the cloud where the whole average finds the
     bed, docs/reproduction/README.md), its error the standard error over all batches (batches
@@ -442,7 +443,8 @@ def collect(out, write: bool = True) -> dict:
             row = dict(theta=theta, length=length, seeds=sorted(r["seed"] for r in runs),
                        steady=all(r["steady"]["reached"] for r in runs),
                        died_at=[r["steady"]["died_at"] for r in runs],
-                       averaged=sum(r["averaged_time"] for r in runs))
+                       averaged=sum(r["averaged_time"] for r in runs),
+                       wall_s=sum(r["run_info"]["wall_s"] for r in runs))
             for f in fields:
                 whole = [_number((r["bagnold"] or {}).get(f)) for r in runs]
                 row[f] = float(np.mean(whole))
@@ -462,7 +464,8 @@ def collect(out, write: bool = True) -> dict:
         conditions.append(dict(condition=label, s=first["s"], Ga=first["Ga"], e=first["e"],
                                theta_t=fit.get("theta_t"), theta_t_err=fit.get("theta_t_err"),
                                threshold=fit, points=rows))
-    result = dict(conditions=conditions)
+    result = dict(conditions=conditions, point_time_s=sum(
+        p["wall_s"] for c in conditions for p in c["points"]))
     if write:
         _write_atomic(out / "results.json", lambda p: p.write_text(_json(result)))
     return result

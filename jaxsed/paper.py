@@ -270,7 +270,9 @@ def verdict_table(results: dict) -> str:
                      f"{len(_usable(cond))} of {len(cond['points'])} |")
     lines += ["", "| claim | condition | ours | verdict |", "|---|---|---|---|"]
     lines += [f"| {v.claim} | {v.condition} | {v.value} | {v.mark} |" for v in verdicts(results)]
-    return "\n".join(lines) + "\n\n## Points\n\n" + point_table(results)
+    hours = results.get("point_time_s", 0.0) / 3600.0
+    return ("\n".join(lines) + f"\n\n## Points ({hours:.1f} h of point time in all)\n\n"
+            + point_table(results))
 
 
 # ---- figures ---------------------------------------------------------------------------------

@@ -112,7 +112,35 @@ def _high_stage(cond):
 def verdicts(results: dict) -> list[Verdict]:
     """Every claim against every condition it concerns (module docstring)."""
     out = [v for cond in results["conditions"] for v in _condition_verdicts(cond)]
-    return out + _restitution_claims(results)
+    return out + _restitution_claims(results) + _domain_claims(results)
+
+
+DOMAIN_FIELDS = ("M", "Q", "mu_b", "Q_r_over_Q", "tau_f_r")
+"""The fields `_domain_claims` compares between two domain lengths."""
+
+
+def _domain_claims(results: dict) -> list[Verdict]:
+    """Issue 27's check of the domain: a point on two lengths (same s, Ga, e, Θ; steady and
+    alive on both) gives the same fields within two standard errors of their difference."""
+    out = []
+    by_scene: dict = {}
+    for cond in results["conditions"]:
+        for p in _usable(cond):
+            by_scene.setdefault((cond["s"], cond["Ga"], cond["e"], p["theta"]), {})[
+                p["length"]] = p
+    for (s, ga, e, theta), by_length in sorted(by_scene.items()):
+        if len(by_length) < 2:
+            continue
+        (short, a), (long, b) = sorted(by_length.items())[0], sorted(by_length.items())[-1]
+        parts, agree = [], True
+        for f in DOMAIN_FIELDS:
+            diff, err = b[f] - a[f], math.hypot(_err(a, f), _err(b, f))
+            agree &= abs(diff) <= SIGMAS * err
+            parts.append(f"{f} {a[f]:.3g} / {b[f]:.3g}")
+        out.append(Verdict(f"the domain does not matter: {long:g} d against {short:g} d "
+                           "(issue 27; ✓ when every field agrees within two errors)",
+                           f"s={s:g}, Ga={ga:g}, e={e:g}, Θ={theta:g}", "; ".join(parts), agree))
+    return out
 
 
 def _field(f):

@@ -11,7 +11,7 @@ from jaxsed import paper
 def _point(theta, **fields):
     base = dict(theta=theta, length=300.0, seeds=[0], steady=True, died_at=[None], averaged=200.0,
                 Q_r_over_Q=0.9, mu_b=0.7, mu_t_b=0.7, mu_c_b=0.7, phi_r=0.05, Pt_over_P_r=0.1,
-                M=(theta - 0.05) / 0.7, z_r=10.0)
+                M=(theta - 0.05) / 0.7, Q=0.5, z_r=10.0)
     base.update(fields)
     base.setdefault("tau_f_r", 0.05)
     out = dict(base)
@@ -96,3 +96,16 @@ def test_draw_figures_and_table_from_a_campaign_directory(tmp_path):
     table = paper.verdict_table(res)
     assert "| bedload | 32.6 | 0.05 ± 0.002 | 3 of 3 |" in table
     assert "| 0.2 | 300 | 0 | 200 | steady | 0.214 ± 0.005 |" in table  # M = (Θ − 0.05)/0.7
+
+
+def test_domain_claim_compares_the_same_point_on_two_lengths():
+    short = _results([_point(0.2)])["conditions"][0]
+    long = dict(_results([dict(_point(0.2, M=0.3), length=1181.0)],
+                         name="long")["conditions"][0], theta_t=None)
+    (v,) = [v for v in paper.verdicts(dict(conditions=[short, long]))
+            if v.claim.startswith("the domain")]
+    assert v.holds is False and "M 0.214 / 0.3" in v.value  # 0.086 apart, error 0.007
+    long["points"][0]["M"] = 0.215
+    (v,) = [v for v in paper.verdicts(dict(conditions=[short, long]))
+            if v.claim.startswith("the domain")]
+    assert v.holds is True

@@ -32,7 +32,7 @@ from .state import ErrorCode, SimState, SimulationError, describe_error
 from .step import kinetic_energy, make_constants, run_steps, scene_arrays, time_step
 
 __all__ = ["simulate", "Solution", "SimulationError", "TransportWatch", "run_chunk", "chunk",
-           "DEAD_KINETIC_ENERGY", "DEAD_Q"]
+           "DEAD_KINETIC_ENERGY", "DEAD_Q", "transport_speed"]
 
 log = logging.getLogger("jaxsed")
 
@@ -44,7 +44,18 @@ DEAD_KINETIC_ENERGY = 1e-5
 hopping at ≈ √(g̃ d) carries ≈ 1 m̄ g̃ d, so one mover among 10⁴ grains is above it
 (docs/model-notes.md 18)."""
 DEAD_Q = 1e-3
-"""|Q| (ρ_p d √(g̃ d)) below which transport counts as stopped (with DEAD_KINETIC_ENERGY)."""
+"""|Q| (ρ_p d √(g̃ d)) below which transport counts as stopped (with DEAD_KINETIC_ENERGY).
+Both floors are for grains that move at ≈ √(g̃ d); `transport_speed` scales them to a scene
+whose grains cannot (viscous bedload)."""
+
+
+def transport_speed(scene: Scene) -> float:
+    """The speed scale (√(g̃ d)) of a scene's moving grains, by which TransportWatch scales its
+    floors (DEAD_Q × it, DEAD_KINETIC_ENERGY × its square): min(1, v_s), v_s = √s Ga / 18 the
+    Stokes settling speed — 0.009 for sand in oil (s = 2.65, Ga = 0.1), whose creeping bed
+    carries Q ≈ 0.003 at Θ = 0.25 and was declared dead at Θ ≤ 0.2 against the unscaled floor
+    (docs/model-notes.md 22); 1 wherever grains reach √(g̃ d) (Ga ≳ 11 at s = 2.65)."""
+    return min(1.0, math.sqrt(float(scene.s)) * float(scene.Ga) / 18.0)
 
 
 @dataclasses.dataclass
@@ -238,8 +249,9 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
 
     With `dead_after` (a time, e.g. a few hop times) the run watches for transport death: when
     every sample over `dead_after` has kinetic energy per grain < DEAD_KINETIC_ENERGY and
-    |Q| < DEAD_Q, it stops with ErrorCode.TRANSPORT_DIED in `status` (not raised),
-    `Solution.died_at` set to the last live sample's time, and the profiles averaged up to then.
+    |Q| < DEAD_Q (both scaled by `transport_speed(scene)`), it stops with
+    ErrorCode.TRANSPORT_DIED in `status` (not raised), `Solution.died_at` set to the last live
+    sample's time, and the profiles averaged up to then.
     A `TransportWatch` instead of a time carries the watch over consecutive calls.
     """
     numerics = Numerics() if numerics is None else numerics
@@ -251,7 +263,7 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
     if average is not None and not (math.isfinite(average) and average >= 0):
         raise ValueError(f"average = {average!r} is invalid: allowed is None or average >= 0")
     if dead_after is not None and not isinstance(dead_after, TransportWatch):
-        dead_after = TransportWatch(dead_after)
+        dead_after = TransportWatch(dead_after, transport_speed(scene))
     if scene.fluid and state.fluid is None:
         raise ValueError("Scene.fluid = True but the state has no fluid column: build the state "
                          "with js.init / js.init_particles from a scene with fluid=True")
@@ -328,12 +340,16 @@ class TransportWatch:
     consecutive `simulate` calls sees a death that spans them; a call that began inside the
     quiet span gets back the sums it was given (nothing of it is averaged)."""
 
-    def __init__(self, dead_after: float):
+    def __init__(self, dead_after: float, speed: float = 1.0):
+        """`speed`: the scene's `transport_speed`, which scales the floors."""
         if not (math.isfinite(dead_after) and dead_after > 0):
             raise ValueError(f"dead_after = {dead_after!r} is invalid: allowed is None or a "
                              f"time > 0")
+        if not (math.isfinite(speed) and 0 < speed <= 1):
+            raise ValueError(f"speed = {speed!r} is invalid: allowed is 0 < speed <= 1")
         self.dead_after, self.last_live, self.sums, self.died_at = dead_after, None, None, None
         self.quiet = False
+        self.q_floor, self.energy_floor = DEAD_Q * speed, DEAD_KINETIC_ENERGY * speed ** 2
 
     def start(self, t0: float, sums):
         """A call begins at t0 with `sums` (the first call's start counts as live)."""
@@ -345,8 +361,8 @@ class TransportWatch:
     def dead(self, sample: dict, sums_before) -> bool:
         """Feed the sample that ends a chunk (with the sums before the chunk); True once dead."""
         t = float(sample["t"])
-        still = (float(sample["kinetic_energy"]) < DEAD_KINETIC_ENERGY
-                 and abs(float(sample["Q"])) < DEAD_Q)
+        still = (float(sample["kinetic_energy"]) < self.energy_floor
+                 and abs(float(sample["Q"])) < self.q_floor)
         if not still:
             self.quiet = False
             self.last_live = t

@@ -39,7 +39,7 @@ import numpy as np
 
 from .diagnostics import BagnoldInterface, ProfileSums, bagnold, profiles
 from .scene import LIGHT_FLUID, Numerics, Scene
-from .driver import Solution, TransportWatch, simulate
+from .driver import Solution, TransportWatch, simulate, transport_speed
 from .state import SimState
 
 __all__ = ["SteadyCriteria", "SteadyVerdict", "SteadyRun", "SteadyProgress", "run_to_steady",
@@ -392,7 +392,7 @@ def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = Non
     light, averaging = numerics.light_fluid(spinup_inertia), numerics.light_fluid(average_inertia)
     p = SteadyProgress(state, [], [], []) if resume is None else resume
     tic = time.perf_counter() - p.wall
-    watch = TransportWatch(criteria.dead_after)
+    watch = TransportWatch(criteria.dead_after, transport_speed(scene))
     watch.last_live, watch.quiet = p.watch
     theta = float(scene.theta)
 

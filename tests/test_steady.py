@@ -229,3 +229,21 @@ def test_jackknife_error_holds_where_the_batches_own_values_blow_up():
     assert 0.8 < np.mean(jack) / truth < 1.1
     assert np.percentile(jack, 90) / truth < 2.0
     assert np.percentile(own, 90) / truth > 3.0
+
+
+def test_the_death_floors_follow_the_grains_speed_scale():
+    """Sand in oil creeps at Θ = 0.2 with |Q| ≈ 5e-4–4e-3 and a kinetic energy per grain of
+    1.5e-6–3.8e-6 in both precisions (40 d, 2026-12-20): transport, below the floors of grains
+    that move at √(g̃ d). Scaled by the Stokes speed √s Ga / 18 = 0.009 it stays alive."""
+    from jaxsed.driver import TransportWatch, transport_speed
+
+    oil = js.presets.get("viscous-bedload", theta=0.2)
+    assert transport_speed(oil) == pytest.approx(math.sqrt(2.65) * 0.1 / 18)
+    assert transport_speed(js.presets.get("turbulent-bedload")) == 1.0
+    creep = {"t": 10.0, "kinetic_energy": 2e-6, "Q": 5e-4}
+    for speed, dead in ((1.0, True), (transport_speed(oil), False)):
+        watch = TransportWatch(2.0, speed)
+        watch.start(0.0, None)
+        assert watch.dead(creep, None) is dead
+    with pytest.raises(ValueError, match="speed"):
+        TransportWatch(2.0, 0.0)

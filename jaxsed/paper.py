@@ -195,11 +195,17 @@ def _condition_verdicts(cond: dict) -> list[Verdict]:
         out.append(_range_claim("φ(z_r) ≳ 0.4 (liquidlike) at Θ ≥ 2 Θ_t for √s Ga ≤ 1 "
                                 "(Fig. 5a)", cond, high, _field("phi_r"), _error("phi_r"),
                                 0.4, 1.0))
-        out.append(_range_claim("μ^t_b/μ_b away from 1 (outside 0.7–1.3) at Θ ≥ 2 Θ_t for "
-                                "√s Ga ≤ 1 (Fig. 8a)", cond, high,
-                                lambda p: abs(p["mu_t_b"] / p["mu_b"] - 1.0),
-                                lambda p: _err(p, "mu_t_b") / p["mu_b"], 0.3, math.inf,
-                                strict=True))
+        claim = ("μ^t_b/μ_b away from 1 (outside 0.7–1.3) at Θ ≥ 2 Θ_t for √s Ga ≤ 1 "
+                 "(Fig. 8a)")
+        if high:
+            ratios = [p["mu_t_b"] / p["mu_b"] for p in high]
+            errors = [_err(p, "mu_t_b") / p["mu_b"] for p in high]
+            outside = all(_within([r], [e], -math.inf, 0.7, strict=True)
+                          or _within([r], [e], 1.3, math.inf, strict=True)
+                          for r, e in zip(ratios, errors))
+            out.append(Verdict(claim, name, _span(ratios, errors), outside))
+        else:
+            out.append(Verdict(claim, name, "no point", None))
     else:
         out.append(_range_claim("φ(z_r) < 0.4 (gaslike) for √s Ga > 1 (Fig. 5a)", cond,
                                 usable, _field("phi_r"), _error("phi_r"), 0.0, 0.4))

@@ -23,8 +23,8 @@ whose sums are kept apart; after it, the integrated autocorrelation time τ_Q of
 measured and consecutive windows are merged into batches of at least BATCH_CORRELATION_TIMES · τ_Q;
 the standard error of each Bagnold field is the jackknife's over those batches (each batch left
 out in turn: `jackknife_pseudovalues`), which for a field linear in the sums is the batch means'
-standard deviation / sqrt(batches), and which stays right for the interface of a dilute cloud,
-where a short batch's own z_r is not the whole average's (docs/model-notes.md 22).
+standard deviation / sqrt(batches), and which is not thrown by one short batch where a
+statistic needs the whole average (a dilute cloud's z_r: docs/model-notes.md 22).
 """
 
 from __future__ import annotations
@@ -235,7 +235,8 @@ def jackknife_pseudovalues(whole, leave_one_out) -> np.ndarray:
     error; for a statistic linear in the batches' sums they are the batches' own values. Unlike
     a batch's own value, each θ̂_(i) rests on (n − 1)/n of the average, so a statistic that
     needs the whole average to be stable (the interface of a dilute saltation cloud, where a
-    short batch's z_r lands in the cloud) gets an error bar of the right size."""
+    short batch's z_r lands in the cloud) is not thrown by one short batch (tests/test_steady.py
+    shows it on synthetic data, docs/model-notes.md 22)."""
     loo = np.asarray(leave_one_out, float)
     n = loo.shape[0]
     return n * np.asarray(whole, float)[None, :] - (n - 1) * loo

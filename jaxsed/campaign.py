@@ -222,7 +222,9 @@ class PointBusy(RuntimeError):
 def _point_lock(work: Path):
     """Hold ``<work>.lock`` (an exclusive `fcntl.flock`, released when the process dies) while a
     point runs: a second campaign on the same directory (a repeated command, overlapping
-    shards) skips the point instead of writing the same checkpoints."""
+    shards) skips the point instead of writing the same checkpoints. The file stays (in the
+    ignored work/ folder): unlinking it would let a process that opened it before the unlink
+    and one that creates it anew both hold "the" lock."""
     import fcntl
 
     path = work.with_name(work.name + ".lock")
@@ -232,10 +234,7 @@ def _point_lock(work: Path):
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             raise PointBusy(f"{work.name} is being run by another process (lock {path})") from None
-        try:
-            yield
-        finally:
-            path.unlink(missing_ok=True)
+        yield
 
 
 def run_point(point: Point, out, progress: bool | None = False, say=print) -> dict:

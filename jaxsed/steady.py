@@ -494,9 +494,10 @@ def _summarise(scene, state, verdict, averaged, criteria, samples, spun, died_at
         return [float(getattr(bag, f)) for f in fields]
 
     if len(groups) > 1:
-        loo = [row(bagnold(profiles(merge_sums(w.sums for j, g in enumerate(groups) if j != i
-                                               for w in g), scene), scene))
-               for i in range(len(groups))]
+        # the sums are plain float64 sums: all but batch i is the total minus batch i's
+        without = [jax.tree.map(lambda a, b: a - b, total, merge_sums(w.sums for w in group))
+                   for group in groups]
+        loo = [row(bagnold(profiles(rest, scene), scene)) for rest in without]
         values = jackknife_pseudovalues(row(whole), loo)
     else:
         values = np.asarray([row(whole)])

@@ -146,7 +146,8 @@ def test_a_point_another_process_runs_is_skipped_not_shared(tmp_path):
             spec, conditions=[{**spec.conditions[0], "theta": [first.theta]}]), tmp_path,
             say=lines.append)
     assert results == [] and any("skipped" in line for line in lines)
-    assert not work.with_name(work.name + ".lock").exists()  # released
+    with campaign._point_lock(work):  # released: it can be taken again
+        pass
 
 
 _ORPHAN = """

@@ -6,11 +6,15 @@ A run is steady (docs/model-notes.md 18) when, over the last `SteadyCriteria.win
 
 (a) the mean stress reaching the bottom (bottom impulse over the span / (L · span)) is Θ within
     `stress_tol` — the column carries the imposed stress down to the bed;
-(b) the window means of Q, of the transported mass M (the Bagnold M of each window's own profile
-    sums, at the continuous "centroid" interface) and of the fluid's momentum ∫ ρ_f u dz show no
-    linear trend beyond their noise: the fitted slope times the span is within the Student-t 95 %
-    bound of its standard error (from the residuals), and within `drift_tol` of the quantity's mean,
-    for each of them;
+(b) the window means of Q, of the transported mass M and of the fluid's momentum ∫ ρ_f u dz show
+    no linear trend beyond their noise: the fitted slope times the span is within the Student-t
+    95 % bound of its standard error (from the residuals), and within `drift_tol` of the
+    quantity's mean, for each of them. Each window's M is the grain volume of its own profile
+    above one height shared by the span: the median of the windows' own interfaces (the
+    continuous "centroid" z_r of each window's sums). A window's own z_r can jump metres of
+    bed, where the bed's noisy P_zz γ̇ outweighs a weak transport layer's (viscous bedload near
+    threshold: window M 0.04 ↔ 4), and M above it jumps with it although the mass does not
+    change (docs/model-notes.md 23);
 (c) transport is alive (no `simulate(dead_after=…)` death).
 
 Spin-up uses a light fluid (Numerics.fluid_inertia × `spinup_inertia`: the column reaches a new
@@ -115,10 +119,30 @@ class Window:
     bottom_impulse: float
     """Impulse reaching the bottom during the window (per bed length: divide by the duration)."""
     sums: ProfileSums | None
+    z_r: float = math.nan
+    """The window's own interface (the "centroid" z_r of its sums; NaN without profiles)."""
+    phi: np.ndarray | None = None
+    """The window's volume fraction profile on `grid` (the mass above any height, `mass_above`)."""
+    grid: tuple | None = None
+    """(bin centres, bin heights) of `phi`."""
 
     @property
     def bottom_stress(self) -> float:
         return self.bottom_impulse / (self.t1 - self.t0)
+
+    def mass_above(self, z: float) -> float:
+        """Grain volume per bed area above `z`, ∫_z^∞ φ dz (the Bagnold M for z_r = z)."""
+        centres, heights = self.grid
+        return float(np.sum(self.phi * np.clip(centres + 0.5 * heights - z, 0.0, heights)))
+
+
+def span_masses(windows: list[Window]) -> np.ndarray:
+    """Each window's M above the span's one height, the median of the windows' own interfaces
+    (module docstring, (b)); their own M where some window has no profile kept."""
+    if any(w.phi is None or not math.isfinite(w.z_r) for w in windows):
+        return np.asarray([w.M for w in windows], float)
+    level = float(np.median([w.z_r for w in windows]))
+    return np.asarray([w.mass_above(level) for w in windows], float)
 
 
 @dataclasses.dataclass
@@ -175,8 +199,9 @@ def steady_verdict(windows: list[Window], theta: float, criteria: SteadyCriteria
     span = last[-1].t1 - last[0].t0
     ratio = sum(w.bottom_impulse for w in last) / span / theta if theta > 0 else math.nan
     mid = np.asarray([0.5 * (w.t0 + w.t1) for w in last])
-    trends = {name: _trend(mid, np.asarray([getattr(w, name) for w in last], float), span)
-              for name in ("Q", "M", "fluid_momentum")}
+    series = dict(Q=np.asarray([w.Q for w in last], float), M=span_masses(last),
+                  fluid_momentum=np.asarray([w.fluid_momentum for w in last], float))
+    trends = {name: _trend(mid, y, span) for name, y in series.items()}
     failed = []
     if not abs(ratio - 1.0) <= criteria.stress_tol:
         failed.append(f"bottom stress {ratio:.4f} Θ (allowed 1 ± {criteria.stress_tol:g})")
@@ -326,15 +351,21 @@ class SteadyRun:
 
 def _window(scene: Scene, sol: Solution, t0: float, impulse0: float) -> Window:
     s = sol.samples
-    M = math.nan
+    M = z_r = math.nan
+    phi = grid = None
     if sol.profiles is not None:
         # the continuous interface: the vertex one jumps between a dense bed's near-equal
         # peaks of P_zz γ̇ (viscous bedload at Θ = 1: window M 0.40 ↔ 0.83), a false trend
-        M = float(bagnold(sol.profiles, scene, interface="centroid").M)
+        bag = bagnold(sol.profiles, scene, interface="centroid")
+        M, z_r = float(bag.M), float(bag.z_r)
+        prof = jax.device_get(sol.profiles)
+        # six decimals: short in a checkpoint's JSON, and the same number back from it
+        phi, grid = np.round(np.asarray(prof.phi, float), 6), (np.asarray(prof.z, float),
+                                                               np.asarray(prof.dz, float))
     return Window(t0=t0, t1=float(s["t"][-1]), Q=float(np.mean(s["Q"])), M=M,
                   fluid_momentum=float(np.mean(s["fluid_momentum"])),
                   bottom_impulse=(float(s["bottom_impulse"][-1]) - impulse0) / scene.length,
-                  sums=sol.sums)
+                  sums=sol.sums, z_r=z_r, phi=phi, grid=grid)
 
 
 @dataclasses.dataclass
@@ -417,6 +448,7 @@ def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = Non
     while len(p.spin) < spin_windows and p.died_at is None and not verdict.reached:
         window, p.died_at = run(light, min(criteria.window, criteria.max_time - p.elapsed), 0, 0)
         p.spin.append(dataclasses.replace(window, sums=None))
+        _forget_profiles(p.spin[:-criteria.windows])
         p.elapsed = min(p.elapsed + criteria.window, criteria.max_time)
         verdict = steady_verdict(p.spin, theta, criteria, p.died_at)
         if on_window is not None:
@@ -451,6 +483,7 @@ def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = Non
             for k in range(first, first + len(moved)):
                 p.series[k] = {**p.series[k], "phase": np.zeros_like(p.series[k]["phase"])}
             p.spin += [dataclasses.replace(w, sums=None) for w in moved]
+            _forget_profiles(p.spin[:-criteria.windows])
             p.elapsed += sum(w.t1 - w.t0 for w in moved)
             p.slides += 1
             if on_window is not None:
@@ -461,6 +494,13 @@ def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = Non
     run = _summarise(scene, p.state, verdict, p.averaged, criteria, samples, p.elapsed,
                      p.died_at, time.perf_counter() - tic, p.steps)
     return dataclasses.replace(run, slides=p.slides)
+
+
+def _forget_profiles(windows: list[Window]) -> None:
+    """Drop the φ profiles of spin-up windows no trend test will span again (checkpoints stay
+    small: a profile is ≈ 500 numbers)."""
+    for w in windows:
+        w.phi = w.grid = None
 
 
 def _held(averaged, theta, criteria, died_at=None) -> SteadyVerdict:
@@ -525,7 +565,7 @@ def combine(runs: list[SteadyRun], scene: Scene):
     return whole, errors
 
 
-_WINDOW_SCALARS = ("t0", "t1", "Q", "M", "fluid_momentum", "bottom_impulse")
+_WINDOW_SCALARS = ("t0", "t1", "Q", "M", "fluid_momentum", "bottom_impulse", "z_r")
 
 
 def save_progress(folder, progress: SteadyProgress, scene: Scene, numerics: Numerics,
@@ -535,10 +575,14 @@ def save_progress(folder, progress: SteadyProgress, scene: Scene, numerics: Nume
     from .checkpoint import Manager
 
     def scalars(w):
-        return {name: getattr(w, name) for name in _WINDOW_SCALARS}
+        return {name: getattr(w, name) for name in _WINDOW_SCALARS} | dict(
+            phi=None if w.phi is None else w.phi.tolist())
 
+    windows = progress.spin + progress.averaged
+    grid = next((w.grid for w in windows if w.grid is not None), None)
     meta = dict(spin=[scalars(w) for w in progress.spin],
                 averaged=[scalars(w) for w in progress.averaged],
+                grid=None if grid is None else [g.tolist() for g in grid],
                 series=[{k: np.asarray(v).tolist() for k, v in s.items()}
                         for s in progress.series],
                 elapsed=progress.elapsed, steps=progress.steps, wall=progress.wall,
@@ -571,8 +615,16 @@ def load_progress(folder, scene: Scene | None = None,
         manager.close()
     meta = ckpt.extra["steady_progress"]
     sums = list(ckpt.sums) if ckpt.sums is not None else []
-    spin = [Window(**w, sums=None) for w in meta["spin"]]
-    averaged = [Window(**w, sums=s) for w, s in zip(meta["averaged"], sums)]
+    grid = None if meta.get("grid") is None else tuple(np.asarray(g) for g in meta["grid"])
+
+    def window(w, sums):
+        phi = w.get("phi")
+        # a checkpoint written before windows kept z_r and φ: its windows' own M is used
+        return Window(**{k: w[k] for k in _WINDOW_SCALARS if k in w}, sums=sums,
+                      phi=None if phi is None else np.asarray(phi), grid=grid)
+
+    spin = [window(w, None) for w in meta["spin"]]
+    averaged = [window(w, s) for w, s in zip(meta["averaged"], sums)]
     series = [{k: np.asarray(v) for k, v in s.items()} for s in meta["series"]]
     return SteadyProgress(ckpt.state, spin, averaged, series, meta["elapsed"], meta["steps"],
                           meta["wall"], meta["died_at"], tuple(meta["watch"]),

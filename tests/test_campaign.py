@@ -4,6 +4,7 @@ checkpoint) to the same results as an uninterrupted one, and the seeds pool in r
 
 import dataclasses
 import json
+import math
 
 import jax
 import numpy as np
@@ -76,7 +77,10 @@ def test_progress_round_trips_the_averaged_sums(tmp_path):
     numerics = js.Numerics(dtype="float32")
     sol = js.simulate(scene, js.init(scene, numerics, seed=0), 0.5, numerics, save_every=0.25,
                       progress=False)
-    window = steady.Window(0.0, 0.5, 0.1, 0.2, 3.0, 0.04, sol.sums)
+    prof = jax.device_get(sol.profiles)
+    window = steady.Window(0.0, 0.5, 0.1, 0.2, 3.0, 0.04, sol.sums, z_r=1.5,
+                           phi=np.asarray(prof.phi, float),
+                           grid=(np.asarray(prof.z, float), np.asarray(prof.dz, float)))
     progress = steady.SteadyProgress(sol.state, [steady.Window(0.0, 0.5, 0.1, 0.2, 3.0, 0.04,
                                                                None)],
                                      [window], [dict(sol.samples)], 0.5, 100, 1.0, None,
@@ -90,6 +94,9 @@ def test_progress_round_trips_the_averaged_sums(tmp_path):
     steady.save_progress(tmp_path / "ck2", progress, scene, numerics)
     back = steady.load_progress(tmp_path / "ck2", scene, numerics)
     assert back.spin[0].Q == 0.1 and back.watch == (0.5, False)
+    assert back.spin[0].phi is None and math.isnan(back.spin[0].z_r)
+    assert back.averaged[0].z_r == 1.5
+    assert back.averaged[0].mass_above(1.5) == pytest.approx(window.mass_above(1.5), rel=1e-5)
     for a, b in zip(jax.tree.leaves(sol.sums), jax.tree.leaves(back.averaged[0].sums)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     np.testing.assert_array_equal(np.asarray(back.state.particles.z),

@@ -65,6 +65,41 @@ def test_too_few_windows_and_death_are_not_steady():
     assert not dead.reached and "died" in dead.reason
 
 
+def layered_windows(masses, jumps, n=6):
+    """Windows over a bed (φ = 0.6 up to z = 10) with a transport layer of grain volume
+    `masses[i]` above it; window i's own interface sits at 10 d, or 5 d deep in the bed where
+    `jumps[i]` (its own M then counts 3 d of bed)."""
+    z = np.arange(0.025, 20.0, 0.05)
+    dz = np.full_like(z, 0.05)
+    out = []
+    for i, (mass, jump) in enumerate(zip(masses, jumps)):
+        layer = np.exp(-(z - 10.0) / 0.5) * (z > 10.0)
+        phi = np.where(z < 10.0, 0.6, mass * layer / np.sum(layer * dz))
+        z_r = 5.0 if jump else 10.0
+        w = Window(t0=5.0 * i, t1=5.0 * (i + 1), Q=0.05, M=0.0, fluid_momentum=300.0,
+                   bottom_impulse=THETA * 5.0, sums=None, z_r=z_r, phi=phi, grid=(z, dz))
+        out.append(dataclasses.replace(w, M=w.mass_above(z_r)))
+    return out
+
+
+def test_m_is_tested_above_one_height_so_a_jumping_interface_is_not_a_trend():
+    """A window's own z_r may drop into the bed (its own M jumps 0.03 ↔ 3): M above the span's
+    median interface is the transported mass, and only its trend counts."""
+    rng = np.random.default_rng(1)
+    masses = 0.03 + 0.002 * rng.standard_normal(6)
+    ws = layered_windows(masses, [False, False, True, True, False, False])
+    assert max(w.M for w in ws) > 2.5  # their own M jumps with the interface
+    assert steady_verdict(ws, THETA, CRITERIA).reached
+    # the same jumps late in the span: the windows' own M alone would read a trend
+    late = layered_windows(masses, [False, False, False, False, True, True])
+    own = [dataclasses.replace(w, phi=None) for w in late]
+    assert "M drifts" in steady_verdict(own, THETA, CRITERIA).reason
+    assert steady_verdict(late, THETA, CRITERIA).reached
+    # a real growth of the transported mass still fails
+    growing = layered_windows(np.linspace(0.02, 0.06, 6), [False] * 6)
+    assert "M drifts" in steady_verdict(growing, THETA, CRITERIA).reason
+
+
 def test_correlation_time_of_an_ar1_series():
     """x_k = ρ x_{k−1} + noise: τ_int = Δ (1 + ρ) / (2 (1 − ρ)) (= 4.5 Δ at ρ = 0.8)."""
     rng = np.random.default_rng(2)

@@ -1,0 +1,207 @@
+"""Where a turbulent-saltation chunk's time goes, and what the neighbour skin trades (issue 25).
+
+    python benchmarks/saltation_profile.py                      # 4 002 grains, float32
+    python benchmarks/saltation_profile.py --state /tmp/salt-4k # reuse (or keep) the spun-up bed
+
+The saltation case of `throughput.py` (s = 2000, Ga = 5, Θ = 0.1, the stiffness of
+`presets.numerics_for`, after 30 time units from a kicked bed, profile sampling on) runs the
+same 1 000-step chunk from the same start in interleaved rounds:
+
+- at the default skin and at larger ones (`Numerics.skin`: the table is rebuilt with it), with
+  the rebuilds each makes and the table's width: a larger skin rebuilds less often for wider
+  slots;
+- with the fluid update switched off (`fluid_every` beyond the chunk; the grains feel the frozen
+  fluid): the update's share;
+- and its parts alone, each the fastest of several repeats (the host's scatter is one-sided: a
+  repeat is only ever slowed): a step without maintenance, a rebuild (the native table and the
+  springs carried over), a fluid update and a profile sample. The chunk's time is split as
+  steps × a step + rebuilds × a rebuild + updates × an update + samples × a sample.
+
+The dry shaken bed of the same size runs in the same rounds, so the ratio to it is of one run.
+Results: benchmarks/results/saltation-profile-<date>.json with the machine and versions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import statistics
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+import jaxsed as js
+import throughput
+from jaxsed import neighbors
+from jaxsed.diagnostics import accumulate, new_sums
+from jaxsed.driver import run_chunk
+from jaxsed.step import _rebuild, fluid_update, make_constants, scene_arrays, step, time_step
+
+PART_CALLS = 50
+"""Calls of a part per timed repeat (a step: 4 × as many)."""
+
+
+def fastest(call, repeats: int) -> float:
+    """The fastest of `repeats` timed calls of `call` (compiled by a first one), seconds."""
+    jax.block_until_ready(call())
+    walls = []
+    for _ in range(repeats):
+        tic = time.perf_counter()
+        jax.block_until_ready(call())
+        walls.append(time.perf_counter() - tic)
+    return min(walls)
+
+
+def part_seconds(arr, numerics, state, dt, sums, repeats: int) -> dict:
+    """Seconds of one step, rebuild, fluid update and profile sample, each alone (loops of
+    PART_CALLS inside one program; the fastest of `repeats`)."""
+    def looped(body, calls):
+        @eqx.filter_jit
+        def run(state, sums):
+            k = make_constants(arr, numerics, state.particles, dt)
+            return jax.lax.fori_loop(0, calls, lambda _, c: body(k, c), (state, sums))
+        return lambda: run(state, sums)
+
+    parts = dict(step=(lambda k, c: (step(k, c[0]), c[1]), 4 * PART_CALLS),
+                 rebuild=(lambda k, c: (_rebuild(k, c[0]), c[1]), PART_CALLS),
+                 fluid_update=(lambda k, c: (fluid_update(k, c[0]), c[1]), PART_CALLS),
+                 profile_sample=(lambda k, c: (c[0], accumulate(c[1], k, c[0])), PART_CALLS))
+    return {name: fastest(looped(body, calls), repeats) / calls
+            for name, (body, calls) in parts.items()}
+
+
+def saltation_start(size: str, dtype: str, state_path: str | None):
+    """(scene, numerics, state) of throughput's saltation case, read from `state_path` where a
+    checkpoint is there, else built (and saved there when given)."""
+    if state_path and Path(state_path).exists():
+        ck = js.checkpoint.read_checkpoint(state_path)
+        return ck.scene, ck.numerics, ck.state
+    scene, numerics, state, _ = throughput.saltation_bed(size, dtype)
+    if state_path:
+        js.save_checkpoint(state_path, state, scene, numerics)
+    return scene, numerics, state
+
+
+def with_skin(state, numerics, skin: float, extra_slots: int = 0):
+    """The state with its table rebuilt for `skin` (cells of largest diameter + skin), at least
+    as wide as the state's own, plus `extra_slots`."""
+    p, c = state.particles, state.contacts
+    cell_height = float(jnp.max(p.diameter)) + skin
+    contacts = neighbors.new_contacts(p, cell_height, skin, numerics.capacity_safety,
+                                      previous=c, kernel="native",
+                                      at_least=(c.window, c.capacity + extra_slots))
+    return eqx.tree_at(lambda s: s.contacts, state, contacts), numerics.replace(skin=skin)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--size", default="4k")
+    parser.add_argument("--dtype", default="float32")
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--skins", default="0.15,0.25,0.35,0.5")
+    parser.add_argument("--state", default=None, help="checkpoint of the spun-up saltation bed")
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results"))
+    args = parser.parse_args()
+
+    scene, numerics, start = saltation_start(args.size, args.dtype, args.state)
+    dt = jnp.asarray(time_step(scene, numerics, float(jnp.min(start.particles.diameter))),
+                     args.dtype)
+    arr = scene_arrays(scene, args.dtype)
+    n = jnp.asarray(args.steps, jnp.int32)
+    sums = new_sums(scene, numerics, start)
+    default = f"skin {numerics.skin:g}"
+    variants = {default: (start, numerics)}  # the state as a campaign runs it
+    for skin in (float(s) for s in args.skins.split(",")):
+        variants.setdefault(f"skin {skin:g}", with_skin(start, numerics, skin))
+    frozen = numerics.replace(fluid_every=10 * args.steps)
+    variants["fluid update off"] = (start, frozen)
+
+    dry_scene, dry_bed, _ = throughput.dry_bed(args.size, args.dtype)
+    dry_numerics = js.Numerics(dtype=args.dtype)
+    dry_start = throughput.shaken(dry_scene, dry_numerics, dry_bed, seed=0)
+    dry_dt = jnp.asarray(time_step(dry_scene, dry_numerics,
+                                   float(jnp.min(dry_start.particles.diameter))), args.dtype)
+    dry_arr = scene_arrays(dry_scene, args.dtype)
+
+    def chunk(name):
+        if name == "dry shaken bed":
+            out, *_ = run_chunk(dry_arr, dry_numerics, dry_start, n, dry_dt, None, None)
+            first = dry_start
+        else:
+            first, nums = variants[name]
+            out, *_ = run_chunk(arr, nums, first, n, dt, None, sums)
+        jax.block_until_ready(out)
+        return int(out.error), int(out.contacts.n_rebuilds) - int(first.contacts.n_rebuilds)
+
+    names = list(variants) + ["dry shaken bed"]
+    rebuilds = {}
+    for name in names:  # compiles; a wider skin's table grows until its chunk fits
+        error, rebuilds[name] = chunk(name)
+        extra = 0
+        while error & (js.ErrorCode.NEIGHBOR_OVERFLOW | js.ErrorCode.WINDOW_OVERFLOW) and extra < 8:
+            extra += 1
+            variants[name] = with_skin(start, numerics, variants[name][1].skin, extra)
+            error, rebuilds[name] = chunk(name)
+        assert error == 0, js.describe_error(error)
+    walls = {name: [] for name in names}
+    for _ in range(args.rounds):
+        for name in names:
+            tic = time.perf_counter()
+            chunk(name)
+            walls[name].append(time.perf_counter() - tic)
+
+    parts = part_seconds(arr, numerics, start, dt, sums, args.rounds)
+    calls = dict(step=args.steps, rebuild=rebuilds[default],
+                 fluid_update=args.steps / numerics.fluid_every,
+                 profile_sample=args.steps / numerics.profile_every)
+    fastest_chunk = min(walls[default])
+    split = {name: calls[name] * parts[name] / fastest_chunk for name in parts}
+
+    count = start.particles.count
+    rows = []
+    for name in names:
+        wall = statistics.median(walls[name])
+        first = dry_start if name == "dry shaken bed" else variants[name][0]
+        rows.append(dict(variant=name, particles=first.particles.count,
+                         particle_steps_per_second=first.particles.count * args.steps / wall,
+                         all_walls=walls[name], rebuilds_per_1000_steps=1000.0 * rebuilds[name]
+                         / args.steps, neighbour_slots=first.contacts.capacity,
+                         window=first.contacts.window))
+    by = {r["variant"]: r for r in rows}
+    base = statistics.median(walls[default])
+    shares = dict(
+        part_ms={name: 1e3 * v for name, v in parts.items()},
+        share_of_fastest_chunk=split, fastest_chunk_s=fastest_chunk,
+        fluid_update_off_difference=statistics.median(
+            [a - b for a, b in zip(walls[default], walls["fluid update off"])]) / base,
+        ratio_to_dry=by[default]["particle_steps_per_second"]
+        / by["dry shaken bed"]["particle_steps_per_second"])
+    for r in rows:
+        print(f"{r['variant']:18s} N={r['particles']:5d} {r['particle_steps_per_second']:.3g} "
+              f"particle-steps/s  rebuilds/1000 steps {r['rebuilds_per_1000_steps']:.0f}  "
+              f"slots {r['neighbour_slots']}", flush=True)
+    print(f"at the default skin, the fastest chunk {fastest_chunk:.3f} s = "
+          + ", ".join(f"{calls[k]:g} × {name} {1e3 * parts[k]:.3f} ms ({100 * split[k]:.1f} %)"
+                      for k, name in [("step", "a step"), ("rebuild", "a rebuild"),
+                                      ("fluid_update", "a fluid update"),
+                                      ("profile_sample", "a sample")])
+          + f" (sum {100 * sum(split.values()):.0f} %); "
+          f"{shares['ratio_to_dry']:.2f}× the dry shaken bed of {count} grains")
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    path = Path(args.out) / f"saltation-profile-{stamp}.json"
+    path.write_text(json.dumps(dict(machine=throughput.machine(), size=args.size,
+                                    dtype=args.dtype, steps=args.steps, rounds=args.rounds,
+                                    theta=throughput.SALTATION_THETA,
+                                    spinup=throughput.SALTATION_SPINUP, results=rows, **shares),
+                               indent=2))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -226,17 +226,22 @@ def _numerics(args, js):
 
 
 def _regime_numerics(args, js, scene):
-    """`_numerics` with the stiffness the scene's impacts need (`js.presets.numerics_for`)
-    unless --stiffness is given."""
+    """`_numerics` with the stiffness and the skin the scene's flights need
+    (`js.presets.numerics_for`), each unless given (--stiffness, --skin)."""
     numerics = _numerics(args, js)
-    if "stiffness" in _given(args, "numerics"):
-        return numerics
+    given = _given(args, "numerics")
     raised = js.presets.numerics_for(scene, numerics)
+    raised = raised.replace(**{k: getattr(numerics, k) for k in ("stiffness", "skin")
+                               if k in given})
     if raised.stiffness != numerics.stiffness:
         print(f"stiffness {raised.stiffness:.4g} (not {numerics.stiffness:g}): the fastest "
               f"impacts at theta = {float(scene.theta):g} overlap by "
               f"{js.presets.IMPACT_OVERLAP:g} d (js.presets.impact_stiffness; --stiffness K "
               f"sets it)")
+    if raised.skin != numerics.skin:
+        print(f"skin {raised.skin:g} (not {numerics.skin:g}): grains flying at the wind's "
+              f"speed would rebuild the neighbour table every few steps "
+              f"(js.presets.flight_skin; --skin S sets it)")
     return raised
 
 

@@ -75,12 +75,33 @@ def impact_stiffness(scene: Scene) -> float:
     return max(default, 0.5 * (speed / IMPACT_OVERLAP) ** 2)
 
 
+FLIGHT_SKIN = 0.5
+"""Verlet skin (d) of turbulent saltation, whose grains fly at the wind's speed: the table is
+rebuilt once the fastest grain may have crossed half the skin, and grains at ≈ 100 √(g̃ d) high
+in the cloud cross the default 0.15 d's half in ≈ 5 steps. 4 002 grains at Θ = 0.1
+(benchmarks/saltation_profile.py, 2026-12-20): 166 rebuilds per 1 000 steps at 0.15 d (27 % of
+the chunk), 90 / 55 / 39 at 0.3 / 0.5 / 0.7 d; the chunk 0.41 / 0.29 / 0.28 / 0.25 s at best
+of 9, 0.50 / 0.44 / 0.44 / 0.42 s median; 0.5 d widens the table from 8 to 9 slots, 0.7 d to
+12 (docs/model-notes.md 19)."""
+
+
+def flight_skin(scene: Scene) -> float:
+    """FLIGHT_SKIN for turbulent saltation (s > 100, Ga > 1, where `impact_stiffness` rises too),
+    the default skin elsewhere (bedload rebuilds ≈ 8 times per 1 000 steps: a wider skin only
+    widens its table)."""
+    if float(scene.s) > 100 and float(scene.Ga) > 1:
+        return FLIGHT_SKIN
+    return Numerics().skin
+
+
 def numerics_for(scene: Scene, numerics: Numerics | None = None) -> Numerics:
     """`numerics` (default `Numerics()`) with the stiffness raised to `impact_stiffness(scene)`
-    where that is higher: numerics that hold over the scene's impacts (`jaxsed run` uses it
-    unless --stiffness is given)."""
+    and the skin to `flight_skin(scene)` where those are higher: numerics that hold over the
+    scene's impacts and do not rebuild the neighbour table every few steps (`jaxsed run` and
+    `jaxsed campaign` use it unless the stiffness / the skin is given)."""
     numerics = Numerics() if numerics is None else numerics
-    return numerics.replace(stiffness=max(numerics.stiffness, impact_stiffness(scene)))
+    return numerics.replace(stiffness=max(numerics.stiffness, impact_stiffness(scene)),
+                            skin=max(numerics.skin, flight_skin(scene)))
 
 
 def _lookup(name: str):

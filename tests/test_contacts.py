@@ -223,6 +223,10 @@ def test_impact_stiffness_holds_the_fastest_impact_at_its_overlap():
     assert 0.9 * js.presets.IMPACT_OVERLAP < overlap <= js.presets.IMPACT_OVERLAP, overlap
     for name in ("viscous-bedload", "turbulent-bedload", "viscous-saltation"):
         assert js.presets.impact_stiffness(js.presets.get(name, theta=1.0)) == 5000.0
+        assert js.presets.numerics_for(js.presets.get(name, theta=1.0)).skin == 0.15
+    # the grains that make the impacts fast cross the default skin in a few steps
+    assert numerics.skin == js.presets.FLIGHT_SKIN
+    assert js.presets.numerics_for(scene, js.Numerics(skin=0.8)).skin == 0.8
     # below Θ = 0.1 the fastest impacts stay as fast (a 200 d run at Θ = 0.03 passed 8.4 u*)
     low, floor = (js.presets.impact_stiffness(js.presets.get("turbulent-saltation", theta=t))
                   for t in (0.03, 0.1))

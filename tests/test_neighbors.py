@@ -129,6 +129,25 @@ def test_overflow_is_grown_and_rerun_gives_the_never_overflowed_result(caplog):
                                    getattr(reference.state.particles, field), rtol=0, atol=1e-9)
 
 
+def test_a_wider_skin_rebuilds_less_and_moves_the_grains_the_same():
+    """The skin decides when the table is rebuilt, never which contacts act: grains raining onto
+    a bed at skin 0.5 (js.presets.FLIGHT_SKIN) follow the 0.15 d run to round-off."""
+    scene, numerics, state = _raining()
+    p = state.particles
+    wide_numerics = numerics.replace(skin=js.presets.FLIGHT_SKIN)
+    wide = js.init_particles(scene, wide_numerics, x=np.asarray(p.x), z=np.asarray(p.z),
+                             diameter=np.asarray(p.diameter), fixed=np.asarray(p.fixed))
+    assert wide.contacts.skin == 0.5 and wide.contacts.cell_height > state.contacts.cell_height
+    narrow_run = js.simulate(scene, state, 3.0, numerics, save_every=0.5, average=0)
+    wide_run = js.simulate(scene, wide, 3.0, wide_numerics, save_every=0.5, average=0)
+    rebuilds = [int(r.state.contacts.n_rebuilds) for r in (narrow_run, wide_run)]
+    assert rebuilds[1] < 0.5 * rebuilds[0], rebuilds
+    # the slots' order sums the forces in another order: 1.3e-9 apart after 3 units of packing
+    for field in ("x", "z", "vx", "vz", "omega"):
+        np.testing.assert_allclose(getattr(wide_run.state.particles, field),
+                                   getattr(narrow_run.state.particles, field), rtol=0, atol=1e-7)
+
+
 def test_window_overflow_is_grown_and_rerun_gives_the_never_overflowed_result():
     import equinox as eqx
 

@@ -517,6 +517,12 @@ window holding a speck of grain volume the φ-weighted ⟨v_x⟩ is one grain's 
 derivative times the deep bed's P_zz can outweigh the transport layer (beside the gap above the
 glued row; docs/model-notes.md 14). A bin counts when it and the two neighbours of its central
 difference pass."""
+BOTTOM_CLEARANCE = 1.5
+"""z_r is searched at least this high (d) above the lowest grain volume of the profiles: the
+glued row, the gap above it and the first mobile layer are the bed's bottom, where the largest
+P_zz of the bed times the first layer's creep over the glued grains' zero outweighed a weak
+transport layer (viscous bedload at Θ = 0.16, float32: z_r = 0.87 d, M = 6.36, the whole bed;
+docs/model-notes.md 23)."""
 VERTEX_HALF_WIDTH = 0.125
 """Half height (d) of the "vertex" parabola's window: MODEL.md 7.5's 5 bins at its Δz = 0.05 d,
 held at that height for every bin size (5 bins of 0.025 d moved z_r by 0.11 d against 0.1 d
@@ -547,6 +553,8 @@ def _interface_height(prof: Profiles, smooth: float, interface: str = "vertex"):
     check_interface(interface)
     power, volume = shear_power(prof, smooth)
     holds = volume > INTERFACE_PHI_FLOOR * smooth
+    lowest = jnp.min(jnp.where(prof.phi > 0, prof.z - 0.5 * prof.dz, jnp.inf))
+    holds = holds & (prof.z > lowest + BOTTOM_CLEARANCE)
     # γ̇_s of a bin is a central difference: its neighbours must hold grains too
     holds = holds & jnp.concatenate([holds[:1], holds[:-1]]) & jnp.concatenate([holds[1:],
                                                                                 holds[-1:]])

@@ -177,6 +177,32 @@ def test_interface_height_does_not_depend_on_the_bin_size(transport):
         assert max(z_r) - min(z_r) < 0.05, (interface, z_r)
 
 
+def test_the_interface_is_never_at_the_bed_bottom(transport, monkeypatch):
+    """A creep of the first mobile layer over the glued row, times the bottom's P_zz, outweighs
+    the transport layer's shear power: z_r stays at the bed surface (BOTTOM_CLEARANCE), where
+    without the clearance it falls to the bottom (viscous bedload at Θ = 0.16: z_r = 0.87 d,
+    M the whole bed)."""
+    from jaxsed import diagnostics
+
+    scene, sol = transport
+    prof = sol.profiles
+    surface = js.bagnold(prof, scene)
+    z = np.asarray(prof.z)
+    # the first mobile layer (centres 1.0–1.5 d, over the glued row at 0.5 d) sheared at 0.4,
+    # the bed above carried along
+    creeping = eqx.tree_at(lambda q: q.vx, prof, prof.vx + 0.4 * jnp.clip(prof.z - 1.0, 0.0, 0.5))
+    power, _ = diagnostics.shear_power(creeping)
+    assert float(jnp.max(jnp.where(prof.z < 2.0, power, 0.0))) > 2.0 * float(
+        jnp.interp(surface.z_r, prof.z, power))  # the bottom's creep does outweigh the surface
+    for interface in ("vertex", "centroid"):
+        at_surface = js.bagnold(prof, scene, interface=interface)
+        held = js.bagnold(creeping, scene, interface=interface)
+        assert float(held.z_r) == pytest.approx(float(at_surface.z_r), abs=1e-9), interface
+        assert float(held.M) == pytest.approx(float(at_surface.M), rel=1e-9)
+    monkeypatch.setattr(diagnostics, "BOTTOM_CLEARANCE", 0.0)
+    assert float(diagnostics._interface_height(creeping, 0.5)) < 2.0  # eager: reads the patch
+
+
 def test_centroid_interface_is_the_vertex_one_moved_continuously(transport):
     """The "centroid" z_r (js.sensitivity's) lies within 0.25 d of the "vertex" one on the
     transport run, and along a large random change of the sums it moves continuously: its

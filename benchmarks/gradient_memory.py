@@ -10,8 +10,6 @@ buffer size of each compiled gradient (memory_analysis), turbulent bedload on a 
 (127 grains), float64. Results go to benchmarks/results/gradient-memory-<date>.json.
 """
 
-import datetime
-import json
 from pathlib import Path
 
 import jax
@@ -22,7 +20,7 @@ from jaxsed.diagnostics import new_sums
 from jaxsed.gradients import _with, rollout
 from jaxsed.step import scene_arrays, time_step
 
-from throughput import machine  # noqa: E402  (benchmarks/ is the working directory's sibling)
+from throughput import results_path, write_results  # noqa: E402  (benchmarks/ is the working directory's sibling)
 
 
 def temp_bytes(scene, numerics, state, n, segment):
@@ -52,11 +50,8 @@ def main():
         rows.append(row)
         print(f"{n:6d} steps: checkpointed (segments of {seg}) {row['checkpointed_mib']:.1f} MiB,"
               f" one segment {row['unsegmented_mib']:.1f} MiB", flush=True)
-    out = Path(__file__).parent / "results"
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    path = out / f"gradient-memory-{stamp}.json"
-    path.write_text(json.dumps(dict(machine=machine(), particles=state.particles.count,
-                                    results=rows), indent=2))
+    path = write_results(results_path(Path(__file__).parent / "results", "gradient-memory"),
+                         particles=state.particles.count, results=rows)
     print(f"wrote {path}")
 
 

@@ -22,7 +22,6 @@ layout's summed rate and its ratio to "one"; written to benchmarks/results/many-
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
 import subprocess
@@ -107,12 +106,9 @@ def main():
               f"summed ({rates}); x{r['total_particle_steps_per_second'] / one:.2f} of one run")
     import throughput
 
-    Path(args.out).mkdir(parents=True, exist_ok=True)
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    path = Path(args.out) / f"many-runs-{stamp}.json"
-    path.write_text(json.dumps(dict(machine=throughput.machine(), size=args.size,
-                                    dtype=args.dtype, steps=args.steps, seconds=args.seconds,
-                                    cores=cores, layouts=layouts), indent=2))
+    path = throughput.write_results(throughput.results_path(args.out, "many-runs"),
+                                    size=args.size, dtype=args.dtype, steps=args.steps,
+                                    seconds=args.seconds, cores=cores, layouts=layouts)
     print(f"wrote {path}")
 
 

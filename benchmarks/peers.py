@@ -18,8 +18,6 @@ the ratios jaxsed / LAMMPS; written to benchmarks/results/peers-<date>.json with
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import re
 import shutil
 import subprocess
@@ -103,11 +101,8 @@ def main():
                                lammps_ranks=peer["ranks"], ratio=ratio))
             print(f"ratio jaxsed {mine['case']} {mine['dtype']} / LAMMPS {phase} on "
                   f"{peer['ranks']} rank(s): {ratio:.2f}")
-    Path(args.out).mkdir(parents=True, exist_ok=True)
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    path = Path(args.out) / f"peers-{stamp}.json"
-    path.write_text(json.dumps(dict(machine=throughput.machine(), jaxsed=ours, lammps=peers,
-                                    ratios=ratios), indent=2))
+    path = throughput.write_results(throughput.results_path(args.out, "peers"), jaxsed=ours,
+                                    lammps=peers, ratios=ratios)
     print(f"wrote {path}")
 
 

@@ -24,8 +24,6 @@ Results: benchmarks/results/saltation-profile-<date>.json with the machine and v
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import statistics
 import time
 from pathlib import Path
@@ -192,14 +190,10 @@ def main():
                                       ("profile_sample", "a sample")])
           + f" (sum {100 * sum(split.values()):.0f} %); "
           f"{shares['ratio_to_dry']:.2f}× the dry shaken bed of {count} grains")
-    Path(args.out).mkdir(parents=True, exist_ok=True)
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    path = Path(args.out) / f"saltation-profile-{stamp}.json"
-    path.write_text(json.dumps(dict(machine=throughput.machine(), size=args.size,
-                                    dtype=args.dtype, steps=args.steps, rounds=args.rounds,
-                                    theta=throughput.SALTATION_THETA,
-                                    spinup=throughput.SALTATION_SPINUP, results=rows, **shares),
-                               indent=2))
+    path = throughput.write_results(
+        throughput.results_path(args.out, "saltation-profile"), size=args.size, dtype=args.dtype,
+        steps=args.steps, rounds=args.rounds, theta=throughput.SALTATION_THETA,
+        spinup=throughput.SALTATION_SPINUP, results=rows, **shares)
     print(f"wrote {path}")
 
 

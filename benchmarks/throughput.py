@@ -390,6 +390,18 @@ def machine() -> dict:
                 xla_flags=os.environ.get("XLA_FLAGS", ""))
 
 
+def results_path(out, prefix: str) -> Path:
+    """`out`/<prefix>-<date>-<time>.json, the folder made if missing."""
+    Path(out).mkdir(parents=True, exist_ok=True)
+    return Path(out) / f"{prefix}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}.json"
+
+
+def write_results(path: Path, **payload) -> Path:
+    """`payload` with the machine and versions (`machine()`) as JSON at `path`."""
+    path.write_text(json.dumps(dict(machine=machine(), **payload), indent=2))
+    return path
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="small,large")
@@ -448,10 +460,7 @@ def main():
                       f"{r['rebuilds_per_1000_steps']:.1f}  slots {r['neighbour_slots']}  program "
                       f"{r['program_memory_mib']:.0f} MiB, peak RSS "
                       f"{r['peak_rss_mib']:.0f} MiB{extra}", flush=True)
-    Path(args.out).mkdir(parents=True, exist_ok=True)
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    path = Path(args.out) / f"throughput-{stamp}.json"
-    path.write_text(json.dumps(dict(machine=machine(), results=results), indent=2))
+    path = write_results(results_path(args.out, "throughput"), results=results)
     print(f"wrote {path}")
 
 

@@ -187,7 +187,6 @@ def test_the_interface_is_never_at_the_bed_bottom(transport, monkeypatch):
     scene, sol = transport
     prof = sol.profiles
     surface = js.bagnold(prof, scene)
-    z = np.asarray(prof.z)
     # the first mobile layer (centres 1.0–1.5 d, over the glued row at 0.5 d) sheared at 0.4,
     # the bed above carried along
     creeping = eqx.tree_at(lambda q: q.vx, prof, prof.vx + 0.4 * jnp.clip(prof.z - 1.0, 0.0, 0.5))

@@ -17,8 +17,6 @@ Writes gpu-<date>.json with the device, versions and every figure.
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import os
 import time
 from pathlib import Path
@@ -39,15 +37,12 @@ def main():
                         str(Path(__file__).parent / "results"))
     args = parser.parse_args()
     print(f"devices: {jax.devices()}", flush=True)
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    path = Path(args.out) / f"gpu-{stamp}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path = throughput.results_path(args.out, "gpu")
     results = []
 
-    def keep(r):
+    def keep(r):  # written after every case: a run cut short keeps what it measured
         results.append(r)
-        path.write_text(json.dumps(dict(machine=throughput.machine(), results=results),
-                                   indent=2))
+        throughput.write_results(path, results=results)
 
     for dtype in ("float32", "float64"):
         tic = time.perf_counter()

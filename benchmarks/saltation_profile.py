@@ -55,8 +55,8 @@ def fastest(call, repeats: int) -> float:
 
 
 def part_seconds(arr, numerics, state, dt, sums, repeats: int) -> dict:
-    """Seconds of one step, rebuild, fluid update and profile sample, each alone (loops of
-    PART_CALLS inside one program; the fastest of `repeats`)."""
+    """Seconds of one step, rebuild, fluid update (where there is a fluid) and profile sample,
+    each alone (loops of PART_CALLS inside one program; the fastest of `repeats`)."""
     def looped(body, calls):
         @eqx.filter_jit
         def run(state, sums):
@@ -68,6 +68,8 @@ def part_seconds(arr, numerics, state, dt, sums, repeats: int) -> dict:
                  rebuild=(lambda k, c: (_rebuild(k, c[0]), c[1]), PART_CALLS),
                  fluid_update=(lambda k, c: (fluid_update(k, c[0]), c[1]), PART_CALLS),
                  profile_sample=(lambda k, c: (c[0], accumulate(c[1], k, c[0])), PART_CALLS))
+    if state.fluid is None:
+        del parts["fluid_update"]
     return {name: fastest(looped(body, calls), repeats) / calls
             for name, (body, calls) in parts.items()}
 

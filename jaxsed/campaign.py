@@ -50,7 +50,7 @@ import numpy as np
 
 from .bed import default_kick_speed, init, kick
 from .checkpoint import field_values
-from .diagnostics import BagnoldInterface
+from .diagnostics import BagnoldInterface, bed_top
 from .presets import get as preset_scene
 from .presets import numerics_for
 from .scene import LIGHT_FLUID, Numerics, Scene
@@ -417,12 +417,23 @@ def _number(value) -> float:
     return math.nan if value is None else float(value)
 
 
+def _bed_top(point_file: Path) -> float:
+    """`diagnostics.bed_top` of a point's saved profiles (NaN without them)."""
+    saved = point_file.with_suffix(".npz")
+    if not saved.exists():
+        return math.nan
+    with np.load(saved) as arrays:
+        return bed_top(dataclasses.make_dataclass("Saved", ["z", "dz", "phi"])(
+            arrays["z"], arrays["dz"], arrays["phi"]))
+
+
 def collect(out, write: bool = True) -> dict:
     """Pool the finished points of `out` per (condition, Θ) into results.json's structure:
     {"conditions": [{"condition", "s", "Ga", "e", "theta_t", "theta_t_err" (null without a
     fit), "threshold": js.threshold's fit of every steady, live seed (or {"error"}), "points":
     [{"theta", "length", "seeds", "steady", "died_at", "averaged", "wall_s" (the seeds' run
-    times summed), field, field_err, …, "P_zx_r", "P_zx_r_err"}]}], "point_time_s": the sum of
+    times summed), field, field_err, …, "P_zx_r", "P_zx_r_err", "z_r_above_bed" (z_r minus
+    `diagnostics.bed_top` of the saved profiles, seeds' mean)}]}], "point_time_s": the sum of
     every point's wall time}. A field's value is the mean over the seeds
     of each one's value from its whole average (not the mean of its batches' values: in a dilute
     saltation cloud a 45-unit batch's z_r lands in the cloud where the whole average finds the
@@ -433,6 +444,7 @@ def collect(out, write: bool = True) -> dict:
     groups: dict = {}
     for path in sorted((out / "points").glob("*/*.json")):
         r = json.loads(path.read_text())
+        r["bed_top"] = _bed_top(path)
         groups.setdefault(r["condition"], {}).setdefault((r["theta"], r["length"]), []).append(r)
     fields = list(BagnoldInterface.__dataclass_fields__)
     conditions = []
@@ -452,6 +464,8 @@ def collect(out, write: bool = True) -> dict:
                     [_number(v) for r in runs for v in r["batch_values"].get(f, [])])
             # P_zx(z_r) = τ_f(z_r) − τ (τ_f = τ + P_zx, as `bagnold` defines τ_f(z_r)), units of Θ
             row["P_zx_r"], row["P_zx_r_err"] = row["tau_f_r"] - theta, row["tau_f_r_err"]
+            row["z_r_above_bed"] = float(np.mean(
+                [_number((r["bagnold"] or {}).get("z_r")) - r["bed_top"] for r in runs]))
             rows.append(row)
         members = [r for runs in by_theta.values() for r in runs]
         try:

@@ -41,7 +41,7 @@ from .state import SimState
 from .step import StepConstants, body_forces, make_constants, scene_arrays, time_step
 
 __all__ = ["ProfileSums", "Profiles", "BagnoldInterface", "new_sums", "accumulate", "profiles",
-           "bagnold", "sample_state", "shear_power", "window_integral", "stress_balance",
+           "bagnold", "sample_state", "shear_power", "window_integral", "stress_balance", "bed_top",
            "PARTICLE_SUMS",
            "CONTACT_SUMS", "COLLISION_SUMS", "INTERFACES", "CENTROID_LEVEL", "check_interface"]
 
@@ -465,6 +465,20 @@ def window_integral(prof: Profiles, values, width: float):
     up = jnp.interp(prof.z + 0.5 * width, faces, cumulative)
     down = jnp.interp(prof.z - 0.5 * width, faces, cumulative)
     return up - down
+
+
+BED_PHI = 0.3
+"""Volume fraction, averaged over a grain diameter, above which a height counts as bed (about
+half the random packing's 0.58)."""
+
+
+def bed_top(prof: Profiles, phi: float = BED_PHI, width: float = 1.0) -> float:
+    """The highest bin centre whose φ averaged over `width` d exceeds `phi`: the top of the bed
+    in the time-averaged profiles (NaN when no height does). Where z_r lies against it tells an
+    interface at the bed (within a grain of it in bedload) from one in a dilute cloud."""
+    mean = np.asarray(window_integral(prof, prof.phi, width)) / width
+    dense = np.flatnonzero(mean > phi)
+    return float(np.asarray(prof.z)[dense[-1]]) if dense.size else math.nan
 
 
 def stress_balance(prof: Profiles, scene: Scene, smooth: float = 1.0) -> dict:

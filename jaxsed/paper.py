@@ -274,9 +274,10 @@ def _outcome(p: dict) -> str:
 
 
 def point_table(results: dict) -> str:
-    """Every point of every condition (seeds pooled) as Markdown: the outcome and the fields
-    the claims use."""
-    fields = ("M", "Q", "mu_b", "Q_r_over_Q", "phi_r", "tau_f_r", "Pt_over_P_r")
+    """Every point of every condition (seeds pooled) as Markdown: the outcome, the fields the
+    claims use, and z_r − the bed's top (`diagnostics.bed_top`: within a grain in bedload,
+    metres of cloud where a saltation interface went astray)."""
+    fields = ("M", "Q", "mu_b", "Q_r_over_Q", "phi_r", "tau_f_r", "Pt_over_P_r", "z_r_above_bed")
     lines = []
     for cond in results["conditions"]:
         lines += [f"**{cond['condition']}** (s = {cond['s']:g}, Ga = {cond['Ga']:g}, "

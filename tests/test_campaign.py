@@ -69,6 +69,9 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
     pooled = json.loads((tmp_path / "whole" / "results.json").read_text())
     rows = pooled["conditions"][0]["points"]
     assert [r["theta"] for r in rows] == [0.3, 0.4] and rows[0]["seeds"] == [0]
+    # z_r against the top of the bed of the saved profiles (null where nothing was averaged)
+    above = [r["z_r_above_bed"] for r in rows]
+    assert all(a is None or abs(a) < 3.0 for a in above), above
 
 
 def test_progress_round_trips_the_averaged_sums(tmp_path):

@@ -177,6 +177,20 @@ def test_interface_height_does_not_depend_on_the_bin_size(transport):
         assert max(z_r) - min(z_r) < 0.05, (interface, z_r)
 
 
+def test_bed_top_is_where_the_grain_averaged_phi_falls_below_the_bed_value():
+    """A bed at φ = 0.58 up to 10 d under a layer at 0.01: its top is the last bin centre
+    whose 1 d mean φ exceeds 0.3 — the mean crosses 0.3 at 10.009 d, so the bin below, 9.975."""
+    from types import SimpleNamespace
+
+    from jaxsed.diagnostics import bed_top
+
+    z = np.arange(0.025, 20.0, 0.05)
+    phi = np.where(z < 10.0, 0.58, 0.01)
+    top = bed_top(SimpleNamespace(z=z, dz=np.full_like(z, 0.05), phi=phi))
+    assert top == pytest.approx(9.975), top
+    assert np.isnan(bed_top(SimpleNamespace(z=z, dz=np.full_like(z, 0.05), phi=0.1 * phi)))
+
+
 def test_the_interface_is_never_at_the_bed_bottom(transport, monkeypatch):
     """A creep of the first mobile layer over the glued row, times the bottom's P_zz, outweighs
     the transport layer's shear power: z_r stays at the bed surface (BOTTOM_CLEARANCE), where

@@ -5,7 +5,8 @@ averaged over, from the points' saved profiles (the npz beside each point file).
 
 For each point: the outcome, z_r and φ(z_r) as the campaign has them (γ̇ smoothed over 0.5 d,
 φ of the 0.05 d bin), φ averaged over 0.25 / 0.5 / 1 d around that z_r, z_r with γ̇ smoothed
-over 0.25 / 0.5 / 1 d, and the top of the bed (the highest bin whose 1 d mean φ exceeds 0.3).
+over 0.25 / 0.5 / 1 d, and the top of the bed (`diagnostics.bed_top`: the highest bin whose
+1 d mean φ exceeds 0.3).
 """
 
 import argparse
@@ -17,10 +18,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxsed import diagnostics
-
-BED_PHI = 0.3
-"""1 d mean φ above which a bin counts as bed."""
-
 
 def row(point: Path) -> str:
     d = json.loads(point.read_text())
@@ -34,7 +31,7 @@ def row(point: Path) -> str:
 
     around = [float(np.interp(b["z_r"], z, mean_phi(w))) for w in (0.25, 0.5, 1.0)]
     z_r = [float(diagnostics._interface_height(prof, s)) for s in (0.25, 0.5, 1.0)]
-    top = float(z[np.where(mean_phi(1.0) > BED_PHI)[0].max()])
+    top = diagnostics.bed_top(prof)
     outcome = "steady" if d["steady"]["reached"] else "not steady"
     return (f"| {d['theta']:g} | {outcome} | {b['z_r']:.2f} | {b['phi_r']:.3f} | "
             + " / ".join(f"{v:.3f}" for v in around) + " | "

@@ -452,7 +452,7 @@ def _run_steady(args, js) -> int:
                                  correlation_time_Q=run.correlation_time),
                  died_at=run.died_at)
     _write_results(args, js, out, scene, numerics, run.state, samples, main, run.sums,
-                   schedule, extra)
+                   schedule, extra, interface=run.bagnold)
     print(f"{'STEADY' if run.steady else 'NOT STEADY'}: {run.reason}")
     return 0
 
@@ -519,9 +519,10 @@ def _run_fixed(args, js) -> int:
 
 
 def _write_results(args, js, out, scene, numerics, state, samples, main, sums, schedule,
-                   extra) -> None:
+                   extra, interface=None) -> None:
     """summary.json (with `extra`), samples.npz, profiles.npz/png, bed.png, and the summary
-    lines; `main` marks the samples after the spin-up."""
+    lines; `main` marks the samples after the spin-up; `interface` the Bagnold fields to report
+    (a steady run's, whose z_r its batches chose; default `js.bagnold` of the profiles)."""
     from jaxsed.fields import bed_surface, volume_fraction
     from jaxsed.native import resolve
     from jaxsed.plot import bed as plot_bed
@@ -555,7 +556,7 @@ def _write_results(args, js, out, scene, numerics, state, samples, main, sums, s
         bed_interior_phi=float(phi[interior].mean()) if interior.any() else None,
         bed_surface_z=surface, status=int(state.error), **extra)
     if prof is not None:
-        bag = js.bagnold(prof, scene)
+        bag = js.bagnold(prof, scene) if interface is None else interface
         summary["bagnold"] = {name: float(getattr(bag, name)) for name in bag.__dataclass_fields__}
         summary["profile_samples"] = int(prof.n_samples)
         if scene.scales is not None:

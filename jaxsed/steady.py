@@ -41,7 +41,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from .diagnostics import BagnoldInterface, ProfileSums, bagnold, profiles
+from .diagnostics import (BagnoldInterface, ProfileSums, bagnold, profiles, shear_power,
+                          significant_bins)
 from .scene import LIGHT_FLUID, Numerics, Scene
 from .driver import Solution, TransportWatch, simulate, transport_speed
 from .state import SimState
@@ -528,18 +529,24 @@ def _summarise(scene, state, verdict, averaged, criteria, samples, spun, died_at
     if len(groups) > 1 and len(groups[-1]) < per_batch:  # a short tail joins the batch before
         groups[-2:] = [groups[-2] + groups[-1]]
     total = merge_sums(w.sums for w in averaged)
-    whole = bagnold(profiles(total, scene), scene)
+    total_profiles = profiles(total, scene)
 
     def row(bag):
         return [float(getattr(bag, f)) for f in fields]
 
     if len(groups) > 1:
         # the sums are plain float64 sums: all but batch i is the total minus batch i's
-        without = [jax.tree.map(lambda a, b: a - b, total, merge_sums(w.sums for w in group))
+        without = [profiles(jax.tree.map(lambda a, b: a - b, total,
+                                         merge_sums(w.sums for w in group)), scene)
                    for group in groups]
-        loo = [row(bagnold(profiles(rest, scene), scene)) for rest in without]
+        # z_r only where the shear power stands above its batch-to-batch noise (model notes 24)
+        where = significant_bins(shear_power(total_profiles)[0],
+                                 [shear_power(prof)[0] for prof in without])
+        whole = bagnold(total_profiles, scene, where=where)
+        loo = [row(bagnold(prof, scene, where=where)) for prof in without]
         values = jackknife_pseudovalues(row(whole), loo)
     else:
+        whole = bagnold(total_profiles, scene)
         values = np.asarray([row(whole)])
     errors = {f: batch_stderr(values[:, i]) for i, f in enumerate(fields)}
     length = averaged[-1].t1 - averaged[0].t0

@@ -100,6 +100,25 @@ def test_m_is_tested_above_one_height_so_a_jumping_interface_is_not_a_trend():
     assert "M drifts" in steady_verdict(growing, THETA, CRITERIA).reason
 
 
+def test_significant_bins_drop_a_cloud_peak_that_changes_from_batch_to_batch():
+    """The shear power of a transport layer (bin 10) is the same in every batch; a cloud's
+    (bin 30) is a few grains' noise: taller in the whole average, but left out of it by one
+    batch in four it halves or doubles. The interface keeps to the first."""
+    from jaxsed.diagnostics import significant_bins
+
+    rng = np.random.default_rng(2)
+    whole = np.zeros(40)
+    whole[8:13] = [0.5, 0.8, 1.0, 0.8, 0.5]
+    whole[30] = 1.2
+    loo = whole[None, :] * (1.0 + 0.02 * rng.standard_normal((4, 40)))
+    loo[:, 30] = [2.0, 0.4, 1.6, 0.8]  # mean 1.2: the cloud's peak rests on one batch or two
+    where = significant_bins(whole, loo)
+    assert where[10] and not where[30]
+    assert int(np.argmax(np.where(where, whole, -np.inf))) == 10
+    assert significant_bins(whole, loo[:1]) is None  # one batch: no error to test against
+    assert significant_bins(-whole, loo) is None  # nothing passes: every bin stays
+
+
 def test_correlation_time_of_an_ar1_series():
     """x_k = ρ x_{k−1} + noise: τ_int = Δ (1 + ρ) / (2 (1 − ρ)) (= 4.5 Δ at ρ = 0.8)."""
     rng = np.random.default_rng(2)

@@ -42,7 +42,7 @@ from .step import StepConstants, body_forces, make_constants, scene_arrays, time
 
 __all__ = ["ProfileSums", "Profiles", "BagnoldInterface", "new_sums", "accumulate", "profiles",
            "bagnold", "sample_state", "shear_power", "window_integral", "stress_balance", "bed_top",
-           "significant_bins",
+           "lower_bound",
            "PARTICLE_SUMS",
            "CONTACT_SUMS", "COLLISION_SUMS", "INTERFACES", "CENTROID_LEVEL", "check_interface"]
 
@@ -556,28 +556,25 @@ def check_interface(interface: str, caller: str = "bagnold"):
 
 
 SIGNIFICANCE = 2.0
-"""Standard errors by which a bin's shear power must exceed zero to hold the interface, where
-batches give its error (`significant_bins`)."""
+"""Jackknife standard errors subtracted from the shear power when batches rank the bins
+(`lower_bound`)."""
 
 
-def significant_bins(whole, leave_one_out, sigmas: float = SIGNIFICANCE):
-    """Bins whose shear power P_zz γ̇_s (`whole`, [bins]) exceeds `sigmas` jackknife standard
-    errors, from its values without each of n batches (`leave_one_out`, [n, bins]): a noise
-    peak of a dilute cloud, where a few grains per window make ⟨v_x⟩, changes from batch to
-    batch as much as it stands above zero, the transport layer's peak does not. None (every
-    bin) with fewer than two batches or where no bin passes."""
+def lower_bound(whole, leave_one_out, sigmas: float = SIGNIFICANCE):
+    """The shear power P_zz γ̇_s of the whole average (`whole`, [bins]) less `sigmas` jackknife
+    standard errors, from its values without each of n batches (`leave_one_out`, [n, bins]);
+    None with fewer than two batches. Where the maximum is resolved, its bin has the highest
+    bound too; a noise spike of a dilute cloud, which rests on one batch, does not."""
     loo = np.asarray(leave_one_out, float)
     n = loo.shape[0]
     if n < 2:
         return None
     whole = np.asarray(whole, float)
     pseudo = n * whole[None, :] - (n - 1) * loo
-    stderr = np.std(pseudo, axis=0, ddof=1) / math.sqrt(n)
-    passed = whole > sigmas * stderr
-    return passed if passed.any() else None
+    return whole - sigmas * np.std(pseudo, axis=0, ddof=1) / math.sqrt(n)
 
 
-def _interface_height(prof: Profiles, smooth: float, interface: str = "vertex", where=None):
+def _interface_height(prof: Profiles, smooth: float, interface: str = "vertex", rank=None):
     """z_r on `shear_power` among bins holding grains (`INTERFACES`).
 
     "vertex": the discrete maximum refined to the vertex of the least-squares parabola through
@@ -586,13 +583,12 @@ def _interface_height(prof: Profiles, smooth: float, interface: str = "vertex", 
     a finite difference of M(z_r) across a parameter is dominated by those jumps
     (docs/model-notes.md 15). "centroid": Σ z w dz / Σ w dz with w = max(P − CENTROID_LEVEL ·
     max P, 0): the same height for a symmetric peak, and a continuous function of the profiles
-    (two competing peaks are averaged, not chosen). `where` ([bins] bool, e.g.
-    `significant_bins`) keeps the search to those bins."""
+    (two competing peaks are averaged, not chosen). `rank` ([bins], e.g. `lower_bound`) picks
+    the vertex rule's discrete maximum instead of the shear power itself (the parabola is still
+    fitted to the shear power)."""
     check_interface(interface)
     power, volume = shear_power(prof, smooth)
     holds = volume > INTERFACE_PHI_FLOOR * smooth
-    if where is not None:
-        holds = holds & where
     lowest = jnp.min(jnp.where(prof.phi > 0, prof.z - 0.5 * prof.dz, jnp.inf))
     holds = holds & (prof.z > lowest + BOTTOM_CLEARANCE)
     # γ̇_s of a bin is a central difference: its neighbours must hold grains too
@@ -603,7 +599,7 @@ def _interface_height(prof: Profiles, smooth: float, interface: str = "vertex", 
         weight = jnp.maximum(power - CENTROID_LEVEL * jnp.max(power), 0.0) * prof.dz
         return jnp.sum(weight * prof.z) / jnp.maximum(jnp.sum(weight), jnp.finfo(power.dtype).tiny)
     n = power.shape[0]
-    i = jnp.argmax(jnp.where(holds, power, -jnp.inf))
+    i = jnp.argmax(jnp.where(holds, power if rank is None else rank, -jnp.inf))
     index = i + jnp.arange(-VERTEX_BINS, VERTEX_BINS + 1)
     window = jnp.clip(index, 0, n - 1)
     x = prof.z[window] - prof.z[i]
@@ -624,13 +620,13 @@ def _interface_height(prof: Profiles, smooth: float, interface: str = "vertex", 
 
 @eqx.filter_jit
 def bagnold(prof: Profiles, scene: Scene, smooth: float = 0.5,
-            interface: str = "vertex", where=None) -> BagnoldInterface:
+            interface: str = "vertex", rank=None) -> BagnoldInterface:
     """`BagnoldInterface` of time-averaged `Profiles` (MODEL.md 7.5); `smooth` (d) is the height
     over which ⟨v_x⟩ is averaged for the γ̇ that locates z_r (`shear_power`), `interface` how z_r
     is placed on it (`INTERFACES`: "vertex", the default, or "centroid", continuous in the
-    profiles, which `js.sensitivity` uses); `where` ([bins] bool) the bins it may lie in (None:
-    all that hold grains; `js.run_to_steady` passes `significant_bins` of its batches)."""
-    z_r = _interface_height(prof, smooth, interface, where)
+    profiles, which `js.sensitivity` uses); `rank` ([bins]) what picks the vertex rule's bin
+    (None: the shear power; `js.run_to_steady` passes its `lower_bound` over the batches)."""
+    z_r = _interface_height(prof, smooth, interface, rank)
     at = lambda f: jnp.interp(z_r, prof.z, f)
     upper_face = prof.z + 0.5 * prof.dz
     above = jnp.clip(upper_face - z_r, 0.0, prof.dz)  # length of each bin above z_r

@@ -41,8 +41,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from .diagnostics import (BagnoldInterface, ProfileSums, bagnold, profiles, shear_power,
-                          significant_bins)
+from .diagnostics import (BagnoldInterface, ProfileSums, bagnold, lower_bound, profiles,
+                          shear_power)
 from .scene import LIGHT_FLUID, Numerics, Scene
 from .driver import Solution, TransportWatch, simulate, transport_speed
 from .state import SimState
@@ -539,11 +539,11 @@ def _summarise(scene, state, verdict, averaged, criteria, samples, spun, died_at
         without = [profiles(jax.tree.map(lambda a, b: a - b, total,
                                          merge_sums(w.sums for w in group)), scene)
                    for group in groups]
-        # z_r only where the shear power stands above its batch-to-batch noise (model notes 24)
-        where = significant_bins(shear_power(total_profiles)[0],
-                                 [shear_power(prof)[0] for prof in without])
-        whole = bagnold(total_profiles, scene, where=where)
-        loo = [row(bagnold(prof, scene, where=where)) for prof in without]
+        # z_r at the shear power's highest lower bound over the batches (model notes 24)
+        rank = lower_bound(shear_power(total_profiles)[0],
+                           [shear_power(prof)[0] for prof in without])
+        whole = bagnold(total_profiles, scene, rank=rank)
+        loo = [row(bagnold(prof, scene, rank=rank)) for prof in without]
         values = jackknife_pseudovalues(row(whole), loo)
     else:
         whole = bagnold(total_profiles, scene)

@@ -100,23 +100,23 @@ def test_m_is_tested_above_one_height_so_a_jumping_interface_is_not_a_trend():
     assert "M drifts" in steady_verdict(growing, THETA, CRITERIA).reason
 
 
-def test_significant_bins_drop_a_cloud_peak_that_changes_from_batch_to_batch():
-    """The shear power of a transport layer (bin 10) is the same in every batch; a cloud's
-    (bin 30) is a few grains' noise: taller in the whole average, but left out of it by one
-    batch in four it halves or doubles. The interface keeps to the first."""
-    from jaxsed.diagnostics import significant_bins
+def test_the_lower_bound_ranks_a_resolved_peak_above_a_spike_of_one_batch():
+    """The shear power of a transport layer (bin 10) is the same in every batch; a cloud's spike
+    (bin 30) is a few grains of one batch: taller in the whole average, gone when that batch is
+    left out. The lower bound puts the interface at the first (turbulent saltation, Θ = 0.3:
+    1.02 ± 0.12 at the bed against 1.36 ± 0.53 in the cloud, docs/model-notes.md 24)."""
+    from jaxsed.diagnostics import lower_bound
 
     rng = np.random.default_rng(2)
     whole = np.zeros(40)
     whole[8:13] = [0.5, 0.8, 1.0, 0.8, 0.5]
-    whole[30] = 1.2
-    loo = whole[None, :] * (1.0 + 0.02 * rng.standard_normal((4, 40)))
-    loo[:, 30] = [2.0, 0.4, 1.6, 0.8]  # mean 1.2: the cloud's peak rests on one batch or two
-    where = significant_bins(whole, loo)
-    assert where[10] and not where[30]
-    assert int(np.argmax(np.where(where, whole, -np.inf))) == 10
-    assert significant_bins(whole, loo[:1]) is None  # one batch: no error to test against
-    assert significant_bins(-whole, loo) is None  # nothing passes: every bin stays
+    whole[30] = 1.36
+    loo = whole[None, :] * (1.0 + 0.02 * rng.standard_normal((5, 40)))
+    loo[:, 30] = [1.41, 1.41, 1.69, 1.32, 0.88]  # the values of that run, one batch out each
+    rank = lower_bound(whole, loo)
+    assert int(np.argmax(whole)) == 30 and int(np.argmax(rank)) == 10
+    assert rank[30] > 0  # the spike is not noise around zero: it is outranked, not dropped
+    assert lower_bound(whole, loo[:1]) is None  # one batch: no error to rank by
 
 
 def test_correlation_time_of_an_ar1_series():

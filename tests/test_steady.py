@@ -117,6 +117,13 @@ def test_the_lower_bound_ranks_a_resolved_peak_above_a_spike_of_one_batch():
     assert int(np.argmax(whole)) == 30 and int(np.argmax(rank)) == 10
     assert rank[30] > 0  # the spike is not noise around zero: it is outranked, not dropped
     assert lower_bound(whole, loo[:1]) is None  # one batch: no error to rank by
+    # a bin of negative or no shear power ranks last, however noisy the positive ones are
+    noisy = whole.copy()
+    noisy[20] = -0.01
+    spread = loo.copy()
+    spread[:, 8:13] = [[0.1] * 5, [2.0] * 5, [0.1] * 5, [2.0] * 5, [0.5] * 5]
+    rank = lower_bound(noisy, spread)
+    assert np.all(rank[8:13] < -0.01) and np.isneginf(rank[20]) and np.isneginf(rank[0])
 
 
 def test_correlation_time_of_an_ar1_series():

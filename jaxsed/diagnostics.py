@@ -563,7 +563,7 @@ SIGNIFICANCE = 2.0
 def lower_bound(whole, leave_one_out, sigmas: float = SIGNIFICANCE):
     """The shear power P_zz γ̇_s of the whole average (`whole`, [bins]) less `sigmas` jackknife
     standard errors, from its values without each of n batches (`leave_one_out`, [n, bins]);
-    None with fewer than two batches. Where the maximum is resolved, its bin has the highest
+    None with fewer than two batches or no positive bin. Where the maximum is resolved, its bin has the highest
     bound too; a noise spike of a dilute cloud, which rests on one batch, does not. Bins whose
     shear power is not positive rank last (−∞): z_r is never where γ̇_s ≤ 0."""
     loo = np.asarray(leave_one_out, float)
@@ -573,7 +573,8 @@ def lower_bound(whole, leave_one_out, sigmas: float = SIGNIFICANCE):
     whole = np.asarray(whole, float)
     pseudo = n * whole[None, :] - (n - 1) * loo
     bound = whole - sigmas * np.std(pseudo, axis=0, ddof=1) / math.sqrt(n)
-    return np.where(whole > 0, bound, -np.inf)
+    ranked = np.where(whole > 0, bound, -np.inf)
+    return ranked if np.isfinite(ranked).any() else None  # nothing positive: the power ranks
 
 
 def _interface_height(prof: Profiles, smooth: float, interface: str = "vertex", rank=None):

@@ -124,6 +124,7 @@ def test_the_lower_bound_ranks_a_resolved_peak_above_a_spike_of_one_batch():
     spread[:, 8:13] = [[0.1] * 5, [2.0] * 5, [0.1] * 5, [2.0] * 5, [0.5] * 5]
     rank = lower_bound(noisy, spread)
     assert np.all(rank[8:13] < -0.01) and np.isneginf(rank[20]) and np.isneginf(rank[0])
+    assert lower_bound(-whole, loo) is None  # nothing positive: the shear power itself ranks
 
 
 def test_correlation_time_of_an_ar1_series():

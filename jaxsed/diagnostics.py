@@ -563,9 +563,10 @@ SIGNIFICANCE = 2.0
 def lower_bound(whole, leave_one_out, sigmas: float = SIGNIFICANCE):
     """The shear power P_zz γ̇_s of the whole average (`whole`, [bins]) less `sigmas` jackknife
     standard errors, from its values without each of n batches (`leave_one_out`, [n, bins]);
-    None with fewer than two batches or no positive bin. Where the maximum is resolved, its bin has the highest
-    bound too; a noise spike of a dilute cloud, which rests on one batch, does not. Bins whose
-    shear power is not positive rank last (−∞): z_r is never where γ̇_s ≤ 0."""
+    None with fewer than two batches or no positive bin. Where the maximum is resolved, its
+    bin has the highest bound too; a noise spike of a dilute cloud, which rests on one batch,
+    does not. Bins whose shear power is not positive rank last (−∞): z_r is never where
+    γ̇_s ≤ 0."""
     loo = np.asarray(leave_one_out, float)
     n = loo.shape[0]
     if n < 2:

@@ -11,10 +11,10 @@ A run is steady (docs/model-notes.md 18) when, over the last `SteadyCriteria.win
     95 % bound of its standard error (from the residuals), and within `drift_tol` of the
     quantity's mean, for each of them. Each window's M is the grain volume of its own profile
     above one height shared by the span: the median of the windows' own interfaces (the
-    continuous "centroid" z_r of each window's sums). A window's own z_r can jump metres of
-    bed, where the bed's noisy P_zz γ̇ outweighs a weak transport layer's (viscous bedload near
-    threshold: window M 0.04 ↔ 4), and M above it jumps with it although the mass does not
-    change (docs/model-notes.md 23);
+    continuous "centroid" z_r of each window's sums). A window's own z_r can drop several
+    diameters into the bed, where its noisy P_zz γ̇ outweighs a weak transport layer's
+    (viscous bedload near threshold: window M 0.04 ↔ 4), and M above it jumps with it although
+    the mass does not change (docs/model-notes.md 23);
 (c) transport is alive (no `simulate(dead_after=…)` death).
 
 Spin-up uses a light fluid (Numerics.fluid_inertia × `spinup_inertia`: the column reaches a new
@@ -28,7 +28,10 @@ measured and consecutive windows are merged into batches of at least BATCH_CORRE
 the standard error of each Bagnold field is the jackknife's over those batches (each batch left
 out in turn: `jackknife_pseudovalues`), which for a field linear in the sums is the batch means'
 standard deviation / sqrt(batches), and which is not thrown by one short batch where a
-statistic needs the whole average (a dilute cloud's z_r: docs/model-notes.md 22).
+statistic needs the whole average (a dilute cloud's z_r: docs/model-notes.md 22). The whole
+average's z_r, and each leave-one-out one, lies at the bin whose shear power less two of those
+errors is highest (`diagnostics.lower_bound`): a maximum resting on one batch — a spike of a
+saltation cloud — is outranked by the one the data resolve (docs/model-notes.md 24).
 """
 
 from __future__ import annotations

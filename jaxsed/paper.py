@@ -276,7 +276,7 @@ def _outcome(p: dict) -> str:
 def point_table(results: dict) -> str:
     """Every point of every condition (seeds pooled) as Markdown: the outcome, the fields the
     claims use, and z_r − the bed's top (`diagnostics.bed_top`: within a grain in bedload,
-    metres of cloud where a saltation interface went astray)."""
+    many diameters up where a saltation interface went into the cloud)."""
     fields = ("M", "Q", "mu_b", "Q_r_over_Q", "phi_r", "tau_f_r", "Pt_over_P_r", "z_r_above_bed")
     lines = []
     for cond in results["conditions"]:

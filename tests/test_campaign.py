@@ -69,9 +69,31 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
     pooled = json.loads((tmp_path / "whole" / "results.json").read_text())
     rows = pooled["conditions"][0]["points"]
     assert [r["theta"] for r in rows] == [0.3, 0.4] and rows[0]["seeds"] == [0]
-    # z_r against the top of the bed of the saved profiles (null where nothing was averaged)
-    above = [r["z_r_above_bed"] for r in rows]
-    assert all(a is None or abs(a) < 3.0 for a in above), above
+
+
+def test_collect_places_z_r_against_the_bed_top_of_the_saved_profiles(tmp_path):
+    """results.json's z_r_above_bed is the point's z_r minus `diagnostics.bed_top` of the
+    profiles saved beside it: on the paper campaign's turbulent-bedload point at Θ = 0.2 the
+    interface lies a quarter grain above the bed's top."""
+    import shutil
+    from pathlib import Path
+
+    from jaxsed.diagnostics import bed_top
+
+    source = (Path(__file__).resolve().parents[1] / "docs/reproduction/paper/points"
+              / "turbulent-bedload-e0.9")
+    name = "theta0.2-L300-seed0"
+    folder = tmp_path / "points" / "turbulent-bedload-e0.9"
+    folder.mkdir(parents=True)
+    for suffix in (".json", ".npz"):
+        shutil.copy(source / (name + suffix), folder / (name + suffix))
+    row = campaign.collect(tmp_path, write=False)["conditions"][0]["points"][0]
+    saved = np.load(source / (name + ".npz"))
+    top = bed_top(dataclasses.make_dataclass("P", ["z", "dz", "phi"])(
+        saved["z"], saved["dz"], saved["phi"]))
+    z_r = json.loads((source / (name + ".json")).read_text())["bagnold"]["z_r"]
+    assert row["z_r_above_bed"] == pytest.approx(z_r - top)
+    assert 0.1 < row["z_r_above_bed"] < 0.4
 
 
 def test_progress_round_trips_the_averaged_sums(tmp_path):

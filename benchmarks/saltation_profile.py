@@ -10,8 +10,6 @@ same 1 000-step chunk from the same start in interleaved rounds:
 - at the default skin and at larger ones (`Numerics.skin`: the table is rebuilt with it), with
   the rebuilds each makes and the table's width: a larger skin rebuilds less often for wider
   slots;
-- with the fluid update switched off (`fluid_every` beyond the chunk; the grains feel the frozen
-  fluid): the update's share;
 - and its parts alone, each the fastest of several repeats (the host's scatter is one-sided: a
   repeat is only ever slowed): a step without maintenance, a rebuild (the native table and the
   springs carried over), a fluid update and a profile sample. The chunk's time is split as
@@ -118,8 +116,6 @@ def main():
     variants = {default: (start, numerics)}  # the state as a campaign runs it
     for skin in (float(s) for s in args.skins.split(",")):
         variants.setdefault(f"skin {skin:g}", with_skin(start, numerics, skin))
-    frozen = numerics.replace(fluid_every=10 * args.steps)
-    variants["fluid update off"] = (start, frozen)
 
     dry_scene, dry_bed, _ = throughput.dry_bed(args.size, args.dtype)
     dry_numerics = js.Numerics(dtype=args.dtype)
@@ -173,12 +169,9 @@ def main():
                          / args.steps, neighbour_slots=first.contacts.capacity,
                          window=first.contacts.window))
     by = {r["variant"]: r for r in rows}
-    base = statistics.median(walls[default])
     shares = dict(
         part_ms={name: 1e3 * v for name, v in parts.items()},
         share_of_fastest_chunk=split, fastest_chunk_s=fastest_chunk,
-        fluid_update_off_difference=statistics.median(
-            [a - b for a, b in zip(walls[default], walls["fluid update off"])]) / base,
         ratio_to_dry=by[default]["particle_steps_per_second"]
         / by["dry shaken bed"]["particle_steps_per_second"])
     for r in rows:

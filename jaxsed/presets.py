@@ -60,6 +60,12 @@ def get(name: str, **overrides) -> Scene:
     return Scene(**{**params, **overrides})
 
 
+def _turbulent_saltation(scene: Scene) -> bool:
+    """Grains much heavier than the fluid in a turbulent flow (s > 100, Ga > 1): they fly at the
+    fluid's speed, so their impacts and flights set the stiffness and the skin."""
+    return float(scene.s) > 100 and float(scene.Ga) > 1
+
+
 def impact_stiffness(scene: Scene) -> float:
     """The contact stiffness (m̄ g̃/d) at which the fastest impacts of `scene` overlap by
     IMPACT_OVERLAP: k_n = (m̄/2) (v_i / δ_i)², v_i = IMPACT_SPEED_PER_U_STAR · sqrt(s Θ) with Θ
@@ -68,7 +74,7 @@ def impact_stiffness(scene: Scene) -> float:
     the grains never approach the fluid's speed (overlaps ≤ 0.05 d at the top of each bedload and
     viscous-saltation range, docs/model-notes.md 19). Δt follows (∝ k_n^(-1/2))."""
     default = Numerics().stiffness
-    if not (float(scene.s) > 100 and float(scene.Ga) > 1):
+    if not _turbulent_saltation(scene):
         return default
     theta = max(float(scene.theta), IMPACT_THETA_FLOOR)
     speed = IMPACT_SPEED_PER_U_STAR * math.sqrt(float(scene.s) * theta)
@@ -89,9 +95,7 @@ def flight_skin(scene: Scene) -> float:
     """FLIGHT_SKIN for turbulent saltation (s > 100, Ga > 1, where `impact_stiffness` rises too),
     the default skin elsewhere (bedload rebuilds ≈ 8 times per 1 000 steps: a wider skin only
     widens its table)."""
-    if float(scene.s) > 100 and float(scene.Ga) > 1:
-        return FLIGHT_SKIN
-    return Numerics().skin
+    return FLIGHT_SKIN if _turbulent_saltation(scene) else Numerics().skin
 
 
 def numerics_for(scene: Scene, numerics: Numerics | None = None) -> Numerics:

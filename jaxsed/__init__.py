@@ -27,7 +27,8 @@ from .sharding import host_devices  # noqa: E402
 from .state import (Contacts, ErrorCode, Particles, SimState, SimulationError,  # noqa: E402
                     describe_error)
 from .steady import SteadyCriteria, SteadyRun, SteadyVerdict, run_to_steady  # noqa: E402
-from .batch import SweepResult, sweep  # noqa: E402
+from .batch import SweepResult, batch_states, sweep  # noqa: E402
+from .steady_batch import run_to_steady_batch  # noqa: E402
 from .transport_threshold import ThresholdFit, threshold  # noqa: E402
 from .gradients import Sensitivity, sensitivity  # noqa: E402
 
@@ -50,5 +51,6 @@ __all__ = ["Scene", "Numerics", "presets", "plot", "campaign", "hops", "paper", 
            "profiles", "bagnold", "Profiles", "ProfileSums", "BagnoldInterface", "save_checkpoint",
            "load_checkpoint", "Particles", "Contacts", "ErrorCode", "describe_error", "sweep",
            "SweepResult", "threshold", "ThresholdFit", "sensitivity", "Sensitivity",
-           "run_to_steady", "SteadyCriteria", "SteadyRun", "SteadyVerdict", "kick", "tile",
+           "run_to_steady", "run_to_steady_batch", "batch_states", "SteadyCriteria", "SteadyRun",
+           "SteadyVerdict", "kick", "tile",
            "host_devices", "read_checkpoint", "CheckpointManager", "enable_compile_cache"]

@@ -145,18 +145,19 @@ def agree_max(values) -> np.ndarray:
 
 
 def batch_states(scenes: Sequence[Scene], numerics: Numerics, seeds: Sequence[int],
-                 kick_speed: float | None = None) -> SimState:
+                 kick_speed: float | None = None, settle_friction: float = 0.0) -> SimState:
     """The batched initial state of `js.init` for each (scene, seed), on shared shapes.
 
     Beds are settled once per distinct (seed, e, μ_c) — Θ does not enter the settling — on a
     neighbour grid sized for the largest diameter the polydispersity allows, and the fluid of
     each member is relaxed over its bed on one common grid. `kick_speed` (None: 3 for
-    s > 100, else none) starts saltation as `jaxsed run` does."""
+    s > 100, else none) starts saltation as `jaxsed run` does; `settle_friction` as in
+    `js.init`."""
     beds = {}
     for scene, seed in zip(scenes, seeds):
         key = (int(seed), float(scene.e), float(scene.mu_c))
         if key not in beds:
-            beds[key] = settled_bed(scene, numerics, int(seed),
+            beds[key] = settled_bed(scene, numerics, int(seed), settle_friction=settle_friction,
                                     grid_diameter=1.0 + scene.polydispersity)
     keys = [(int(seed), float(sc.e), float(sc.mu_c)) for sc, seed in zip(scenes, seeds)]
     states = [beds[k] for k in keys]

@@ -23,9 +23,12 @@ schedule::
 Every point (condition, Θ, seed) is a `js.run_to_steady` from `js.init(scene, seed=seed)`,
 checkpointed after every window in ``DIR/work/…`` and written, when done, as one small JSON file
 ``DIR/points/<condition>/theta<Θ>-L<L>-seed<seed>.json`` (atomically: written beside and
-renamed), with the averaged profiles beside it (``.npz``, float32, up to 40 d above z_r). A
-rerun skips finished points and resumes a started one from its last checkpoint; the physics
-of a resumed point equals an uninterrupted one (the state is restored exactly). Split across
+renamed), with the averaged profiles beside it (``.npz``, float32, up to 40 d above z_r).
+With ``--batch`` the points of each condition and domain run together as one
+`js.run_to_steady_batch` (one vmapped program on an accelerator), each member checkpointing
+and finishing as a point of its own. A rerun skips finished points and resumes a started one
+from its last checkpoint; the physics of a resumed point equals an uninterrupted one (the state
+is restored exactly). Split across
 machines with ``--shard i/n`` (point k belongs to shard k mod n: a SLURM job array, or any batch
 system), across the cores of one machine with ``--jobs`` (one process per core by default:
 `default_jobs`). `collect` pools the seeds of each
@@ -54,7 +57,9 @@ from .diagnostics import BagnoldInterface, bed_top
 from .presets import get as preset_scene
 from .presets import numerics_for
 from .scene import LIGHT_FLUID, Numerics, Scene
+from .batch import batch_states, member
 from .steady import SteadyCriteria, batch_stderr, load_progress, run_to_steady, save_progress
+from .steady_batch import run_to_steady_batch
 from .transport_threshold import threshold
 
 __all__ = ["Spec", "Point", "load_spec", "points", "run_point", "run_campaign", "collect",
@@ -252,29 +257,51 @@ def run_point(point: Point, out, progress: bool | None = False, say=print) -> di
 
 
 def _run_locked(point: Point, out: Path, progress, say) -> dict:
-    import jax
+    _, _, work = _paths(out, point)
+    state, resume = _start(point, work, say)
+    resumed_at = None if resume is None else float(resume.state.t)  # resume moves on as it runs
+    run = run_to_steady(point.scene, state, point.numerics, average=point.average,
+                        criteria=point.criteria, average_inertia=point.average_inertia,
+                        progress=progress, on_window=_reporter(point, say),
+                        resume=resume,
+                        on_progress=lambda p: save_progress(work, p, point.scene, point.numerics))
+    return _finish(point, out, run, resumed_at, say)
 
-    result_path, profile_path, work = _paths(out, point)
+
+def _start(point: Point, work: Path, say, fresh=True):
+    """(state, None) of a point not started (its bed built unless `fresh` is False: then
+    state is None), or (None, its SteadyProgress) from its last checkpoint."""
     resume = load_progress(work, point.scene, point.numerics)
-    resumed_at = None if resume is None else float(resume.state.t)
     state = None
-    if resume is None:
+    if resume is None and fresh:
         state = init(point.scene, point.numerics, seed=point.seed,
                      settle_friction=point.settle_friction)
         if point.kick > 0:
             state = kick(state, fraction=0.05, speed=point.kick, seed=point.seed)
-    say(f"{point.key}: {'resumed at t = %.4g' % resumed_at if resume else 'started'}")
+    if resume is not None:
+        say(f"{point.key}: resumed at t = {float(resume.state.t):.4g}")
+    elif fresh:
+        say(f"{point.key}: started")
+    return state, resume
 
+
+def _reporter(point: Point, say):
     def report(phase, window, verdict):
         say(f"  {point.key} {phase} t = {window.t0:.1f}-{window.t1:.1f}: Q = {window.Q:.4g}, "
             f"M = {window.M:.4g}, bottom stress {window.bottom_stress / point.theta:.3f} theta")
 
-    run = run_to_steady(point.scene, state, point.numerics, average=point.average,
-                        criteria=point.criteria, average_inertia=point.average_inertia,
-                        progress=progress, on_window=report,
-                        resume=resume,
-                        on_progress=lambda p: save_progress(work, p, point.scene, point.numerics))
+    return report
+
+
+def _finish(point: Point, out: Path, run, resumed_at, say, batch_members: int = 1) -> dict:
+    """Write the point's result file and profiles (atomically), drop its checkpoints; returns
+    the result. In a batch of `batch_members` the member's wall time is its share of the
+    batch's (`wall_s`; the whole in `batch_wall_s`)."""
+    import jax
+
+    result_path, profile_path, work = _paths(out, point)
     summary = run.summary()
+    share = run.wall_time / batch_members
     result = dict(
         key=point.key, condition=point.condition, theta=point.theta, seed=point.seed,
         length=float(point.scene.length), scene=field_values(point.scene),
@@ -289,9 +316,13 @@ def _run_locked(point: Point, out: Path, progress, say) -> dict:
         averaged_time=summary["averaged_time"], slides=summary["slides"],
         averaged_from=summary["averaged_from"], particles=int(run.state.particles.count),
         run_info=dict(finished=datetime.datetime.now().isoformat(timespec="seconds"),
-                      wall_s=run.wall_time, particle_steps_per_second=run.particle_steps_per_second,
-                      resumed_at=resumed_at, commit=_git_commit(), jax=jax.__version__,
-                      backend=jax.default_backend()))
+                      wall_s=share,
+                      particle_steps_per_second=run.particle_steps_per_second * batch_members,
+                      resumed_at=resumed_at,
+                      commit=_git_commit(), jax=jax.__version__,
+                      backend=jax.default_backend(),
+                      **(dict(batch_members=batch_members, batch_wall_s=run.wall_time)
+                         if batch_members > 1 else {})))
     if run.sums is not None:
         prof = run.profiles(point.scene)
         keep = np.asarray(prof.z) <= float(run.bagnold.z_r) + PROFILE_HEIGHT
@@ -306,8 +337,76 @@ def _run_locked(point: Point, out: Path, progress, say) -> dict:
     _write_atomic(result_path, lambda p: p.write_text(_json(result)))
     shutil.rmtree(work, ignore_errors=True)
     say(f"{point.key}: {'STEADY' if run.steady else 'NOT STEADY'}: {run.reason} "
-        f"({run.wall_time:.0f} s)")
+        f"({share:.0f} s)")
     return result
+
+
+def _batch_key(point: Point):
+    """What the points run as one `run_to_steady_batch` share: all but Θ and the seed."""
+    scene = {k: v for k, v in field_values(point.scene).items() if k != "theta"}
+    return (point.condition, point.numerics, point.average, _json(dataclasses.asdict(
+        point.criteria)), point.kick, point.average_inertia, point.settle_friction, _json(scene))
+
+
+def run_points_batched(todo: list[Point], out, say=print, vectorize: bool | None = None,
+                       devices=None) -> list[dict]:
+    """Run the unfinished points of `todo` as `js.run_to_steady_batch`es, one per group of
+    points that differ in Θ and the seed only (a condition on one domain): the points not
+    started get their beds together (`batch_states`: one fluid grid, one program), started ones
+    resume from their checkpoints (as groups of their own grids). Every member checkpoints after
+    each window and writes its result file as it finishes, as `run_point` does; results are
+    those of run_point's files (a point another process holds is skipped: {"key", "busy"}; a
+    member that went unstable: {"key", "error"})."""
+    out = Path(out)
+    groups: dict = {}
+    for point in todo:
+        groups.setdefault(_batch_key(point), []).append(point)
+    results = []
+    for group in groups.values():
+        with contextlib.ExitStack() as locks:
+            members, resumes = [], []
+            for point in group:
+                result_path, _, work = _paths(out, point)
+                if result_path.exists():
+                    results.append(json.loads(result_path.read_text()))
+                    continue
+                try:
+                    locks.enter_context(_point_lock(work))
+                except PointBusy as busy:
+                    results.append({"key": point.key, "busy": str(busy)})
+                    continue
+                members.append(point)
+                resumes.append(_start(point, work, say, fresh=False)[1])
+            resumed_at = [None if r is None else float(r.state.t) for r in resumes]
+            if not members:
+                continue
+            states = [None] * len(members)
+            fresh = [i for i, r in enumerate(resumes) if r is None]
+            if fresh:
+                first = members[fresh[0]]
+                built = batch_states([members[i].scene for i in fresh], first.numerics,
+                                     [members[i].seed for i in fresh], kick_speed=first.kick,
+                                     settle_friction=first.settle_friction)
+                for k, i in enumerate(fresh):
+                    states[i] = member(built, k)
+                    say(f"{members[i].key}: started (a batch of {len(fresh)})")
+            first = members[0]
+            reporters = [_reporter(p, say) for p in members]
+            works = [(_paths(out, p)[2], p.scene, p.numerics) for p in members]
+            runs = run_to_steady_batch(
+                [p.scene for p in members], states, first.numerics, average=first.average,
+                criteria=first.criteria, average_inertia=first.average_inertia,
+                resumes=resumes, vectorize=vectorize, devices=devices,
+                on_window=lambda i, *args, r=reporters: r[i](*args),
+                on_progress=lambda i, p, w=works: save_progress(w[i][0], p, *w[i][1:]))
+            for point, start, run in zip(members, resumed_at, runs):
+                if isinstance(run, Exception):
+                    log.error("jaxsed campaign: point %s failed: %s", point.key, run)
+                    results.append({"key": point.key,
+                                    "error": f"{type(run).__name__}: {run}"})
+                else:
+                    results.append(_finish(point, out, run, start, say, len(members)))
+    return results
 
 
 def _guarded(point: Point, out, say=print) -> dict:
@@ -352,10 +451,12 @@ def default_jobs() -> int:
 
 
 def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1,
-                 say=print) -> list[dict]:
+                 say=print, batch: bool = False, vectorize: bool | None = None) -> list[dict]:
     """Run every unfinished point of `spec` in shard (i, n) (points k with k mod n = i),
     `jobs` at a time (one process each; one per core gives the machine's most particle-steps
-    per second, `default_jobs`); returns the shard's results. Progress: one line per
+    per second, `default_jobs`), or with `batch` each condition's points together as one
+    vmapped program in this process (`run_points_batched`: an accelerator's way; `vectorize`
+    as in `js.run_to_steady_batch`); returns the shard's results. Progress: one line per
     point started, window and point finished, with the points left and an estimate of the time
     they need."""
     index, count = shard
@@ -363,6 +464,9 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
         raise ValueError(f"shard = {shard!r}: allowed is (i, n) with 0 <= i < n")
     if jobs < 1:
         raise ValueError(f"jobs = {jobs!r}: allowed is an integer >= 1")
+    if batch and jobs > 1:
+        raise ValueError(f"jobs = {jobs} with batch: a batch runs its points in one process "
+                         "(its vmapped program fills the device): allowed is jobs = 1")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     mine = [p for k, p in enumerate(points(spec)) if k % count == index]
@@ -388,7 +492,10 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
         say(f"campaign: {finished}/{len(todo)} run, {left} left (≈ {left * rate / 60:.0f} "
             f"min more at this pace)")
 
-    if jobs == 1:
+    if batch:
+        for result in run_points_batched(todo, out, say, vectorize):
+            done(result)
+    elif jobs == 1:
         for point in todo:
             done(_guarded(point, out, say))
     else:

@@ -4,7 +4,7 @@
     jaxsed run [--preset NAME] [--s S --Ga GA --theta TH --e E --length L] [--spinup T]
                [--duration T --average T] [--dtype float32|float64] [--out DIR] [--resume]
     jaxsed sweep --preset NAME --theta 0.05,0.1,0.2 [--e 0.9,0.5] [--seeds N] --out DIR
-    jaxsed campaign SPEC --out DIR [--shard I/N] [--jobs N]
+    jaxsed campaign SPEC --out DIR [--shard I/N] [--jobs N | --batch]
 
 `run` builds and settles the bed of the scene, relaxes the fluid column over it, switches Θ on
 (kicking a few surface grains for saltation, --kick), spins the transport up with a light fluid
@@ -105,6 +105,9 @@ def _parser() -> argparse.ArgumentParser:
     campaign.add_argument("--jobs", type=int, default=None,
                           help="points run at once, one process each (default: one per core, "
                                "the most particle-steps per second the machine gives)")
+    campaign.add_argument("--batch", action="store_true",
+                          help="run each condition's points together as one vmapped program "
+                               "in this process (an accelerator's way; js.run_to_steady_batch)")
     campaign.add_argument("--no-compile-cache", action="store_true",
                           help="do not keep compiled programs in ~/.cache/jaxsed")
     return parser
@@ -660,8 +663,10 @@ def _campaign(args) -> int:
     failed = None
     try:
         spec = campaign.load_spec(args.spec)
-        jobs = campaign.default_jobs() if args.jobs is None else args.jobs
-        results = campaign.run_campaign(spec, args.out, shard=args.shard, jobs=jobs)
+        jobs = ((1 if args.batch else campaign.default_jobs()) if args.jobs is None
+                else args.jobs)
+        results = campaign.run_campaign(spec, args.out, shard=args.shard, jobs=jobs,
+                                        batch=args.batch)
     except (ValueError, FileNotFoundError) as error:
         print(f"jaxsed: error: {error}", file=sys.stderr)
         return 2

@@ -32,6 +32,7 @@ from .state import ErrorCode, SimState, SimulationError, describe_error
 from .step import kinetic_energy, make_constants, run_steps, scene_arrays, time_step
 
 __all__ = ["simulate", "Solution", "SimulationError", "TransportWatch", "run_chunk", "chunk",
+           "solution",
            "DEAD_KINETIC_ENERGY", "DEAD_Q", "transport_speed"]
 
 log = logging.getLogger("jaxsed")
@@ -308,16 +309,25 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
             bar.update(n * dt)
             bar.set_postfix_str(f"{p.count * n / (time.perf_counter() - tic):.3g} particle-steps/s")
     wall = time.perf_counter() - start
-    stacked = {name: np.asarray([s[name] for s in samples]) for name in SAMPLE_FIELDS}
-    previous = np.concatenate([[float(impulse0)], stacked["bottom_impulse"][:-1]])
-    elapsed = np.diff(np.concatenate([[float(t0)], stacked["t"]]))
-    stacked["bottom_stress"] = (stacked["bottom_impulse"] - previous) / np.where(
-        elapsed > 0, elapsed, np.nan) / scene.length
-    died_at = None if watch is None else watch.died_at
-    stacked["dead"] = (np.zeros_like(stacked["t"]) if died_at is None
-                       else (stacked["t"] > died_at).astype(np.float64))
     if code and throw:
         raise SimulationError.from_state(state)
+    return solution(scene_arr, state, samples, float(t0), float(impulse0), code, done, dt, wall,
+                    None if watch is None else watch.died_at, sums)
+
+
+def solution(scene: Scene, state: SimState, samples: list[dict], t0: float, impulse0: float,
+             code: int, n_steps: int, dt: float, wall: float, died_at: float | None,
+             sums: ProfileSums | None) -> Solution:
+    """The `Solution` of a run from its chunks' samples (a dict per chunk), its start time and
+    bottom impulse, its error code and `died_at` (the bottom stress, the dead flags and the
+    averaged profiles are derived here; `simulate` and `js.simulate_batch` share it)."""
+    stacked = {name: np.asarray([s[name] for s in samples]) for name in SAMPLE_FIELDS}
+    previous = np.concatenate([[impulse0], stacked["bottom_impulse"][:-1]])
+    elapsed = np.diff(np.concatenate([[t0], stacked["t"]]))
+    stacked["bottom_stress"] = (stacked["bottom_impulse"] - previous) / np.where(
+        elapsed > 0, elapsed, np.nan) / scene.length
+    stacked["dead"] = (np.zeros_like(stacked["t"]) if died_at is None
+                       else (stacked["t"] > died_at).astype(np.float64))
     if died_at is not None:
         code |= ErrorCode.TRANSPORT_DIED
         log.info("jaxsed: transport died at t = %.4g (stopped at t = %.4g)", died_at,
@@ -325,11 +335,12 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
     prof = None
     if sums is not None and float(sums.n_samples) > 0:
         try:  # MODEL.md 7.1's 0.05 d when the base bins divide it, else the base bins
-            prof = profiles(sums, scene_arr, 0.05)
+            prof = profiles(sums, scene, 0.05)
         except ValueError:
-            prof = profiles(sums, scene_arr, None)
-    return Solution(state=state, samples=stacked, status=ErrorCode(code), n_steps=done, dt=dt,
-                    wall_time=wall, particle_steps_per_second=p.count * done / max(wall, 1e-12),
+            prof = profiles(sums, scene, None)
+    count = state.particles.count
+    return Solution(state=state, samples=stacked, status=ErrorCode(code), n_steps=n_steps, dt=dt,
+                    wall_time=wall, particle_steps_per_second=count * n_steps / max(wall, 1e-12),
                     died_at=died_at, profiles=prof, sums=sums)
 
 

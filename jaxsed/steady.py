@@ -51,6 +51,7 @@ from .driver import Solution, TransportWatch, simulate, transport_speed
 from .state import SimState
 
 __all__ = ["SteadyCriteria", "SteadyVerdict", "SteadyRun", "SteadyProgress", "run_to_steady",
+           "steady_steps", "drive", "WindowRequest",
            "steady_verdict", "save_progress", "load_progress",
            "combine", "correlation_time", "batch_stderr", "jackknife_pseudovalues", "merge_sums",
            "BATCH_CORRELATION_TIMES"]
@@ -400,6 +401,20 @@ class SteadyProgress:
     """Spin-up windows when the spin-up's test first held (None: not yet)."""
 
 
+@dataclasses.dataclass
+class WindowRequest:
+    """The window a steady run needs next (`steady_steps` yields it, its driver answers with
+    the `Solution`): `length` time units of `scene` from `state` with `numerics`, sampled every
+    `save_every`, the profiles averaged over all of it, transport death watched by `watch`."""
+
+    scene: Scene
+    state: SimState
+    numerics: Numerics
+    length: float
+    save_every: float
+    watch: TransportWatch
+
+
 def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = None, *,
                   average: float = 50.0, criteria: SteadyCriteria | None = None,
                   spinup_inertia: float = LIGHT_FLUID, average_inertia: float = LIGHT_FLUID,
@@ -413,9 +428,38 @@ def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = Non
     at once (`SteadyRun.died_at`). `on_window(phase, window, verdict)` is called after every
     window (a progress line); `on_progress(SteadyProgress)` after every window too (a
     checkpoint: `save_progress`), and `resume` continues from one (`state` is then ignored).
-    Does not raise when not steady: read `.steady` and `.verdict.reason`."""
-    import time
+    Does not raise when not steady: read `.steady` and `.verdict.reason`. Many runs in step as
+    one vmapped program: `js.run_to_steady_batch`."""
+    steps = steady_steps(scene, state, numerics, average=average, criteria=criteria,
+                         spinup_inertia=spinup_inertia, average_inertia=average_inertia,
+                         save_every=save_every, on_window=on_window, resume=resume,
+                         on_progress=on_progress)
+    return drive(steps, lambda r: simulate(r.scene, r.state, r.length, r.numerics,
+                                           save_every=r.save_every, progress=progress,
+                                           average=r.length, dead_after=r.watch))
 
+
+def drive(steps, advance):
+    """Run the generator `steady_steps` to its end, answering each `WindowRequest` with
+    `advance(request)` (a `Solution`); returns its `SteadyRun`."""
+    try:
+        request = next(steps)
+        while True:
+            request = steps.send(advance(request))
+    except StopIteration as stop:
+        return stop.value
+
+
+def steady_steps(scene: Scene, state: SimState, numerics: Numerics | None = None, *,
+                 average: float = 50.0, criteria: SteadyCriteria | None = None,
+                 spinup_inertia: float = LIGHT_FLUID, average_inertia: float = LIGHT_FLUID,
+                 save_every: float = 0.5, on_window=None,
+                 resume: SteadyProgress | None = None, on_progress=None):
+    """`run_to_steady` as a generator: it yields a `WindowRequest` per window, is sent back the
+    window's `Solution` (an exception thrown into it ends it), and returns the `SteadyRun`.
+    Whoever runs the windows decides how: one `simulate` each (`run_to_steady`), or many runs'
+    windows as one vmapped batch (`js.run_to_steady_batch`). The arguments are validated at
+    once, before the first window."""
     numerics = Numerics() if numerics is None else numerics
     criteria = SteadyCriteria() if criteria is None else criteria
     if not (math.isfinite(average) and average >= 0):
@@ -425,17 +469,26 @@ def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = Non
             raise ValueError(f"{name} = {value!r} is invalid: allowed is 0 < {name} <= 1")
     if not scene.fluid or float(scene.theta) <= 0:
         raise ValueError("run_to_steady: needs a fluid-driven scene (Scene.fluid and theta > 0)")
+    if not (math.isfinite(save_every) and save_every > 0):
+        raise ValueError(f"save_every = {save_every!r} is invalid: allowed is save_every > 0")
     light, averaging = numerics.light_fluid(spinup_inertia), numerics.light_fluid(average_inertia)
     p = SteadyProgress(state, [], [], []) if resume is None else resume
+    return _steady_loop(scene, p, average, criteria, light, averaging, save_every, on_window,
+                        on_progress)
+
+
+def _steady_loop(scene, p, average, criteria, light, averaging, save_every, on_window,
+                 on_progress):
+    import time
+
     tic = time.perf_counter() - p.wall
     watch = TransportWatch(criteria.dead_after, transport_speed(scene))
     watch.last_live, watch.quiet = p.watch
     theta = float(scene.theta)
 
-    def run(nums, length, averaged, phase):
+    def run(nums, length, phase):
         t0, impulse0 = (float(v) for v in jax.device_get((p.state.t, p.state.bottom_impulse)))
-        sol = simulate(scene, p.state, length, nums, save_every=save_every, progress=progress,
-                       average=length, dead_after=watch)
+        sol = yield WindowRequest(scene, p.state, nums, length, save_every, watch)
         p.state = sol.state
         p.steps += sol.n_steps * p.state.particles.count
         p.series.append({**sol.samples, "phase": np.full(len(sol.samples["t"]), phase, float)})
@@ -450,7 +503,8 @@ def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = Non
     spin_windows = math.ceil(criteria.max_time / criteria.window - 1e-9)
     verdict = steady_verdict(p.spin[:p.reached_windows], theta, criteria, p.died_at)
     while len(p.spin) < spin_windows and p.died_at is None and not verdict.reached:
-        window, p.died_at = run(light, min(criteria.window, criteria.max_time - p.elapsed), 0, 0)
+        window, p.died_at = yield from run(
+            light, min(criteria.window, criteria.max_time - p.elapsed), 0)
         p.spin.append(dataclasses.replace(window, sums=None))
         _forget_profiles(p.spin[:-criteria.windows])
         p.elapsed = min(p.elapsed + criteria.window, criteria.max_time)
@@ -467,7 +521,7 @@ def run_to_steady(scene: Scene, state: SimState, numerics: Numerics | None = Non
         count = max(1, round(average / criteria.window))
         while p.died_at is None:
             while len(p.averaged) < count and p.died_at is None:
-                window, p.died_at = run(averaging, average / count, 1, 1)
+                window, p.died_at = yield from run(averaging, average / count, 1)
                 p.averaged.append(window)
                 if on_window is not None:
                     on_window("average", window, None)

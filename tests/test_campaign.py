@@ -71,6 +71,39 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
     assert [r["theta"] for r in rows] == [0.3, 0.4] and rows[0]["seeds"] == [0]
 
 
+def test_a_killed_batched_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkeypatch):
+    """--batch: the two points run as one run_to_steady_batch (beds built together), each
+    checkpointing per window; killed after member 0's second checkpoint and member 1's first,
+    the rerun resumes both from their own checkpoints to the uninterrupted batch's files."""
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(json.dumps(SPEC))
+    assert main(["campaign", str(spec_file), "--out", str(tmp_path / "whole"), "--batch"]) == 0
+    spec = campaign.load_spec(spec_file)
+    with pytest.raises(ValueError, match="allowed is jobs = 1"):
+        campaign.run_campaign(spec, tmp_path / "x", jobs=2, batch=True)
+    saves = []
+    real_save = steady.save_progress
+
+    def save_then_die(folder, progress, *args, **kwargs):
+        real_save(folder, progress, *args, **kwargs)
+        saves.append(folder)
+        if len(saves) == 3:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(campaign, "save_progress", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        campaign.run_campaign(spec, tmp_path / "killed", batch=True)
+    assert len(set(saves)) == 2  # both members checkpointed
+    monkeypatch.setattr(campaign, "save_progress", real_save)
+    lines = []
+    results = campaign.run_campaign(spec, tmp_path / "killed", batch=True, say=lines.append)
+    assert sum("resumed at t = " in line for line in lines) == 2, lines
+    whole = [json.loads((tmp_path / "whole" / "points" / (p.key + ".json")).read_text())
+             for p in campaign.points(spec)]
+    assert [_physics(r) for r in results] == [_physics(r) for r in whole]
+    assert whole[0]["run_info"]["batch_members"] == 2
+
+
 def test_collect_places_z_r_against_the_bed_top_of_the_saved_profiles(tmp_path):
     """results.json's z_r_above_bed is the point's z_r minus `diagnostics.bed_top` of the
     profiles saved beside it: on the paper campaign's turbulent-bedload point at Θ = 0.2 the

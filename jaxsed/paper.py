@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["Verdict", "load", "verdicts", "verdict_table", "point_table", "draw_figures",
-           "impact_number", "property3_ratio"]
+           "impact_number", "property3_ratio", "measured_threshold"]
 
 REFERENCE = {(2.65, 0.1): "viscous bedload", (2.65, 20.0): "turbulent bedload",
              (2000.0, 5.0): "turbulent saltation"}
@@ -56,6 +56,45 @@ def load(out) -> dict:
 def impact_number(cond: dict) -> float:
     """√s Ga (≈ the impact number Im = √(s + 1/2) Ga of the paper)."""
     return math.sqrt(cond["s"]) * cond["Ga"]
+
+
+MEASURED_THRESHOLDS = (
+    # (s from, s to, Ga from, Ga to, Θ_t low, Θ_t high, what was measured)
+    (1.0, 10.0, 0.0, 1.0, 0.10, 0.20, "laminar bedload experiments, ≈ 0.12, at most ≈ 0.2"),
+    (1.0, 10.0, 20.0, math.inf, 0.02, 0.05,
+     "turbulent bedload in water, Soulsby–Whitehouse 0.038 at Ga = 20"),
+    (100.0, math.inf, 20.0, 40.0, 0.005, 0.008,
+     "aeolian impact threshold A² ≈ 0.0064, Bagnold's A ≈ 0.08"),
+)
+"""The measured cessation thresholds PD18-JGR reports the model's Θ_t to agree with, as
+MODEL.md 8.4 gives them (classical values [L]; PD18-JGR's own tables were not accessible): the
+(s, Ga) ranges they were measured in. None is known here for viscous saltation (Mars-like s, Ga),
+for aeolian Ga below 20, or for 1 < Ga < 20 in liquids."""
+
+
+def measured_threshold(s: float, Ga: float) -> tuple[float, float, str] | None:
+    """(low, high, source) of the measured cessation threshold for (s, Ga)
+    (MEASURED_THRESHOLDS), None where none was measured."""
+    for s0, s1, g0, g1, low, high, source in MEASURED_THRESHOLDS:
+        if s0 <= s <= s1 and g0 <= Ga <= g1:
+            return low, high, source
+    return None
+
+
+def _threshold_claim(cond: dict) -> Verdict:
+    claim = ("Θ_t agrees with the measured cessation threshold (PD18-JGR; the classical values "
+             "of MODEL.md 8.4)")
+    measured = measured_threshold(cond["s"], cond["Ga"])
+    if measured is None:
+        return Verdict(claim, cond["condition"], "none measured at this (s, Ga)", None)
+    low, high, source = measured
+    theta_t = cond.get("theta_t")
+    if theta_t is None:
+        return Verdict(claim, cond["condition"], f"no Θ_t fit (measured {low:g}–{high:g})", None)
+    err = cond.get("theta_t_err") or 0.0
+    return Verdict(claim, cond["condition"],
+                   f"{theta_t:.3g} ± {err:.2g} against {low:g}–{high:g}: {source}",
+                   _within([theta_t], [err], low, high))
 
 
 def _usable(cond: dict) -> list[dict]:
@@ -152,7 +191,7 @@ def _error(f):
 
 
 def _condition_verdicts(cond: dict) -> list[Verdict]:
-    out = []
+    out = [_threshold_claim(cond)]
     im, name, usable = impact_number(cond), cond["condition"], _usable(cond)
     out.append(_range_claim("Q_r/Q between 0.8 and 1.0 (Property 1; Figs. 3a, 4a)", cond,
                             usable, _field("Q_r_over_Q"), _error("Q_r_over_Q"), 0.8, 1.0))
@@ -297,11 +336,14 @@ def point_table(results: dict) -> str:
 def verdict_table(results: dict) -> str:
     """The verdicts as a Markdown table, with each condition's Θ_t first and every point
     after."""
-    lines = ["| condition | √s Ga | Θ_t (M → 0) | steady points |", "|---|---|---|---|"]
+    lines = ["| condition | √s Ga | Θ_t (M → 0) | measured cessation threshold (MODEL.md 8.4) "
+             "| steady points |", "|---|---|---|---|---|"]
     for cond in results["conditions"]:
         t = cond.get("theta_t")
         theta_t = "no fit" if t is None else f"{t:.3g} ± {cond['theta_t_err']:.2g}"
-        lines.append(f"| {cond['condition']} | {impact_number(cond):.3g} | {theta_t} | "
+        measured = measured_threshold(cond["s"], cond["Ga"])
+        known = "none" if measured is None else f"{measured[0]:g}–{measured[1]:g} ({measured[2]})"
+        lines.append(f"| {cond['condition']} | {impact_number(cond):.3g} | {theta_t} | {known} | "
                      f"{len(_usable(cond))} of {len(cond['points'])} |")
     lines += ["", "| claim | condition | ours | verdict |", "|---|---|---|---|"]
     lines += [f"| {v.claim} | {v.condition} | {v.value} | {v.mark} |" for v in verdicts(results)]

@@ -94,8 +94,22 @@ def test_draw_figures_and_table_from_a_campaign_directory(tmp_path):
          "fig8_friction.png", "M_excess.png"])
     assert all(p.stat().st_size > 10_000 for p in written)
     table = paper.verdict_table(res)
-    assert "| bedload | 32.6 | 0.05 ± 0.002 | 3 of 3 |" in table
+    assert "| bedload | 32.6 | 0.05 ± 0.002 | 0.02–0.05 (turbulent bedload" in table
     assert "| 0.2 | 300 | 0 | 200 | steady | 0.214 ± 0.005 |" in table  # M = (Θ − 0.05)/0.7
+
+
+def test_theta_t_is_set_beside_the_measured_cessation_threshold():
+    """Θ_t = 0.05 ± 0.002 at Ga = 20 lies in water's measured 0.02–0.05; 0.07 ± 0.005 does not
+    (0.06 at two errors); Mars-like viscous saltation has no measurement to compare with."""
+    results = _results([_point(0.2)])
+    assert _verdict(results, "Θ_t agrees").holds is True
+    results["conditions"][0]["theta_t"] = 0.07
+    results["conditions"][0]["theta_t_err"] = 0.005
+    v = _verdict(results, "Θ_t agrees")
+    assert v.holds is False and "0.07 ± 0.005 against 0.02–0.05" in v.value
+    assert _verdict(_results([_point(0.2)], s=2000.0, Ga=0.5), "Θ_t agrees").holds is None
+    assert paper.measured_threshold(2.65, 0.1)[:2] == (0.1, 0.2)
+    assert paper.measured_threshold(2.65, 5.0) is None
 
 
 def test_domain_claim_compares_the_same_point_on_two_lengths():

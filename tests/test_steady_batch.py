@@ -1,5 +1,11 @@
 """js.run_to_steady_batch: steady runs in step, member by member the runs run_to_steady makes."""
 
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -89,3 +95,38 @@ def test_bad_input_is_refused(pair):
         js.run_to_steady_batch(scenes, [states[0], None], numerics)
     with pytest.raises(ValueError, match="average"):
         js.run_to_steady_batch(scenes, states, numerics, average=-1.0)
+
+
+SHARDED = textwrap.dedent("""
+    import json, sys
+    import jax, numpy as np
+    import jaxsed as js
+    from jaxsed.batch import member
+    from jaxsed.steady import SteadyCriteria
+    assert len(jax.devices()) == 2, jax.devices()
+    numerics = js.Numerics(dtype="float32")
+    scenes = [js.Scene(s=2.65, Ga=20.0, theta=t, e=0.9, length=10.0) for t in (0.2, 0.3, 0.4)]
+    state = js.batch_states(scenes, numerics, seeds=[0, 0, 0])
+    states = [member(state, i) for i in range(3)]
+    kw = dict(average=1.0, criteria=SteadyCriteria(window=1.0, windows=3, max_time=3.0),
+              vectorize=True)
+    two = js.run_to_steady_batch(scenes, states, numerics, **kw)
+    one = js.run_to_steady_batch(scenes, states, numerics, devices=jax.devices()[:1], **kw)
+    json.dump(dict(Q=[[r.samples["Q"].tolist() for r in runs] for runs in (two, one)],
+                   reason=[[r.reason for r in runs] for runs in (two, one)]), sys.stdout)
+""")
+
+
+@pytest.mark.slow  # a subprocess that builds and compiles for two host devices (≈ 1-2 min)
+def test_sharded_over_two_devices_equals_one_device():
+    """Three members over two (host) devices, padded to four, against the same batch on one
+    device: jax.sharding splits the batch axis without changing any member's run."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", SHARDED], capture_output=True, text=True,
+                          env=env, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    for two, one in zip(*out["Q"]):
+        np.testing.assert_allclose(two, one, rtol=1e-6, atol=1e-9)
+    assert out["reason"][0] == out["reason"][1]

@@ -63,7 +63,7 @@ from .steady_batch import run_to_steady_batch
 from .transport_threshold import threshold
 
 __all__ = ["Spec", "Point", "load_spec", "points", "run_point", "run_campaign", "collect",
-           "CampaignError", "PointBusy", "RUN_KEYS"]
+           "status", "CampaignError", "PointBusy", "RUN_KEYS"]
 
 log = logging.getLogger("jaxsed")
 
@@ -513,6 +513,54 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
             f"{f['key']}: {f['error']}" for f in failed))
     return [json.loads(path.read_text()) for path in (_paths(out, p)[0] for p in mine)
             if path.exists()]  # a point another process runs has no file yet
+
+
+def status(spec: Spec, out, shard: tuple[int, int] = (0, 1)) -> list[dict]:
+    """Where every point of `spec` in `shard` stands, without running anything: {"key",
+    "state": "done" | "running" (another process holds its lock) | "started" (a checkpoint,
+    nobody on it) | "to run", "t" (the checkpoint's time, or the run's end), "wall_s" (so far),
+    "averaged" (time averaged so far), and for a finished point "steady", "died_at"}."""
+    import fcntl
+
+    from .checkpoint import Manager
+
+    index, count = shard
+    out = Path(out)
+    rows = []
+    for k, point in enumerate(points(spec)):
+        if k % count != index:
+            continue
+        result_path, _, work = _paths(out, point)
+        row = dict(key=point.key, state="to run", t=None, wall_s=0.0, averaged=0.0)
+        if result_path.exists():
+            r = json.loads(result_path.read_text())
+            row.update(state="done", steady=r["steady"]["reached"], died_at=r["steady"]["died_at"],
+                       wall_s=r["run_info"]["wall_s"], averaged=r["averaged_time"],
+                       t=(r["averaged_from"] or 0.0) + r["averaged_time"])
+            rows.append(row)
+            continue
+        lock = work.with_name(work.name + ".lock")
+        if lock.exists():
+            with open(lock) as handle:
+                try:
+                    fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
+                    fcntl.flock(handle, fcntl.LOCK_UN)
+                except BlockingIOError:
+                    row["state"] = "running"
+        if work.exists():
+            manager = Manager(work)
+            try:
+                if manager.latest() is not None:
+                    meta = manager.meta()
+                    progress = meta["extra"]["steady_progress"]
+                    row.update(t=float(meta["t"]), wall_s=float(progress["wall"]),
+                               averaged=sum(w["t1"] - w["t0"] for w in progress["averaged"]))
+                    if row["state"] == "to run":
+                        row["state"] = "started"
+            finally:
+                manager.close()
+        rows.append(row)
+    return rows
 
 
 class CampaignError(RuntimeError):

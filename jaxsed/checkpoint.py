@@ -155,12 +155,18 @@ class Manager:
     def restore(self, step: int | None = None, scene: Scene | None = None,
                 numerics: Numerics | None = None) -> Checkpoint:
         step = self.latest() if step is None else step
-        meta = self._manager.restore(step, args=ocp.args.Composite(
-            meta=ocp.args.JsonRestore()))["meta"]
+        meta = self.meta(step)
         ckpt = _restore(meta, lambda target: self._manager.restore(step, args=ocp.args.Composite(
             arrays=ocp.args.StandardRestore(target)))["arrays"])
         _check(ckpt, scene, numerics, self.folder / str(step))
         return ckpt
+
+    def meta(self, step: int | None = None) -> dict:
+        """The JSON part of checkpoint `step` (default the latest): t, the scene, the numerics
+        and `extra`, without reading the arrays."""
+        step = self.latest() if step is None else step
+        return self._manager.restore(step, args=ocp.args.Composite(
+            meta=ocp.args.JsonRestore()))["meta"]
 
     def close(self) -> None:
         self._manager.close()

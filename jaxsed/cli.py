@@ -4,7 +4,7 @@
     jaxsed run [--preset NAME] [--s S --Ga GA --theta TH --e E --length L] [--spinup T]
                [--duration T --average T] [--dtype float32|float64] [--out DIR] [--resume]
     jaxsed sweep --preset NAME --theta 0.05,0.1,0.2 [--e 0.9,0.5] [--seeds N] --out DIR
-    jaxsed campaign SPEC --out DIR [--shard I/N] [--jobs N | --batch]
+    jaxsed campaign SPEC --out DIR [--shard I/N] [--jobs N | --batch] [--status]
 
 `run` builds and settles the bed of the scene, relaxes the fluid column over it, switches Θ on
 (kicking a few surface grains for saltation, --kick), spins the transport up with a light fluid
@@ -108,6 +108,9 @@ def _parser() -> argparse.ArgumentParser:
     campaign.add_argument("--batch", action="store_true",
                           help="run each condition's points together as one vmapped program "
                                "in this process (an accelerator's way; js.run_to_steady_batch)")
+    campaign.add_argument("--status", action="store_true",
+                          help="run nothing: say which points are done, running, started (and "
+                               "where their checkpoint is) or to run, and the time left")
     campaign.add_argument("--no-compile-cache", action="store_true",
                           help="do not keep compiled programs in ~/.cache/jaxsed")
     return parser
@@ -657,9 +660,49 @@ def _sweep(args) -> int:
     return 0
 
 
+def _campaign_status(campaign, spec, args) -> int:
+    rows = campaign.status(spec, args.out, shard=args.shard)
+    walls: dict = {}
+    for row in rows:
+        if row["state"] == "done":
+            walls.setdefault(row["key"].split("/")[0], []).append(row["wall_s"])
+    left, untimed = 0.0, 0
+    for row in rows:
+        where = "" if row["t"] is None else f" at t = {row['t']:.4g}"
+        extra = ""
+        if row["state"] == "done":
+            extra = (" steady" if row["steady"] else
+                     (" died" if row["died_at"] is not None else " NOT steady"))
+        else:
+            typical = walls.get(row["key"].split("/")[0])
+            if typical:
+                left += max(0.0, sum(typical) / len(typical) - row["wall_s"])
+            else:
+                untimed += 1
+        print(f"  {row['key']}: {row['state']}{where}{extra} ({row['wall_s'] / 60:.0f} min, "
+              f"{row['averaged']:.0f} averaged)")
+    counts = {s: sum(r["state"] == s for r in rows) for s in ("done", "running", "started",
+                                                              "to run")}
+    jobs = campaign.default_jobs() if args.jobs is None else args.jobs
+    estimate = (f"≈ {left / 3600 / jobs:.1f} h left at {jobs} at a time (each point as long as "
+                "its condition's finished ones)")
+    if untimed:
+        estimate += f", and {untimed} point(s) of conditions with none finished to time them"
+    print(f"campaign {spec.name!r}, shard {args.shard[0]}/{args.shard[1]}: "
+          + ", ".join(f"{n} {s}" for s, n in counts.items()) + f"; {estimate}")
+    return 0
+
+
 def _campaign(args) -> int:
     from jaxsed import campaign
 
+    if args.status:
+        try:
+            spec = campaign.load_spec(args.spec)
+        except (ValueError, FileNotFoundError) as error:
+            print(f"jaxsed: error: {error}", file=sys.stderr)
+            return 2
+        return _campaign_status(campaign, spec, args)
     failed = None
     try:
         spec = campaign.load_spec(args.spec)

@@ -57,6 +57,10 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
     done = tmp_path / "killed" / "points" / (first.key + ".json")
     assert done.exists() and not (tmp_path / "killed" / "points" / (second.key + ".json")).exists()
     stamp = done.stat().st_mtime_ns
+    where = campaign.status(spec, tmp_path / "killed")
+    assert [r["state"] for r in where] == ["done", "started"]
+    assert where[1]["t"] == pytest.approx(2.0, abs=0.01) and where[1]["averaged"] == 0.0
+    assert main(["campaign", str(spec_file), "--out", str(tmp_path / "killed"), "--status"]) == 0
     monkeypatch.setattr(campaign, "save_progress", real_save)
     lines = []
     results = campaign.run_campaign(spec, tmp_path / "killed", say=lines.append)
@@ -206,6 +210,7 @@ def test_a_point_another_process_runs_is_skipped_not_shared(tmp_path):
     with campaign._point_lock(work):
         with pytest.raises(campaign.PointBusy, match="another process"):
             campaign.run_point(first, tmp_path)
+        assert [r["state"] for r in campaign.status(spec, tmp_path)] == ["running", "to run"]
         lines = []
         results = campaign.run_campaign(dataclasses.replace(
             spec, conditions=[{**spec.conditions[0], "theta": [first.theta]}]), tmp_path,

@@ -10,7 +10,10 @@ Runs, each after the previous one has printed its line (so a timeout keeps what 
    fluid update and the profile sampling;
 2. a vmapped batch of `--members` × 15 004 grains (js.sweep's program, members at Θ from 0.08 to
    0.15 with jittered velocities), float32, batched only (its sequential figure is member
-   count × the single run's). Goal: ≥ 1e9 particle-steps/s summed over the batch on an H100.
+   count × the single run's). Goal: ≥ 1e9 particle-steps/s summed over the batch on an H100;
+3. `js.run_to_steady_batch` (what `jaxsed campaign --batch` runs) of two members on 10 d for
+   three windows, vmapped on the device: the campaign's accelerator path runs there, and what
+   a window costs with its host-side bookkeeping.
 Writes gpu-<date>.json with the device, versions and every figure.
 """
 
@@ -62,7 +65,30 @@ def main():
     print(f"batch {args.members} x N={r['particles']} float32: "
           f"{r['particle_steps_per_second']:.3g} particle-steps/s summed (compile "
           f"{r['compile_seconds']:.1f} s; {time.perf_counter() - tic:.0f} s in all)", flush=True)
+    tic = time.perf_counter()
+    r = steady_batch_smoke()
+    keep(r)
+    print(f"run_to_steady_batch 2 x N={r['particles']}: {r['seconds']:.1f} s for 3 windows "
+          f"(compile included), {r['reasons']}", flush=True)
     print(f"wrote {path}")
+
+
+def steady_batch_smoke() -> dict:
+    """Two 10 d turbulent-bedload members, three 1-unit windows, vmapped."""
+    import jaxsed as js
+    from jaxsed.batch import member
+
+    numerics = js.Numerics(dtype="float32")
+    scenes = [js.Scene(s=2.65, Ga=20.0, theta=t, e=0.9, length=10.0) for t in (0.2, 0.3)]
+    state = js.batch_states(scenes, numerics, seeds=[0, 1])
+    tic = time.perf_counter()
+    runs = js.run_to_steady_batch(
+        scenes, [member(state, i) for i in range(2)], numerics, average=1.0,
+        criteria=js.SteadyCriteria(window=1.0, windows=3, max_time=3.0), vectorize=True)
+    return dict(case="steady_batch_smoke", particles=int(member(state, 0).particles.count),
+                seconds=time.perf_counter() - tic,
+                reasons=[getattr(r, "reason", repr(r)) for r in runs],
+                backend=jax.default_backend())
 
 
 if __name__ == "__main__":

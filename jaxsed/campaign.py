@@ -349,14 +349,15 @@ def _batch_key(point: Point):
 
 
 def run_points_batched(todo: list[Point], out, say=print, vectorize: bool | None = None,
-                       devices=None) -> list[dict]:
+                       devices=None, on_result=None) -> list[dict]:
     """Run the unfinished points of `todo` as `js.run_to_steady_batch`es, one per group of
     points that differ in Θ and the seed only (a condition on one domain): the points not
     started get their beds together (`batch_states`: one fluid grid, one program), started ones
     resume from their checkpoints (as groups of their own grids). Every member checkpoints after
     each window and writes its result file as it finishes, as `run_point` does; results are
     those of run_point's files (a point another process holds is skipped: {"key", "busy"}; a
-    member that went unstable: {"key", "error"})."""
+    member that went unstable: {"key", "error"}), each also given to `on_result` as it lands
+    (its file written the moment the member is done)."""
     out = Path(out)
     groups: dict = {}
     for point in todo:
@@ -367,13 +368,17 @@ def run_points_batched(todo: list[Point], out, say=print, vectorize: bool | None
             members, resumes = [], []
             for point in group:
                 result_path, _, work = _paths(out, point)
-                if result_path.exists():
+                if result_path.exists():  # finished by another process since
                     results.append(json.loads(result_path.read_text()))
+                    if on_result is not None:
+                        on_result(results[-1])
                     continue
                 try:
                     locks.enter_context(_point_lock(work))
                 except PointBusy as busy:
                     results.append({"key": point.key, "busy": str(busy)})
+                    if on_result is not None:
+                        on_result(results[-1])
                     continue
                 members.append(point)
                 resumes.append(_start(point, work, say, fresh=False)[1])
@@ -393,19 +398,25 @@ def run_points_batched(todo: list[Point], out, say=print, vectorize: bool | None
             first = members[0]
             reporters = [_reporter(p, say) for p in members]
             works = [(_paths(out, p)[2], p.scene, p.numerics) for p in members]
-            runs = run_to_steady_batch(
+
+            def finished(i, run, members=members, resumed_at=resumed_at):
+                point = members[i]
+                if isinstance(run, Exception):
+                    log.error("jaxsed campaign: point %s failed: %s", point.key, run)
+                    result = {"key": point.key, "error": f"{type(run).__name__}: {run}"}
+                else:
+                    result = _finish(point, out, run, resumed_at[i], say, len(members))
+                results.append(result)
+                if on_result is not None:
+                    on_result(result)
+
+            run_to_steady_batch(
                 [p.scene for p in members], states, first.numerics, average=first.average,
                 criteria=first.criteria, average_inertia=first.average_inertia,
                 resumes=resumes, vectorize=vectorize, devices=devices,
                 on_window=lambda i, *args, r=reporters: r[i](*args),
-                on_progress=lambda i, p, w=works: save_progress(w[i][0], p, *w[i][1:]))
-            for point, start, run in zip(members, resumed_at, runs):
-                if isinstance(run, Exception):
-                    log.error("jaxsed campaign: point %s failed: %s", point.key, run)
-                    results.append({"key": point.key,
-                                    "error": f"{type(run).__name__}: {run}"})
-                else:
-                    results.append(_finish(point, out, run, start, say, len(members)))
+                on_progress=lambda i, p, w=works: save_progress(w[i][0], p, *w[i][1:]),
+                on_done=finished)
     return results
 
 
@@ -493,8 +504,7 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
             f"min more at this pace)")
 
     if batch:
-        for result in run_points_batched(todo, out, say, vectorize):
-            done(result)
+        run_points_batched(todo, out, say, vectorize, on_result=done)
     elif jobs == 1:
         for point in todo:
             done(_guarded(point, out, say))

@@ -129,15 +129,17 @@ def run_to_steady_batch(scenes: Sequence[Scene], states: Sequence[SimState] | No
                         criteria: SteadyCriteria | None = None,
                         spinup_inertia: float = LIGHT_FLUID, average_inertia: float = LIGHT_FLUID,
                         save_every: float = 0.5, resumes: Sequence[SteadyProgress | None] = (),
-                        on_window=None, on_progress=None, vectorize: bool | None = None,
+                        on_window=None, on_progress=None, on_done=None,
+                        vectorize: bool | None = None,
                         devices=None) -> list[SteadyRun | Exception]:
     """`run_to_steady` of every (scene, state) — or of its `resumes` entry where that is not
     None — with their windows run together (module docstring). `on_window(i, phase, window,
     verdict)` and `on_progress(i, SteadyProgress)` are called for member i as `run_to_steady`
-    calls its own. Returns each member's `SteadyRun`, or the exception that stopped it (a
-    `SimulationError`: the others go on). `states` (or a `batch_states` result split with
-    `batch.member`) should share their fluid grid for the members to run as one batch; members
-    that cannot share one program run as separate groups."""
+    calls its own, `on_done(i, result)` as soon as member i is done (while the others run on:
+    a campaign writes its file then). Returns each member's `SteadyRun`, or the exception that
+    stopped it (a `SimulationError`: the others go on). `states` (or a `batch_states` result
+    split with `batch.member`) should share their fluid grid for the members to run as one
+    batch; members that cannot share one program run as separate groups."""
     scenes = list(scenes)
     states = [None] * len(scenes) if states is None else list(states)
     resumes = list(resumes) + [None] * (len(scenes) - len(resumes))
@@ -174,6 +176,10 @@ def run_to_steady_batch(scenes: Sequence[Scene], states: Sequence[SimState] | No
         except Exception as error:  # noqa: BLE001 — returned for this member, never swallowed
             log.warning("jaxsed run_to_steady_batch: member %d stopped: %s", i, error)
             results[i] = error
+        else:
+            return
+        if on_done is not None:
+            on_done(i, results[i])
 
     for i in range(len(scenes)):
         advance(i, None)

@@ -45,10 +45,12 @@ def test_each_member_is_the_run_run_to_steady_makes(pair):
     run_to_steady from the same state: the same samples, verdicts and Bagnold fields, bit for
     bit; the progress hooks are called per member."""
     scenes, numerics, states = pair
-    seen = []
+    seen, done = [], []
     batch = js.run_to_steady_batch(scenes, states, numerics, average=2.0, criteria=CRITERIA,
                                    vectorize=False,
-                                   on_window=lambda i, phase, w, v: seen.append((i, phase)))
+                                   on_window=lambda i, phase, w, v: seen.append((i, phase)),
+                                   on_done=lambda i, run: done.append((i, run)))
+    assert sorted(i for i, _ in done) == [0, 1] and all(batch[i] is run for i, run in done)
     for k, (scene, state, run) in enumerate(zip(scenes, states, batch)):
         own = []
         alone = js.run_to_steady(scene, state, numerics, average=2.0, criteria=CRITERIA,

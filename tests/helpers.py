@@ -45,3 +45,19 @@ def slab_overlap(z, radius, faces):
     a = np.clip(faces[None, :-1] - z[:, None], -radius[:, None], radius[:, None])
     b = np.clip(faces[None, 1:] - z[:, None], -radius[:, None], radius[:, None])
     return np.pi * (radius[:, None] ** 2 * (b - a) - (b**3 - a**3) / 3.0)
+
+
+def on_two_host_devices(script: str) -> dict:
+    """Run `script` in a fresh Python with two host (CPU) devices and return the JSON object it
+    printed last (XLA's device count is fixed when JAX starts, hence the subprocess)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          env=env, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])

@@ -1,9 +1,5 @@
 """js.run_to_steady_batch: steady runs in step, member by member the runs run_to_steady makes."""
 
-import json
-import os
-import subprocess
-import sys
 import textwrap
 
 import equinox as eqx
@@ -14,6 +10,8 @@ import pytest
 import jaxsed as js
 from jaxsed.batch import member
 from jaxsed.steady import SteadyCriteria
+
+from helpers import on_two_host_devices
 
 CRITERIA = SteadyCriteria(window=1.0, windows=3, max_time=4.0, dead_after=1.0)
 
@@ -123,12 +121,7 @@ SHARDED = textwrap.dedent("""
 def test_sharded_over_two_devices_equals_one_device():
     """Three members over two (host) devices, padded to four, against the same batch on one
     device: jax.sharding splits the batch axis without changing any member's run."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-c", SHARDED], capture_output=True, text=True,
-                          env=env, timeout=900)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = on_two_host_devices(SHARDED)
     for two, one in zip(*out["Q"]):
         np.testing.assert_allclose(two, one, rtol=1e-6, atol=1e-9)
     assert out["reason"][0] == out["reason"][1]

@@ -17,6 +17,8 @@ from jaxsed.batch import batch_states, member
 from jaxsed.neighbors import new_contacts
 from jaxsed.step import time_step
 
+from helpers import on_two_host_devices
+
 SCENE = js.presets.get("turbulent-bedload", length=10.0)
 NUMERICS = js.Numerics(dtype="float64")
 THETAS, SEEDS = (0.1, 0.3), (0, 1)
@@ -163,14 +165,7 @@ SHARDED = textwrap.dedent("""
 # suite ran 923 s with it on 2026-12-18, over 15 min; test_sharding's split run keeps the
 # device split of one run in the default suite
 def test_sharded_over_two_devices_equals_one_device():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-c", SHARDED], capture_output=True, text=True,
-                          env=env, timeout=900)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    import json
-
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = on_two_host_devices(SHARDED)
     assert out["devices"] == [2, 1] and out["size"] == [3, 3]  # padded to 4 on two devices
     np.testing.assert_allclose(*out["Q"], rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(*out["M"], rtol=1e-12)

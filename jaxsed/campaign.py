@@ -582,6 +582,19 @@ def _number(value) -> float:
     return math.nan if value is None else float(value)
 
 
+def _pooled_error(seed_values: list[float], batch_values: list[float]) -> float:
+    """The standard error of a point's seed mean: the batches' (all seeds' batches pooled),
+    or, where it is larger, the seeds' own scatter std/sqrt(n) (n ≥ 2 seeds): seeds differ by
+    more than their batches say where the batches are correlated beyond the batch length
+    (turbulent bedload at Θ = 0.2 on 300 d: seeds 0 and 1 3σ apart in Q)."""
+    error = batch_stderr(batch_values)
+    finite = [v for v in seed_values if math.isfinite(v)]
+    if len(finite) >= 2:
+        seeds = float(np.std(finite, ddof=1) / math.sqrt(len(finite)))
+        error = seeds if not math.isfinite(error) else max(error, seeds)
+    return error
+
+
 def _bed_top(point_file: Path) -> float:
     """`diagnostics.bed_top` of a point's saved profiles (NaN without them)."""
     saved = point_file.with_suffix(".npz")
@@ -603,7 +616,8 @@ def collect(out, write: bool = True) -> dict:
     of each one's value from its whole average (not the mean of its batches' values: in a dilute
     saltation cloud a 45-unit batch's z_r lands in the cloud where the whole average finds the
     bed, docs/reproduction/README.md), its error the standard error over all batches (batches
-    of one point are independent by construction, seeds are independent); a point any of whose
+    of one point are independent by construction, seeds are independent) or the seeds' own
+    standard error where that is larger (`_pooled_error`); a point any of whose
     seeds was not steady is kept but marked "steady": false."""
     out = Path(out)
     groups: dict = {}
@@ -625,8 +639,8 @@ def collect(out, write: bool = True) -> dict:
             for f in fields:
                 whole = [_number((r["bagnold"] or {}).get(f)) for r in runs]
                 row[f] = float(np.mean(whole))
-                row[f + "_err"] = batch_stderr(
-                    [_number(v) for r in runs for v in r["batch_values"].get(f, [])])
+                row[f + "_err"] = _pooled_error(
+                    whole, [_number(v) for r in runs for v in r["batch_values"].get(f, [])])
             # P_zx(z_r) = τ_f(z_r) − τ (τ_f = τ + P_zx, as `bagnold` defines τ_f(z_r)), units of Θ
             row["P_zx_r"], row["P_zx_r_err"] = row["tau_f_r"] - theta, row["tau_f_r_err"]
             row["z_r_above_bed"] = float(np.mean(

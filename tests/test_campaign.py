@@ -184,7 +184,8 @@ def test_a_failing_point_does_not_stop_the_others(tmp_path, monkeypatch):
 
 def test_seeds_pool_their_whole_averages_with_the_batches_errors(tmp_path):
     """collect: a field's value is the mean of the seeds' whole-average values (not of their
-    batches': a noisy batch z_r must not move it), its error the batches' standard error."""
+    batches': a noisy batch z_r must not move it), its error the batches' standard error, or
+    the seeds' own where they differ by more than their batches say."""
     fields = list(js.BagnoldInterface.__dataclass_fields__)
     scene = {"s": 2000.0, "Ga": 5.0, "e": 0.9}
     (tmp_path / "points" / "c").mkdir(parents=True)
@@ -201,6 +202,9 @@ def test_seeds_pool_their_whole_averages_with_the_batches_errors(tmp_path):
     assert row["z_r"] == pytest.approx(13.4) and row["seeds"] == [0, 1]
     assert row["wall_s"] == result["point_time_s"] == 201.0
     assert row["z_r_err"] == pytest.approx(np.std([15.0, 17.5, 13.4, 13.2], ddof=1) / 2)
+    # two seeds 2.0 apart whose batches scatter by 0.1: the seeds' error, 1.0, is the larger
+    assert campaign._pooled_error([1.0, 3.0], [0.95, 1.05, 2.95, 3.05]) == pytest.approx(1.0)
+    assert campaign._pooled_error([1.0], [0.9, 1.1]) == pytest.approx(0.1)
 
 
 def test_a_point_another_process_runs_is_skipped_not_shared(tmp_path):

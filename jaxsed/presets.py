@@ -11,7 +11,8 @@ import math
 
 from .scene import Numerics, Scene
 
-__all__ = ["names", "get", "describe", "rough_threshold", "impact_stiffness", "numerics_for"]
+__all__ = ["names", "get", "describe", "rough_threshold", "impact_stiffness", "flight_skin",
+           "numerics_for"]
 
 IMPACT_SPEED_PER_U_STAR = 6.0
 """Largest impact speed / u* in turbulent saltation (u* = sqrt(s Θ) in sqrt(g̃ d)), from the
@@ -21,6 +22,11 @@ IMPACT_OVERLAP = 0.25
 IMPACT_THETA_FLOOR = 0.1
 """Θ below which the fastest impacts no longer slow down with u* (docs/model-notes.md 19): the
 stiffness there is that of Θ = 0.1."""
+VISCOUS_IMPACT_SPEED = 0.6
+"""Largest impact speed of viscous saltation (s > 100, Ga ≤ 1) in units of s Ga Θ² √(g̃ d):
+1.5 × the fastest impacts measured at (s, Ga) = (2000, 0.5), 15.6 / 37.4 / 78.9 √(g̃ d) at
+Θ = 0.2 / 0.3 / 0.45 on 200 d (≈ 400 Θ² there: the grains fly in a laminar wind that grows
+linearly with height, and higher the stronger it blows; docs/model-notes.md 19)."""
 
 _PRESETS: dict[str, tuple[dict, str]] = {
     "viscous-bedload": (
@@ -33,8 +39,9 @@ _PRESETS: dict[str, tuple[dict, str]] = {
         "(docs/model-notes.md 18: at Θ = 0.1 a 40 d bed's transport can die); Θ range 0.05–0.5",
     ),
     "viscous-saltation": (
-        dict(s=2000.0, Ga=0.5, theta=0.05, e=0.9),
-        "Mars-like: heavy grains in a thin viscous gas (large s, small Ga); Θ range 0.02–0.2",
+        dict(s=2000.0, Ga=0.5, theta=0.2, e=0.9),
+        "Mars-like: heavy grains in a thin viscous gas (large s, small Ga); Θ range 0.14–0.6 "
+        "(on 800 d from rest, transport died at Θ ≤ 0.06 and, after 411 units, at 0.1)",
     ),
     "turbulent-saltation": (
         dict(s=2000.0, Ga=5.0, theta=0.02, e=0.9),
@@ -60,25 +67,29 @@ def get(name: str, **overrides) -> Scene:
     return Scene(**{**params, **overrides})
 
 
-def _turbulent_saltation(scene: Scene) -> bool:
-    """Grains much heavier than the fluid in a turbulent flow (s > 100, Ga > 1): they fly at the
-    fluid's speed, so their impacts and flights set the stiffness and the skin."""
-    return float(scene.s) > 100 and float(scene.Ga) > 1
+def impact_speed(scene: Scene) -> float | None:
+    """The fastest impact speed (√(g̃ d)) the stiffness must hold: IMPACT_SPEED_PER_U_STAR ·
+    sqrt(s Θ) (Θ no lower than IMPACT_THETA_FLOOR) in turbulent saltation (s > 100, Ga > 1),
+    VISCOUS_IMPACT_SPEED · s Ga Θ² in viscous saltation (s > 100, Ga ≤ 1); None in bedload,
+    whose grains never approach the fluid's speed (overlaps ≤ 0.055 d at the top of each
+    bedload range at the default stiffness, docs/model-notes.md 19)."""
+    s, ga, theta = float(scene.s), float(scene.Ga), float(scene.theta)
+    if s <= 100:
+        return None
+    if ga > 1:
+        return IMPACT_SPEED_PER_U_STAR * math.sqrt(s * max(theta, IMPACT_THETA_FLOOR))
+    return VISCOUS_IMPACT_SPEED * s * ga * theta ** 2
 
 
 def impact_stiffness(scene: Scene) -> float:
-    """The contact stiffness (m̄ g̃/d) at which the fastest impacts of `scene` overlap by
-    IMPACT_OVERLAP: k_n = (m̄/2) (v_i / δ_i)², v_i = IMPACT_SPEED_PER_U_STAR · sqrt(s Θ) with Θ
-    no lower than IMPACT_THETA_FLOOR, for turbulent saltation (s > 100, Ga > 1), never below the
-    default 5000; 5000 elsewhere, where
-    the grains never approach the fluid's speed (overlaps ≤ 0.05 d at the top of each bedload and
-    viscous-saltation range, docs/model-notes.md 19). Δt follows (∝ k_n^(-1/2))."""
+    """The contact stiffness (m̄ g̃/d) at which the fastest impacts of `scene` (`impact_speed`)
+    overlap by IMPACT_OVERLAP: k_n = (m̄/2) (v_i / δ_i)², never below the default 5000 (which
+    bedload keeps). Turbulent saltation: 57 600 up to Θ = 0.1, 172 800 at 0.3; viscous saltation
+    at (2000, 0.5): 5000 up to Θ ≈ 0.2, 23 300 at 0.3, 118 000 at 0.45. Δt follows
+    (∝ k_n^(-1/2))."""
     default = Numerics().stiffness
-    if not _turbulent_saltation(scene):
-        return default
-    theta = max(float(scene.theta), IMPACT_THETA_FLOOR)
-    speed = IMPACT_SPEED_PER_U_STAR * math.sqrt(float(scene.s) * theta)
-    return max(default, 0.5 * (speed / IMPACT_OVERLAP) ** 2)
+    speed = impact_speed(scene)
+    return default if speed is None else max(default, 0.5 * (speed / IMPACT_OVERLAP) ** 2)
 
 
 FLIGHT_SKIN = 0.5
@@ -92,10 +103,11 @@ of 9, 0.50 / 0.44 / 0.44 / 0.42 s median; 0.5 d widens the table from 8 to 9 slo
 
 
 def flight_skin(scene: Scene) -> float:
-    """FLIGHT_SKIN for turbulent saltation (s > 100, Ga > 1, where `impact_stiffness` rises too),
-    the default skin elsewhere (bedload rebuilds ≈ 8 times per 1 000 steps: a wider skin only
-    widens its table)."""
-    return FLIGHT_SKIN if _turbulent_saltation(scene) else Numerics().skin
+    """FLIGHT_SKIN where grains fly fast enough to raise `impact_stiffness` above the default
+    (turbulent saltation always, viscous saltation above Θ ≈ 0.2), the default skin elsewhere
+    (bedload rebuilds ≈ 8 times per 1 000 steps: a wider skin only widens its table)."""
+    fast = impact_stiffness(scene) > Numerics().stiffness
+    return FLIGHT_SKIN if fast else Numerics().skin
 
 
 def numerics_for(scene: Scene, numerics: Numerics | None = None) -> Numerics:

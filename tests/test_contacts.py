@@ -221,9 +221,15 @@ def test_impact_stiffness_holds_the_fastest_impact_at_its_overlap():
     _, tr, _ = trajectory(scene, numerics, state, 150)
     overlap = -np.min(tr["x"][:, 1] - tr["x"][:, 0] - 1.0)
     assert 0.9 * js.presets.IMPACT_OVERLAP < overlap <= js.presets.IMPACT_OVERLAP, overlap
-    for name in ("viscous-bedload", "turbulent-bedload", "viscous-saltation"):
+    for name in ("viscous-bedload", "turbulent-bedload"):
         assert js.presets.impact_stiffness(js.presets.get(name, theta=1.0)) == 5000.0
         assert js.presets.numerics_for(js.presets.get(name, theta=1.0)).skin == 0.15
+    # viscous saltation: the default up to Θ ≈ 0.2, then k_n = 8 (0.6 s Ga Θ²)² and the wide skin
+    viscous = [js.presets.numerics_for(js.presets.get("viscous-saltation", theta=t))
+               for t in (0.2, 0.45)]
+    assert (viscous[0].stiffness, viscous[0].skin) == (5000.0, 0.15)
+    assert viscous[1].stiffness == pytest.approx(8 * (0.6 * 2000 * 0.5 * 0.45 ** 2) ** 2)
+    assert viscous[1].skin == js.presets.FLIGHT_SKIN
     # the grains that make the impacts fast cross the default skin in a few steps
     assert numerics.skin == js.presets.FLIGHT_SKIN
     assert js.presets.numerics_for(scene, js.Numerics(skin=0.8)).skin == 0.8

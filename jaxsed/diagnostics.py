@@ -84,6 +84,33 @@ class ProfileSums(eqx.Module):
     length: float = eqx.field(static=True)
 
 
+def extend_sums(sums: ProfileSums, bins: FluidGrid) -> ProfileSums:
+    """`sums` on the taller `bins` that extend its own (the same dz, uniform cells and stretch,
+    more stretched cells: the bins of a run whose fluid column grew, `new_sums`), the new bins
+    empty — nothing was sampled there while they did not exist (a grain above the old top was
+    counted in `escaped`). ValueError for bins that do not extend these."""
+    old = sums.bins
+    if bins == old:
+        return sums
+    if (bins.dz, bins.n_uniform, bins.stretch) != (old.dz, old.n_uniform, old.stretch) or (
+            bins.n_stretched < old.n_stretched):
+        raise ValueError(f"extend_sums: bins {bins} do not extend {old} (the same dz, uniform "
+                         "cells and stretch with more stretched cells)")
+    extra = bins.n_cells - old.n_cells
+    pad = lambda a: jnp.pad(a, ((0, 0), (0, extra)))
+    return ProfileSums(n_samples=sums.n_samples, escaped=sums.escaped,
+                       particle=pad(sums.particle), contact=pad(sums.contact),
+                       collision=pad(sums.collision), fluid=pad(sums.fluid), bins=bins,
+                       length=sums.length)
+
+
+def on_common_bins(parts: list[ProfileSums]) -> list[ProfileSums]:
+    """`parts` on the tallest of their bins (`extend_sums`): the windows of one run, whose bins
+    grow with its fluid column, then add up."""
+    tallest = max((p.bins for p in parts), key=lambda b: b.n_cells)
+    return [extend_sums(p, tallest) for p in parts]
+
+
 def new_sums(scene: Scene, numerics: Numerics, state: SimState,
              bins: FluidGrid | None = None) -> ProfileSums:
     """Empty sums on `bins`, by default the bin grid of `numerics` for this state (the bed

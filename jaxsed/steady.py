@@ -44,8 +44,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from .diagnostics import (BagnoldInterface, ProfileSums, bagnold, lower_bound, profiles,
-                          shear_power)
+from .diagnostics import (BagnoldInterface, ProfileSums, bagnold, extend_sums, lower_bound,
+                          on_common_bins, profiles, shear_power)
 from .scene import LIGHT_FLUID, Numerics, Scene
 from .driver import Solution, TransportWatch, simulate, transport_speed
 from .state import SimState
@@ -223,10 +223,12 @@ def steady_verdict(windows: list[Window], theta: float, criteria: SteadyCriteria
 
 
 def merge_sums(parts) -> ProfileSums | None:
-    """The sums of consecutive windows as one (ProfileSums are plain sums on a shared grid)."""
+    """The sums of consecutive windows as one (ProfileSums are plain sums; windows whose bins
+    grew with the fluid column are brought to the tallest first, `on_common_bins`)."""
     parts = [p for p in parts if p is not None]
     if not parts:
         return None
+    parts = on_common_bins(parts)
     total = parts[0]
     for part in parts[1:]:
         total = jax.tree.map(lambda a, b: a + b, total, part)
@@ -593,9 +595,8 @@ def _summarise(scene, state, verdict, averaged, criteria, samples, spun, died_at
 
     if len(groups) > 1:
         # the sums are plain float64 sums: all but batch i is the total minus batch i's
-        without = [profiles(jax.tree.map(lambda a, b: a - b, total,
-                                         merge_sums(w.sums for w in group)), scene)
-                   for group in groups]
+        without = [profiles(jax.tree.map(lambda a, b: a - b, total, extend_sums(
+            merge_sums(w.sums for w in group), total.bins)), scene) for group in groups]
         # z_r at the shear power's highest lower bound over the batches (model notes 24)
         rank = lower_bound(shear_power(total_profiles)[0],
                            [shear_power(prof)[0] for prof in without])
@@ -638,20 +639,29 @@ def save_progress(folder, progress: SteadyProgress, scene: Scene, numerics: Nume
     atomic: orbax writes a temporary folder and renames it), for `load_progress`."""
     from .checkpoint import Manager
 
+    grids: list = []  # the distinct grids of the windows' φ (they grow with the fluid column)
+
+    def grid_index(grid):
+        if grid is None:
+            return None
+        for k, known in enumerate(grids):
+            if all(a.shape == b.shape and np.array_equal(a, b) for a, b in zip(known, grid)):
+                return k
+        grids.append(grid)
+        return len(grids) - 1
+
     def scalars(w):
         return {name: getattr(w, name) for name in _WINDOW_SCALARS} | dict(
-            phi=None if w.phi is None else w.phi.tolist())
+            phi=None if w.phi is None else w.phi.tolist(), grid=grid_index(w.grid))
 
-    windows = progress.spin + progress.averaged
-    grid = next((w.grid for w in windows if w.grid is not None), None)
     meta = dict(spin=[scalars(w) for w in progress.spin],
                 averaged=[scalars(w) for w in progress.averaged],
-                grid=None if grid is None else [g.tolist() for g in grid],
                 series=[{k: np.asarray(v).tolist() for k, v in s.items()}
                         for s in progress.series],
                 elapsed=progress.elapsed, steps=progress.steps, wall=progress.wall,
                 died_at=progress.died_at, watch=list(progress.watch), slides=progress.slides,
-                reached_windows=progress.reached_windows)
+                reached_windows=progress.reached_windows,
+                grids=[[g.tolist() for g in grid] for grid in grids])
     manager = Manager(folder, keep=keep)
     try:
         # numbered in order of saving (a death drops averaged windows, a slide adds none)
@@ -679,13 +689,18 @@ def load_progress(folder, scene: Scene | None = None,
         manager.close()
     meta = ckpt.extra["steady_progress"]
     sums = list(ckpt.sums) if ckpt.sums is not None else []
-    grid = None if meta.get("grid") is None else tuple(np.asarray(g) for g in meta["grid"])
+    grids = [tuple(np.asarray(g) for g in grid) for grid in meta.get("grids", [])]
+    # a checkpoint written before each window kept its own grid had one for all (2026-12-20)
+    shared = None if meta.get("grid") is None else tuple(np.asarray(g) for g in meta["grid"])
 
     def window(w, sums):
-        phi = w.get("phi")
+        phi = None if w.get("phi") is None else np.asarray(w["phi"])
+        grid = grids[w["grid"]] if w.get("grid") is not None else shared
+        if phi is not None and (grid is None or len(grid[0]) != len(phi)):
+            phi = grid = None  # its grid is lost: the trend test takes the windows' own M
         # a checkpoint written before windows kept z_r and φ: its windows' own M is used
-        return Window(**{k: w[k] for k in _WINDOW_SCALARS if k in w}, sums=sums,
-                      phi=None if phi is None else np.asarray(phi), grid=grid)
+        return Window(**{k: w[k] for k in _WINDOW_SCALARS if k in w}, sums=sums, phi=phi,
+                      grid=grid)
 
     spin = [window(w, None) for w in meta["spin"]]
     averaged = [window(w, s) for w, s in zip(meta["averaged"], sums)]

@@ -182,6 +182,42 @@ def test_a_failing_point_does_not_stop_the_others(tmp_path, monkeypatch):
     assert ran == [first.key, second.key] and first.key in str(info.value)
 
 
+def test_windows_on_grown_bins_checkpoint_and_merge(tmp_path):
+    """A saltation run's fluid column, and with it its profile bins, grows between windows
+    (turbulent saltation on 1 181 d: 545 then 554 bins). Each window's φ keeps its own grid
+    through a checkpoint (one grid for all broke the resume: shapes (554,) and (545,)), the
+    span's M is taken over both, and their sums merge on the taller bins, the new bins empty."""
+    from jaxsed.diagnostics import extend_sums
+
+    scene = js.presets.get("turbulent-bedload", theta=0.3, length=10.0)
+    numerics = js.Numerics(dtype="float32")
+    sol = js.simulate(scene, js.init(scene, numerics, seed=0), 0.5, numerics, save_every=0.25,
+                      progress=False)
+    short = sol.sums
+    tall = extend_sums(short, dataclasses.replace(short.bins,
+                                                  n_stretched=short.bins.n_stretched + 9))
+    windows = []
+    for k, sums in enumerate((short, tall)):
+        prof = jax.device_get(js.profiles(sums, scene, None))
+        windows.append(steady.Window(k, k + 1.0, 0.1, 0.2, 3.0, 0.04, sums, z_r=1.5,
+                                     phi=np.asarray(prof.phi, float),
+                                     grid=(np.asarray(prof.z, float), np.asarray(prof.dz, float))))
+    assert len(windows[1].phi) == len(windows[0].phi) + 9
+    progress = steady.SteadyProgress(sol.state, windows, list(windows), [dict(sol.samples)],
+                                     1.0, 100, 1.0, None, (0.5, False))
+    steady.save_progress(tmp_path / "ck", progress, scene, numerics)
+    back = steady.load_progress(tmp_path / "ck", scene, numerics)
+    assert [len(w.grid[0]) for w in back.spin] == [len(w.phi) for w in windows]
+    np.testing.assert_allclose(steady.span_masses(back.spin), steady.span_masses(windows))
+    merged = steady.merge_sums(w.sums for w in back.averaged)
+    assert merged.bins == tall.bins and float(merged.n_samples) == 2 * float(short.n_samples)
+    np.testing.assert_allclose(np.asarray(merged.particle)[:, :short.bins.n_cells],
+                               2 * np.asarray(short.particle))
+    assert not np.asarray(merged.particle)[:, short.bins.n_cells:].any()
+    with pytest.raises(ValueError, match="do not extend"):
+        extend_sums(tall, short.bins)
+
+
 def test_seeds_pool_their_whole_averages_with_the_batches_errors(tmp_path):
     """collect: a field's value is the mean of the seeds' whole-average values (not of their
     batches': a noisy batch z_r must not move it), its error the batches' standard error, or

@@ -4,7 +4,8 @@ one H100, one call of the lent device.
     python benchmarks/gpu.py                      # on the GPU machine; results to $OUT or results/
     python benchmarks/gpu.py --members 2 --size small --steps 200     # a smoke run on a CPU
 
-Runs, each after the previous one has printed its line (so a timeout keeps what finished):
+Runs, each after the previous one has printed its line (so a timeout keeps what finished),
+the short third first:
 1. the coupled turbulent-bedload chunk of throughput.py on the paper's bed (15 004 grains) with
    `kernel="xla"` (the formulation a GPU runs), float32 then float64, with the shares of the
    fluid update and the profile sampling;
@@ -47,6 +48,10 @@ def main():
         results.append(r)
         throughput.write_results(path, results=results)
 
+    r = steady_batch_smoke()
+    keep(r)
+    print(f"run_to_steady_batch 2 x N={r['particles']}: {r['seconds']:.1f} s for 3 windows "
+          f"(compile included), {r['reasons']}", flush=True)
     for dtype in ("float32", "float64"):
         tic = time.perf_counter()
         r = throughput.measure_coupled(args.size, dtype, args.steps, args.repeats,
@@ -65,11 +70,6 @@ def main():
     print(f"batch {args.members} x N={r['particles']} float32: "
           f"{r['particle_steps_per_second']:.3g} particle-steps/s summed (compile "
           f"{r['compile_seconds']:.1f} s; {time.perf_counter() - tic:.0f} s in all)", flush=True)
-    tic = time.perf_counter()
-    r = steady_batch_smoke()
-    keep(r)
-    print(f"run_to_steady_batch 2 x N={r['particles']}: {r['seconds']:.1f} s for 3 windows "
-          f"(compile included), {r['reasons']}", flush=True)
     print(f"wrote {path}")
 
 

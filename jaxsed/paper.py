@@ -158,19 +158,24 @@ DOMAIN_FIELDS = ("M", "Q", "mu_b", "Q_r_over_Q", "tau_f_r")
 """The fields `_domain_claims` compares between two domain lengths."""
 
 
-def _domain_claims(results: dict) -> list[Verdict]:
-    """Issue 27's check of the domain: a point on two lengths (same s, Ga, e, Θ; steady and
-    alive on both) gives the same fields within two standard errors of their difference."""
-    out = []
+def _on_several_lengths(results: dict) -> dict:
+    """{(s, Ga, e, Θ): [(L, (condition, point)), ...] by increasing L} for the steady, live
+    points that the campaign has on two or more domain lengths."""
     by_scene: dict = {}
     for cond in results["conditions"]:
         for p in _usable(cond):
             by_scene.setdefault((cond["s"], cond["Ga"], cond["e"], p["theta"]), {})[
-                p["length"]] = p
-    for (s, ga, e, theta), by_length in sorted(by_scene.items()):
-        if len(by_length) < 2:
-            continue
-        (short, a), (long, b) = sorted(by_length.items())[0], sorted(by_length.items())[-1]
+                p["length"]] = (cond, p)
+    return {key: sorted(by_length.items()) for key, by_length in sorted(by_scene.items())
+            if len(by_length) > 1}
+
+
+def _domain_claims(results: dict) -> list[Verdict]:
+    """Issue 27's check of the domain: a point on two lengths (same s, Ga, e, Θ; steady and
+    alive on both) gives the same fields within two standard errors of their difference."""
+    out = []
+    for (s, ga, e, theta), by_length in _on_several_lengths(results).items():
+        (short, (_, a)), (long, (_, b)) = by_length[0], by_length[-1]
         parts, agree = [], True
         for f in DOMAIN_FIELDS:
             diff, err = b[f] - a[f], math.hypot(_err(a, f), _err(b, f))
@@ -404,12 +409,16 @@ def _on(grid, z, f):
     return np.interp(grid, z, f, left=np.nan, right=np.nan)
 
 
+def _seed_stem(out: Path, cond: dict, p: dict, seed: int) -> Path:
+    """Where seed `seed` of pooled point `p` keeps its files (+ .json, .npz; campaign.py)."""
+    return out / "points" / cond["condition"] / f"theta{p['theta']:g}-L{p['length']:g}-seed{seed}"
+
+
 def _profiles(out: Path, cond: dict, p: dict, grid: np.ndarray):
     """The point's profiles averaged over its seeds on `grid` (z − z_r), NaN outside each."""
     production, ratio = [], []
     for seed in p["seeds"]:
-        name = f"theta{p['theta']:g}-L{p['length']:g}-seed{seed}"
-        stem = out / "points" / cond["condition"] / name
+        stem = _seed_stem(out, cond, p, seed)
         npz, result = stem.with_name(stem.name + ".npz"), stem.with_name(stem.name + ".json")
         if not npz.exists():
             continue
@@ -429,7 +438,8 @@ def _profiles(out: Path, cond: dict, p: dict, grid: np.ndarray):
 
 def draw_figures(out, figures=None) -> list[Path]:
     """The paper's figures from campaign directory `out` into `figures` (default `out`):
-    fig2_profiles, fig3_interface, fig4_trends, fig5a_phi_r, fig8_friction, M_excess (PNG)."""
+    fig2_profiles, fig3_interface, fig4_trends, fig5a_phi_r, fig8_friction, M_excess (PNG), and
+    domain_length where the campaign has a point on several domain lengths."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -532,4 +542,41 @@ def draw_figures(out, figures=None) -> list[Path]:
             axes[row, col].axvline(0.0, color="k", lw=0.5)
     fig.suptitle("Fig. 2: fluctuation-energy profiles of the reference regimes")
     save(fig, "fig2_profiles")
+
+    several = _on_several_lengths(results)
+    if several:
+        fig, axes = plt.subplots(1, 4, figsize=(15, 3.8))
+        for (s, ga, e, theta), by_length in several.items():
+            label = f"s = {s:g}, Ga = {ga:g}, e = {e:g}, Θ = {theta:g}"
+            lengths = [length for length, _ in by_length]
+            for ax, field in zip(axes, DOMAIN_PANELS):
+                line = ax.errorbar(lengths, [p[field] for _, (_, p) in by_length],
+                                   yerr=[_err(p, field) for _, (_, p) in by_length], capsize=3,
+                                   marker="o", label=label if ax is axes[0] else None)
+                seeds = [(length, value) for length, (cond, p) in by_length
+                         for value in _seed_values(out, cond, p, field)]
+                ax.plot(*zip(*seeds), ls="none", marker=".", ms=4, alpha=0.6,
+                        color=line[0].get_color())
+        for ax, field in zip(axes, DOMAIN_PANELS):
+            ax.set_xscale("log")
+            ax.set_xlabel("L (d)")
+            ax.set_ylabel(DOMAIN_PANELS[field])
+        fig.suptitle("The same point on several domain lengths (bars: pooled errors; dots: seeds)")
+        save(fig, "domain_length")
     return written
+
+
+DOMAIN_PANELS = {"Q": "Q (ρ_p d √(g̃ d))", "M": "M (ρ_p d)", "vx_bar": "v̄_x (√(g̃ d))",
+                 "mu_b": "μ_b"}
+"""The fields the domain-length figure draws against L."""
+
+
+def _seed_values(out: Path, cond: dict, p: dict, field: str) -> list[float]:
+    """Each seed's own value of `field` (its point file's Bagnold fields) of pooled point `p`."""
+    values = []
+    for seed in p["seeds"]:
+        stem = _seed_stem(out, cond, p, seed)
+        path = stem.with_name(stem.name + ".json")
+        if path.exists():
+            values.append(json.loads(path.read_text())["bagnold"][field])
+    return values

@@ -123,3 +123,25 @@ def test_domain_claim_compares_the_same_point_on_two_lengths():
     (v,) = [v for v in paper.verdicts(dict(conditions=[short, long]))
             if v.claim.startswith("the domain")]
     assert v.holds is True
+
+
+def test_domain_length_figure_draws_the_same_point_on_three_lengths(tmp_path):
+    """Pooled values with their errors and each seed's own against L; no figure without a
+    point on two lengths."""
+    conditions = []
+    for name, length, seeds in (("short", 300.0, [0, 1]), ("mid", 600.0, [0]),
+                                ("long", 1181.0, [0])):
+        point = dict(_point(0.2, vx_bar=2.0, Q=0.35 + length * 3e-5), length=length, seeds=seeds)
+        conditions.append(dict(_results([point], name=name)["conditions"][0]))
+        folder = tmp_path / "points" / name
+        folder.mkdir(parents=True)
+        for seed in seeds:
+            bagnold = {f: point[f] + 0.01 * seed for f in ("Q", "M", "vx_bar", "mu_b")}
+            (folder / f"theta0.2-L{length:g}-seed{seed}.json").write_text(
+                json.dumps({"bagnold": bagnold}))
+    (tmp_path / "results.json").write_text(json.dumps(dict(conditions=conditions)))
+    written = {p.name: p for p in paper.draw_figures(tmp_path)}
+    assert written["domain_length.png"].stat().st_size > 10_000
+    (tmp_path / "results.json").write_text(json.dumps(dict(conditions=conditions[:1])))
+    one_length = {p.name for p in paper.draw_figures(tmp_path, tmp_path / "one")}
+    assert "domain_length.png" not in one_length and "fig3_interface.png" in one_length

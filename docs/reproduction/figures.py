@@ -3,8 +3,9 @@
     python docs/reproduction/figures.py docs/reproduction/paper
 
 Pools the finished points (`jaxsed.campaign.collect`: results.json), then writes fig2_profiles,
-fig3_interface, fig4_trends, fig5a_phi_r, fig8_friction and M_excess (PNG) and verdicts.md into
-the directory (jaxsed/paper.py says what each claim checks).
+fig3_interface, fig4_trends, fig5a_phi_r, fig8_friction, M_excess and domain_length (the same
+point on several domain lengths, where the campaign has one) (PNG) and verdicts.md into the
+directory (jaxsed/paper.py says what each claim checks).
 """
 
 import argparse

@@ -21,13 +21,22 @@ from .fluid import FluidGrid
 __all__ = ["volume_fraction", "grid_fields", "bed_surface"]
 
 
+TOP_ROUND = 10.0
+"""`volume_fraction`'s default top, above the highest grain, is rounded up to a multiple of
+this (d): a moving bed then keeps its bins, and its compiled program, from call to call (the
+steady-state loop calls it once per window; with the exact top it compiled anew each time,
+≈ 0.8 s on 1 270 grains)."""
+
+
 def volume_fraction(state, length: float, dz: float = 0.05, top: float | None = None):
-    """(z centres, φ) of the state's particles (glued included) on bins of height `dz`."""
+    """(z centres, φ) of the state's particles (glued included) on bins of height `dz` up to
+    `top` (default: above the highest grain, rounded up to a multiple of TOP_ROUND)."""
     p = state.particles
-    top = float(jnp.max(p.z + 0.5 * p.diameter)) + dz if top is None else top
-    bins = FluidGrid(float(dz), max(int(math.ceil(top / dz)), 1), 1, 1.0)
-    phi = jax.jit(grid_fields, static_argnums=(0, 4))(bins, p.z, 0.5 * p.diameter,
-                                                      p.mass[None], length)[0]
+    if top is None:
+        highest = float(jnp.max(p.z + 0.5 * p.diameter)) + dz
+        top = TOP_ROUND * math.ceil(highest / TOP_ROUND)
+    bins = FluidGrid(float(dz), max(int(math.ceil(top / dz - 1e-9)), 1), 1, 1.0)  # 10 / 0.05
+    phi = _grid_fields_jit(bins, p.z, 0.5 * p.diameter, p.mass[None], length)[0]
     return bins.centres, phi
 
 
@@ -43,6 +52,9 @@ def grid_fields(grid: FluidGrid, z, radius, weights, length: float, kernel: str 
     native_fits = weights.shape[0] <= native.MAX_FIELDS
     fields = _grid_fields_native if kernel == "native" and native_fits else _grid_fields_xla
     return fields(grid, z, radius, weights, length)
+
+
+_grid_fields_jit = jax.jit(grid_fields, static_argnums=(0, 4))
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 4))

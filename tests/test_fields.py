@@ -4,7 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsed.fields import grid_fields
+import jaxsed as js
+from jaxsed.fields import TOP_ROUND, grid_fields, volume_fraction
 from jaxsed.fluid import FluidGrid
 
 from helpers import slab_overlap
@@ -59,3 +60,20 @@ def test_volume_is_conserved(grains):
     phi = grid_fields(GRID, z, radius, volume[None], 25.0)[0]
     assert float(jnp.sum(phi * jnp.diff(faces)) * 25.0) == pytest.approx(float(jnp.sum(volume)),
                                                                          rel=1e-10)
+
+
+def test_volume_fraction_keeps_its_bins_while_the_highest_grain_moves():
+    """The default top is rounded up to TOP_ROUND: grains whose highest one moves within that
+    span get the same bins (one compiled program for the steady loop's per-window bed
+    surface), every grain's volume inside them; a grain beyond it gets taller bins."""
+    scene = js.Scene(fluid=False, length=10.0)
+    z = np.array([0.5, 1.5, 3.2])
+    heights = []
+    for top_grain in (3.2, 4.1, 7.9, 12.3):
+        z[-1] = top_grain
+        state = js.init_particles(scene, x=[1.0, 4.0, 7.0], z=z)
+        centres, phi = volume_fraction(state, scene.length)
+        heights.append(centres.size)
+        assert float(np.sum(phi) * 0.05 * scene.length) == pytest.approx(3 * np.pi / 6, rel=1e-5)
+    assert heights[0] == heights[1] == heights[2]
+    assert heights[3] - heights[2] == round(TOP_ROUND / 0.05)  # one TOP_ROUND taller

@@ -171,18 +171,21 @@ def _on_several_lengths(results: dict) -> dict:
 
 
 def _domain_claims(results: dict) -> list[Verdict]:
-    """Issue 27's check of the domain: a point on two lengths (same s, Ga, e, Θ; steady and
-    alive on both) gives the same fields within two standard errors of their difference."""
+    """Issue 27's check of the domain: a point on several lengths (same s, Ga, e, Θ; steady
+    and alive on each) gives the same fields on the shortest and the longest within two
+    standard errors of their difference; the value lists every length's."""
     out = []
     for (s, ga, e, theta), by_length in _on_several_lengths(results).items():
-        (short, (_, a)), (long, (_, b)) = by_length[0], by_length[-1]
+        points = [p for _, (_, p) in by_length]
+        a, b = points[0], points[-1]
         parts, agree = [], True
         for f in DOMAIN_FIELDS:
             diff, err = b[f] - a[f], math.hypot(_err(a, f), _err(b, f))
             agree &= abs(diff) <= SIGMAS * err
-            parts.append(f"{f} {a[f]:.3g} / {b[f]:.3g}")
-        out.append(Verdict(f"the domain does not matter: {long:g} d against {short:g} d "
-                           "(issue 27; ✓ when every field agrees within two errors)",
+            parts.append(f"{f} " + " / ".join(f"{p[f]:.3g}" for p in points))
+        lengths = " / ".join(f"{length:g}" for length, _ in by_length)
+        out.append(Verdict(f"the domain does not matter: L = {lengths} d (issue 27; ✓ when the "
+                           "shortest and the longest agree in every field within two errors)",
                            f"s={s:g}, Ga={ga:g}, e={e:g}, Θ={theta:g}", "; ".join(parts), agree))
     return out
 

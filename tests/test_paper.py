@@ -123,6 +123,12 @@ def test_domain_claim_compares_the_same_point_on_two_lengths():
     (v,) = [v for v in paper.verdicts(dict(conditions=[short, long]))
             if v.claim.startswith("the domain")]
     assert v.holds is True
+    # a third length between them is listed; the verdict stays the extremes'
+    mid = dict(_results([dict(_point(0.2, M=0.5), length=600.0)], name="mid")["conditions"][0])
+    (v,) = [v for v in paper.verdicts(dict(conditions=[short, mid, long]))
+            if v.claim.startswith("the domain")]
+    assert v.holds is True and "L = 300 / 600 / 1181 d" in v.claim
+    assert "M 0.214 / 0.5 / 0.215" in v.value
 
 
 def test_domain_length_figure_draws_the_same_point_on_three_lengths(tmp_path):

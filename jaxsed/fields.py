@@ -24,8 +24,8 @@ __all__ = ["volume_fraction", "grid_fields", "bed_surface"]
 TOP_ROUND = 10.0
 """`volume_fraction`'s default top, above the highest grain, is rounded up to a multiple of
 this (d): a moving bed then keeps its bins, and its compiled program, from call to call (the
-steady-state loop calls it once per window; with the exact top it compiled anew each time,
-≈ 0.8 s on 1 270 grains)."""
+steady-state loop calls it once per window; with the exact top it compiled anew each time:
+≈ 0.8 s of compilation per call on 1 270 grains)."""
 
 
 def volume_fraction(state, length: float, dz: float = 0.05, top: float | None = None):
@@ -35,7 +35,8 @@ def volume_fraction(state, length: float, dz: float = 0.05, top: float | None = 
     if top is None:
         highest = float(jnp.max(p.z + 0.5 * p.diameter)) + dz
         top = TOP_ROUND * math.ceil(highest / TOP_ROUND)
-    bins = FluidGrid(float(dz), max(int(math.ceil(top / dz - 1e-9)), 1), 1, 1.0)  # 10 / 0.05
+    # 1e-9: 10 / 0.05 = 200.00000000000003 is 200 cells, not 201
+    bins = FluidGrid(float(dz), max(int(math.ceil(top / dz - 1e-9)), 1), 1, 1.0)
     phi = _grid_fields_jit(bins, p.z, 0.5 * p.diameter, p.mass[None], length)[0]
     return bins.centres, phi
 

@@ -580,6 +580,7 @@ def _seed_values(out: Path, cond: dict, p: dict, field: str) -> list[float]:
     for seed in p["seeds"]:
         stem = _seed_stem(out, cond, p, seed)
         path = stem.with_name(stem.name + ".json")
-        if path.exists():
-            values.append(json.loads(path.read_text())["bagnold"][field])
+        bagnold = json.loads(path.read_text()).get("bagnold") if path.exists() else None
+        if bagnold:
+            values.append(bagnold[field])
     return values

@@ -63,7 +63,7 @@ from .steady_batch import run_to_steady_batch
 from .transport_threshold import threshold
 
 __all__ = ["Spec", "Point", "load_spec", "points", "run_point", "run_campaign", "collect",
-           "status", "CampaignError", "PointBusy", "RUN_KEYS"]
+           "commit_point", "outcome", "status", "CampaignError", "PointBusy", "RUN_KEYS"]
 
 log = logging.getLogger("jaxsed")
 
@@ -194,6 +194,49 @@ def _git_commit() -> str | None:
                               text=True, timeout=10, check=True).stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         return None
+
+
+def outcome(steady: bool, died_at: float | None) -> str:
+    """How a finished point ended, in a word: "steady", "died" or "NOT steady"."""
+    return "steady" if steady else ("died" if died_at is not None else "NOT steady")
+
+
+def commit_point(out, result: dict, say=print) -> bool:
+    """Commit a finished point's files (``DIR/points/<key>.json`` and ``.npz``) in the git
+    repository that holds `out`, those files only (whatever else is staged stays staged), so
+    that a campaign of days lands point by point; returns whether it did. Concurrent commits of
+    the same repository (another shard, the user) are waited out for up to a minute; a folder
+    outside a repository, or a failing git, is said and skipped — the files stay."""
+    stem = Path(out) / "points" / result["key"]
+    files = [str(f) for f in (stem.parent / (stem.name + ".json"),
+                              stem.parent / (stem.name + ".npz")) if f.exists()]
+    steady = result["steady"]
+    message = (f"campaign: {result['key']} ({outcome(steady['reached'], steady['died_at'])}, "
+               f"{result['run_info']['wall_s']:.0f} s)")
+    failure = "no point files"
+    for _ in range(60 if files else 0):
+        try:
+            failure = (_git(out, "add", "--", *files)
+                       or _git(out, "commit", "-q", "-m", message, "--", *files))
+        except (OSError, subprocess.SubprocessError) as error:
+            failure = str(error)
+            break
+        if failure is None:
+            return True
+        if "index.lock" not in failure:  # not another commit under way: waiting won't help
+            break
+        time.sleep(1.0)
+    say(f"campaign: {result['key']} not committed: {failure}")
+    return False
+
+
+def _git(folder, *args) -> str | None:
+    """Run ``git -C folder args``: None when it succeeds, else what it said."""
+    done = subprocess.run(["git", "-C", str(folder), *args], capture_output=True, text=True,
+                          timeout=60)
+    if done.returncode == 0:
+        return None
+    return (done.stderr or done.stdout).strip() or f"git exited with {done.returncode}"
 
 
 def _json(obj) -> str:
@@ -462,14 +505,16 @@ def default_jobs() -> int:
 
 
 def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1,
-                 say=print, batch: bool = False, vectorize: bool | None = None) -> list[dict]:
+                 say=print, batch: bool = False, vectorize: bool | None = None,
+                 on_point=None) -> list[dict]:
     """Run every unfinished point of `spec` in shard (i, n) (points k with k mod n = i),
     `jobs` at a time (one process each; one per core gives the machine's most particle-steps
     per second, `default_jobs`), or with `batch` each condition's points together as one
     vmapped program in this process (`run_points_batched`: an accelerator's way; `vectorize`
     as in `js.run_to_steady_batch`); returns the shard's results. Progress: one line per
     point started, window and point finished, with the points left and an estimate of the time
-    they need."""
+    they need. `on_point(result)` is called in this process as each point's files land (e.g.
+    `commit_point`; the CLI's ``--commit``)."""
     index, count = shard
     if not (count >= 1 and 0 <= index < count):
         raise ValueError(f"shard = {shard!r}: allowed is (i, n) with 0 <= i < n")
@@ -498,6 +543,8 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
                 f"rerun to resume it)")
         if "busy" in result:
             say(f"campaign: {result['key']} skipped: {result['busy']}")
+        if on_point is not None and "error" not in result and "busy" not in result:
+            on_point(result)
         left = len(todo) - finished
         rate = (time.perf_counter() - tic) / finished
         say(f"campaign: {finished}/{len(todo)} run, {left} left (≈ {left * rate / 60:.0f} "
@@ -516,8 +563,9 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
         with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context,
                                                     initializer=_die_with_parent,
                                                     initargs=(os.getpid(),)) as pool:
-            for result in pool.map(_run_one, [(p, out) for p in todo]):
-                done(result)
+            running = [pool.submit(_run_one, (p, out)) for p in todo]
+            for finished_point in concurrent.futures.as_completed(running):
+                done(finished_point.result())  # as each lands, not in the spec's order
     if failed:
         raise CampaignError(f"{len(failed)} point(s) failed: " + "; ".join(
             f"{f['key']}: {f['error']}" for f in failed))

@@ -4,7 +4,7 @@
     jaxsed run [--preset NAME] [--s S --Ga GA --theta TH --e E --length L] [--spinup T]
                [--duration T --average T] [--dtype float32|float64] [--out DIR] [--resume]
     jaxsed sweep --preset NAME --theta 0.05,0.1,0.2 [--e 0.9,0.5] [--seeds N] --out DIR
-    jaxsed campaign SPEC --out DIR [--shard I/N] [--jobs N | --batch] [--status]
+    jaxsed campaign SPEC --out DIR [--shard I/N] [--jobs N | --batch] [--commit] [--status]
 
 `run` builds and settles the bed of the scene, relaxes the fluid column over it, switches Θ on
 (kicking a few surface grains for saltation, --kick), spins the transport up with a light fluid
@@ -108,6 +108,9 @@ def _parser() -> argparse.ArgumentParser:
     campaign.add_argument("--batch", action="store_true",
                           help="run each condition's points together as one vmapped program "
                                "in this process (an accelerator's way; js.run_to_steady_batch)")
+    campaign.add_argument("--commit", action="store_true",
+                          help="git-commit each point's files as they land (the folder must be "
+                               "in a git repository; only those files are committed)")
     campaign.add_argument("--status", action="store_true",
                           help="run nothing: say which points are done, running, started (and "
                                "where their checkpoint is) or to run, and the time left")
@@ -671,8 +674,7 @@ def _campaign_status(campaign, spec, args) -> int:
         where = "" if row["t"] is None else f" at t = {row['t']:.4g}"
         extra = ""
         if row["state"] == "done":
-            extra = (" steady" if row["steady"] else
-                     (" died" if row["died_at"] is not None else " NOT steady"))
+            extra = " " + campaign.outcome(row["steady"], row["died_at"])
         else:
             typical = walls.get(row["key"].split("/")[0])
             if typical:
@@ -708,8 +710,9 @@ def _campaign(args) -> int:
         spec = campaign.load_spec(args.spec)
         jobs = ((1 if args.batch else campaign.default_jobs()) if args.jobs is None
                 else args.jobs)
-        results = campaign.run_campaign(spec, args.out, shard=args.shard, jobs=jobs,
-                                        batch=args.batch)
+        results = campaign.run_campaign(
+            spec, args.out, shard=args.shard, jobs=jobs, batch=args.batch,
+            on_point=(lambda r: campaign.commit_point(args.out, r)) if args.commit else None)
     except (ValueError, FileNotFoundError) as error:
         print(f"jaxsed: error: {error}", file=sys.stderr)
         return 2

@@ -5,6 +5,7 @@ checkpoint) to the same results as an uninterrupted one, and the seeds pool in r
 import dataclasses
 import json
 import math
+import subprocess
 
 import jax
 import numpy as np
@@ -34,11 +35,28 @@ def test_spec_errors_name_the_problem():
         campaign.load_spec({**SPEC, "condition": [{"theta": [0.3], "Ga": -1.0}]})
 
 
+def _git(folder, *args):
+    return subprocess.run(["git", "-C", str(folder), *args], capture_output=True, text=True,
+                          check=True).stdout
+
+
 def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkeypatch):
     spec_file = tmp_path / "spec.json"
     spec_file.write_text(json.dumps(SPEC))
+    # the uninterrupted run commits each point's files as they land (--commit), nothing else
+    _git(tmp_path, "init", "-q")
+    _git(tmp_path, "config", "user.email", "test@example.org")
+    _git(tmp_path, "config", "user.name", "test")
+    _git(tmp_path, "add", str(spec_file))  # staged, and staged it stays
     assert main(["campaign", str(spec_file), "--out", str(tmp_path / "whole"),
-                 "--jobs", "1"]) == 0
+                 "--jobs", "1", "--commit"]) == 0
+    log = _git(tmp_path, "log", "--format=%s", "--name-only").split()
+    assert sum(line == "campaign:" for line in log) == 2, log
+    for p in campaign.points(campaign.load_spec(spec_file)):
+        for suffix in (".json", ".npz"):  # profiles only where the point averaged some
+            written = (tmp_path / "whole" / "points" / (p.key + suffix)).exists()
+            assert (f"whole/points/{p.key}{suffix}" in log) == written, log
+    assert _git(tmp_path, "diff", "--cached", "--name-only").split() == ["spec.json"]
 
     saves = []
     real_save = steady.save_progress

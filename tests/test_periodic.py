@@ -28,11 +28,11 @@ def _moved(scene, numerics, state, shift):
 def test_a_bed_moved_along_the_periodic_direction_runs_the_same_run(kernel):
     """Turbulent bedload (Θ = 0.3, 30 % of the surface kicked) on 20 d, float64, run for 2 time
     units from its place and from 7.3 d further along: the grains end within 1e-8 d and 1e-7
-    √(g̃ d) of each other (measured 2.6e-10 d, 7.0e-9 √(g̃ d)). A contact lost or doubled at the
-    seam, or a force that depended on x, moves the grains ≳ 1e-3 d apart in that time. The test
-    rules out a seam artefact as the cause of the domain-length difference of
-    docs/reproduction/README.md (paper, "The domain"). Both kernels: the native one runs
-    on CPU, the XLA one on an accelerator."""
+    √(g̃ d) of each other (measured 2.6e-10 d, 7.0e-9 √(g̃ d)). With the minimum image dropped
+    from the branch vector (2026-12-21, by hand) the XLA case fails it and the native kernel's
+    bed does not even settle. The test rules out a seam artefact as the cause of the
+    domain-length difference of docs/reproduction/README.md (paper, "The domain"). Both
+    kernels: the native one runs on CPU, the XLA one on an accelerator."""
     scene = js.Scene(s=2.65, Ga=20.0, theta=0.3, length=20.0)
     if kernel == "native" and native.unavailable_reason() is not None:
         pytest.skip(native.unavailable_reason())

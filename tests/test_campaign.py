@@ -93,6 +93,41 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
     assert [r["theta"] for r in rows] == [0.3, 0.4] and rows[0]["seeds"] == [0]
 
 
+def test_a_point_commit_waits_out_another_commit_and_says_when_it_cannot(tmp_path, monkeypatch):
+    """commit_point, as a shard finishing beside another's commit sees it: a held index.lock is
+    waited out (the files land once it goes), and a folder outside any repository is said and
+    skipped with the files kept."""
+    import threading
+
+    repo = tmp_path / "repo"
+    (repo / "out" / "points").mkdir(parents=True)
+    _git(repo, "init", "-q")
+    _git(repo, "config", "user.email", "test@example.org")
+    _git(repo, "config", "user.name", "test")
+    result = {"key": "c/theta0.3-L10-seed0", "steady": {"reached": True, "died_at": None},
+              "run_info": {"wall_s": 12.0}}
+    point = repo / "out" / "points" / "c" / "theta0.3-L10-seed0.json"
+    point.parent.mkdir()
+    point.write_text("{}")
+    lock = repo / ".git" / "index.lock"
+    lock.write_text("")  # another process is committing: git alone would refuse at once
+    threading.Timer(2.5, lock.unlink).start()
+    said = []
+    assert campaign.commit_point(repo / "out", result, say=said.append), said
+    assert _git(repo, "log", "--format=%s").strip() == (
+        "campaign: c/theta0.3-L10-seed0 (steady, 12 s)")
+    assert _git(repo, "ls-files").split() == ["out/points/c/theta0.3-L10-seed0.json"]
+    assert said == []
+
+    outside = tmp_path / "outside"
+    (outside / "points" / "c").mkdir(parents=True)
+    (outside / "points" / "c" / "theta0.3-L10-seed0.json").write_text("{}")
+    monkeypatch.setenv("GIT_CEILING_DIRECTORIES", str(tmp_path))  # no repository above it
+    assert not campaign.commit_point(outside, result, say=said.append)
+    assert len(said) == 1 and "not committed" in said[0] and "not a git repository" in said[0]
+    assert (outside / "points" / "c" / "theta0.3-L10-seed0.json").exists()
+
+
 def test_a_killed_batched_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkeypatch):
     """--batch: the two points run as one run_to_steady_batch (beds built together), each
     checkpointing per window; killed after member 0's second checkpoint and member 1's first,

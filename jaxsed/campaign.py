@@ -577,7 +577,8 @@ def status(spec: Spec, out, shard: tuple[int, int] = (0, 1)) -> list[dict]:
     """Where every point of `spec` in `shard` stands, without running anything: {"key",
     "state": "done" | "running" (another process holds its lock) | "started" (a checkpoint,
     nobody on it) | "to run", "t" (the checkpoint's time, or the run's end), "wall_s" (so far),
-    "averaged" (time averaged so far), and for a finished point "steady", "died_at"}."""
+    "averaged" (time averaged so far), "longest" (the time a run may take at most: its spin-up
+    bound plus its average), and for a finished point "steady", "died_at"}."""
     import fcntl
 
     from .checkpoint import Manager
@@ -589,7 +590,8 @@ def status(spec: Spec, out, shard: tuple[int, int] = (0, 1)) -> list[dict]:
         if k % count != index:
             continue
         result_path, _, work = _paths(out, point)
-        row = dict(key=point.key, state="to run", t=None, wall_s=0.0, averaged=0.0)
+        row = dict(key=point.key, state="to run", t=None, wall_s=0.0, averaged=0.0,
+                   longest=point.criteria.max_time + point.average)
         if result_path.exists():
             r = json.loads(result_path.read_text())
             row.update(state="done", steady=r["steady"]["reached"], died_at=r["steady"]["died_at"],

@@ -665,22 +665,30 @@ def _sweep(args) -> int:
 
 def _campaign_status(campaign, spec, args) -> int:
     rows = campaign.status(spec, args.out, shard=args.shard)
-    walls: dict = {}
+    walls: dict = {}  # condition -> its finished points' wall times
+    paces: dict = {}  # condition -> wall seconds per time unit of its started points
     for row in rows:
+        condition = row["key"].split("/")[0]
         if row["state"] == "done":
-            walls.setdefault(row["key"].split("/")[0], []).append(row["wall_s"])
-    left, untimed = 0.0, 0
+            walls.setdefault(condition, []).append(row["wall_s"])
+        elif row["t"]:
+            paces.setdefault(condition, []).append(row["wall_s"] / row["t"])
+    left, bound, paced, untimed = 0.0, 0.0, 0, 0
     for row in rows:
         where = "" if row["t"] is None else f" at t = {row['t']:.4g}"
         extra = ""
+        condition = row["key"].split("/")[0]
         if row["state"] == "done":
             extra = " " + campaign.outcome(row["steady"], row["died_at"])
+        elif condition in walls:
+            typical = walls[condition]
+            left += max(0.0, sum(typical) / len(typical) - row["wall_s"])
+        elif condition in paces:  # none finished: its started ones' pace, to the longest run
+            pace = sum(paces[condition]) / len(paces[condition])
+            bound += max(0.0, pace * row["longest"] - row["wall_s"])
+            paced += 1
         else:
-            typical = walls.get(row["key"].split("/")[0])
-            if typical:
-                left += max(0.0, sum(typical) / len(typical) - row["wall_s"])
-            else:
-                untimed += 1
+            untimed += 1
         print(f"  {row['key']}: {row['state']}{where}{extra} ({row['wall_s'] / 60:.0f} min, "
               f"{row['averaged']:.0f} averaged)")
     counts = {s: sum(r["state"] == s for r in rows) for s in ("done", "running", "started",
@@ -688,8 +696,12 @@ def _campaign_status(campaign, spec, args) -> int:
     jobs = campaign.default_jobs() if args.jobs is None else args.jobs
     estimate = (f"≈ {left / 3600 / jobs:.1f} h left at {jobs} at a time (each point as long as "
                 "its condition's finished ones)")
+    if paced:
+        estimate += (f", and ≤ {bound / 3600 / jobs:.1f} h for {paced} point(s) of conditions "
+                     "with none finished (at their started points' pace, each to its longest "
+                     "run: spin-up bound + average)")
     if untimed:
-        estimate += f", and {untimed} point(s) of conditions with none finished to time them"
+        estimate += f", and {untimed} point(s) of conditions with none started to time them"
     print(f"campaign {spec.name!r}, shard {args.shard[0]}/{args.shard[1]}: "
           + ", ".join(f"{n} {s}" for s, n in counts.items()) + f"; {estimate}")
     return 0

@@ -313,6 +313,31 @@ def test_a_point_another_process_runs_is_skipped_not_shared(tmp_path):
         pass
 
 
+def test_status_times_a_condition_none_finished_by_its_started_points_pace(
+        tmp_path, monkeypatch, capsys):
+    """--status's estimate: a condition with a finished point times its others by it; one with
+    none finished by its started points' wall time per time unit, to the longest run each may
+    take (spin-up bound + average); one with neither is counted, not timed."""
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(json.dumps(SPEC))
+    hour = 3600.0
+    rows = [dict(key="a/p1", state="done", t=400.0, wall_s=2 * hour, averaged=200.0,
+                 longest=500.0, steady=True, died_at=None),
+            dict(key="a/p2", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0),
+            dict(key="b/p1", state="started", t=100.0, wall_s=1 * hour, averaged=0.0,
+                 longest=500.0),  # 36 s per unit: 5 h at most, 4 h of it left
+            dict(key="b/p2", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0),
+            dict(key="c/p1", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0)]
+    monkeypatch.setattr(campaign, "status", lambda *args, **kwargs: rows)
+    assert main(["campaign", str(spec_file), "--out", str(tmp_path), "--status",
+                 "--jobs", "1"]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "1 done, 0 running, 1 started, 3 to run" in last, last
+    assert "≈ 2.0 h left at 1 at a time" in last, last
+    assert "≤ 9.0 h for 2 point(s)" in last, last
+    assert "1 point(s) of conditions with none started" in last, last
+
+
 _ORPHAN = """
 import os, sys, time, concurrent.futures, multiprocessing
 from jaxsed import campaign

@@ -521,17 +521,26 @@ def draw_figures(out, figures=None) -> list[Path]:
 
     grid = np.linspace(-3.0, 10.0, 261)
     fig, axes = plt.subplots(2, 2, figsize=(10, 8))
+    fitted = {(c["s"], c["Ga"], c["e"]) for c in results["conditions"]
+              if c.get("theta_t") is not None}
     for cond in results["conditions"]:
-        pts = [p for p in _usable(cond) if _stage(cond, p) is not None]
+        pts = _usable(cond)
         if (cond["s"], cond["Ga"]) not in REFERENCE or not pts:
             continue
-        low = min(pts, key=lambda p: abs(_stage(cond, p) - 2.0))
+        if cond.get("theta_t") is None and (cond["s"], cond["Ga"], cond["e"]) in fitted:
+            continue  # a single stage beside its (s, Ga, e)'s ladder (the domain check)
+        staged = [p for p in pts if _stage(cond, p) is not None]
+        # a regime whose Θ_t is not fitted yet shows its lowest stage, labelled by Θ alone
+        low = (min(staged, key=lambda p: abs(_stage(cond, p) - 2.0)) if staged
+               else min(pts, key=lambda p: p["theta"]))
         high = max(pts, key=lambda p: p["theta"])
-        for col, p in enumerate((low, high)):
+        for col, p in enumerate((low, high) if high is not low else (low,)):
             prof = _profiles(out, cond, p, grid)
             if prof is None:
                 continue
-            label = f"{cond['condition']}, Θ/Θ_t = {_stage(cond, p):.2g}"
+            stage = _stage(cond, p)
+            label = (f"{cond['condition']}, Θ/Θ_t = {stage:.2g}" if stage is not None
+                     else f"{cond['condition']}, Θ = {p['theta']:g} (no Θ_t fit yet)")
             axes[0, col].plot(grid, prof[0], label=label)
             axes[1, col].plot(grid, prof[1], label=label)
     for col, what in enumerate(("low stage (≈ 2 Θ_t)", "highest stage")):

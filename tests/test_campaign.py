@@ -78,6 +78,7 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
     where = campaign.status(spec, tmp_path / "killed")
     assert [r["state"] for r in where] == ["done", "started"]
     assert where[1]["t"] == pytest.approx(2.0, abs=0.01) and where[1]["averaged"] == 0.0
+    assert [r["longest"] for r in where] == [5.0, 5.0]  # max_spinup 3 + average 2
     assert main(["campaign", str(spec_file), "--out", str(tmp_path / "killed"), "--status"]) == 0
     monkeypatch.setattr(campaign, "save_progress", real_save)
     lines = []

@@ -181,6 +181,36 @@ def points(spec: Spec) -> list[Point]:
     return out
 
 
+def shard_points(spec: Spec, shard: tuple[int, int] = (0, 1)) -> list[Point]:
+    """The points k of `points(spec)` with k mod n = i, shard = (i, n) (a job array's share)."""
+    index, count = shard
+    if not (count >= 1 and 0 <= index < count):
+        raise ValueError(f"shard = {shard!r}: allowed is (i, n) with 0 <= i < n")
+    return [p for k, p in enumerate(points(spec)) if k % count == index]
+
+
+def select(chosen: list[Point], only: list[str] | None) -> list[Point]:
+    """The points of `chosen` whose key (`Point.key`, e.g. "viscous-saltation-e0.9/theta0.3-
+    L1181-seed0") matches one of the shell patterns `only` (fnmatch: *, ?, [..]), ordered by
+    the first pattern each matches, then as in `chosen`: a queue in the order given. None: all,
+    as they are. ValueError naming a pattern that matches no point."""
+    if only is None:
+        return chosen
+    import fnmatch
+
+    rank = {}
+    for i, pattern in enumerate(only):
+        hits = [p.key for p in chosen if fnmatch.fnmatchcase(p.key, pattern)]
+        if not hits:
+            keys = ", ".join(p.key for p in chosen[:3])
+            raise ValueError(f"only: the pattern {pattern!r} matches no point (keys look like "
+                             f"{keys}{', …' if len(chosen) > 3 else ''})")
+        for key in hits:
+            rank.setdefault(key, i)
+    picked = [p for p in chosen if p.key in rank]
+    return sorted(picked, key=lambda p: rank[p.key])  # stable: the spec's order within a rank
+
+
 def _paths(out: Path, point: Point):
     stem = out / "points" / point.key  # not with_suffix: "theta0.3-…" has a dot
     return (stem.parent / (stem.name + ".json"), stem.parent / (stem.name + ".npz"),
@@ -506,8 +536,9 @@ def default_jobs() -> int:
 
 def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1,
                  say=print, batch: bool = False, vectorize: bool | None = None,
-                 on_point=None) -> list[dict]:
-    """Run every unfinished point of `spec` in shard (i, n) (points k with k mod n = i),
+                 on_point=None, only: list[str] | None = None) -> list[dict]:
+    """Run every unfinished point of `spec` in shard (i, n) (points k with k mod n = i; with
+    `only`, those of them whose keys match its patterns, in its order: `select`),
     `jobs` at a time (one process each; one per core gives the machine's most particle-steps
     per second, `default_jobs`), or with `batch` each condition's points together as one
     vmapped program in this process (`run_points_batched`: an accelerator's way; `vectorize`
@@ -515,9 +546,6 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
     point started, window and point finished, with the points left and an estimate of the time
     they need. `on_point(result)` is called in this process as each point's files land (e.g.
     `commit_point`; the CLI's ``--commit``)."""
-    index, count = shard
-    if not (count >= 1 and 0 <= index < count):
-        raise ValueError(f"shard = {shard!r}: allowed is (i, n) with 0 <= i < n")
     if jobs < 1:
         raise ValueError(f"jobs = {jobs!r}: allowed is an integer >= 1")
     if batch and jobs > 1:
@@ -525,10 +553,10 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
                          "(its vmapped program fills the device): allowed is jobs = 1")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    mine = [p for k, p in enumerate(points(spec)) if k % count == index]
+    mine = select(shard_points(spec, shard), only)
     todo = [p for p in mine if not _paths(out, p)[0].exists()]
     jobs = min(jobs, max(1, len(todo)))  # no idle worker processes
-    say(f"campaign {spec.name!r}: {len(mine)} points in shard {index}/{count}, "
+    say(f"campaign {spec.name!r}: {len(mine)} points in shard {shard[0]}/{shard[1]}, "
         f"{len(mine) - len(todo)} done, {len(todo)} to run ({jobs} at a time)")
     tic, finished = time.perf_counter(), 0
 
@@ -573,8 +601,9 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
             if path.exists()]  # a point another process runs has no file yet
 
 
-def status(spec: Spec, out, shard: tuple[int, int] = (0, 1)) -> list[dict]:
-    """Where every point of `spec` in `shard` stands, without running anything: {"key",
+def status(spec: Spec, out, shard: tuple[int, int] = (0, 1),
+           only: list[str] | None = None) -> list[dict]:
+    """Where every point of `spec` in `shard` (and `only`'s, as in `run_campaign`) stands, without running anything: {"key",
     "state": "done" | "running" (another process holds its lock) | "started" (a checkpoint,
     nobody on it) | "to run", "t" (the checkpoint's time, or the run's end), "wall_s" (so far),
     "averaged" (time averaged so far), "longest" (the time a run may take at most: its spin-up
@@ -583,12 +612,9 @@ def status(spec: Spec, out, shard: tuple[int, int] = (0, 1)) -> list[dict]:
 
     from .checkpoint import Manager
 
-    index, count = shard
     out = Path(out)
     rows = []
-    for k, point in enumerate(points(spec)):
-        if k % count != index:
-            continue
+    for point in select(shard_points(spec, shard), only):
         result_path, _, work = _paths(out, point)
         row = dict(key=point.key, state="to run", t=None, wall_s=0.0, averaged=0.0,
                    longest=point.criteria.max_time + point.average)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import re
 import math
 import platform
 import sys
@@ -102,6 +103,10 @@ def _parser() -> argparse.ArgumentParser:
     campaign.add_argument("--out", required=True, help="the campaign folder (rerun to resume)")
     campaign.add_argument("--shard", default="0/1", type=_shard,
                           help="I/N: run the points k with k mod N = I (a job array's index)")
+    campaign.add_argument("--only", action="append", metavar="PATTERN", default=None,
+                          help="run (or --status) only the points whose key matches this shell "
+                               "pattern, e.g. 'viscous-saltation-e0.9/theta0.3-*' (repeat it: "
+                               "the points run in the patterns' order, a queue)")
     campaign.add_argument("--jobs", type=int, default=None,
                           help="points run at once, one process each (default: one per core, "
                                "the most particle-steps per second the machine gives)")
@@ -664,11 +669,18 @@ def _sweep(args) -> int:
 
 
 def _campaign_status(campaign, spec, args) -> int:
-    rows = campaign.status(spec, args.out, shard=args.shard)
-    walls: dict = {}  # condition -> its finished points' wall times
-    paces: dict = {}  # condition -> wall seconds per time unit of its started points
-    for row in rows:
-        condition = row["key"].split("/")[0]
+    every = campaign.status(spec, args.out, shard=args.shard)  # the paces: all the shard's
+    rows = every if args.only is None else campaign.status(spec, args.out, shard=args.shard,
+                                                           only=args.only)
+
+    def group(key):  # a condition on one domain: "name/theta0.3-L1181-seed0" -> (name, "1181")
+        length = re.search(r"-L([^-/]+)-seed", key)
+        return key.split("/")[0], length and length.group(1)
+
+    walls: dict = {}  # (condition, L) -> its finished points' wall times
+    paces: dict = {}  # (condition, L) -> wall seconds per time unit of its started points
+    for row in every:
+        condition = group(row["key"])
         if row["state"] == "done":
             walls.setdefault(condition, []).append(row["wall_s"])
         elif row["t"]:
@@ -677,7 +689,7 @@ def _campaign_status(campaign, spec, args) -> int:
     for row in rows:
         where = "" if row["t"] is None else f" at t = {row['t']:.4g}"
         extra = ""
-        condition = row["key"].split("/")[0]
+        condition = group(row["key"])
         if row["state"] == "done":
             extra = " " + campaign.outcome(row["steady"], row["died_at"])
         elif condition in walls:
@@ -695,7 +707,7 @@ def _campaign_status(campaign, spec, args) -> int:
                                                               "to run")}
     jobs = campaign.default_jobs() if args.jobs is None else args.jobs
     estimate = (f"≈ {left / 3600 / jobs:.1f} h left at {jobs} at a time (each point as long as "
-                "its condition's finished ones)")
+                "its condition's finished ones on its domain)")
     if paced:
         estimate += (f", and ≤ {bound / 3600 / jobs:.1f} h for {paced} point(s) of conditions "
                      "with none finished (at their started points' pace, each to its longest "
@@ -712,11 +724,10 @@ def _campaign(args) -> int:
 
     if args.status:
         try:
-            spec = campaign.load_spec(args.spec)
+            return _campaign_status(campaign, campaign.load_spec(args.spec), args)
         except (ValueError, FileNotFoundError) as error:
             print(f"jaxsed: error: {error}", file=sys.stderr)
             return 2
-        return _campaign_status(campaign, spec, args)
     failed = None
     try:
         spec = campaign.load_spec(args.spec)
@@ -724,7 +735,8 @@ def _campaign(args) -> int:
                 else args.jobs)
         results = campaign.run_campaign(
             spec, args.out, shard=args.shard, jobs=jobs, batch=args.batch,
-            on_point=(lambda r: campaign.commit_point(args.out, r)) if args.commit else None)
+            on_point=(lambda r: campaign.commit_point(args.out, r)) if args.commit else None,
+            only=args.only)
     except (ValueError, FileNotFoundError) as error:
         print(f"jaxsed: error: {error}", file=sys.stderr)
         return 2

@@ -339,6 +339,53 @@ def test_status_times_a_condition_none_finished_by_its_started_points_pace(
     assert "1 point(s) of conditions with none started" in last, last
 
 
+
+def test_only_picks_points_by_key_pattern_in_the_patterns_order(tmp_path, capsys):
+    """`--only` (campaign.select): the points whose keys match, ordered by the first pattern
+    each matches (a queue), the spec's order within one; a pattern matching none is an error
+    naming it; --status lists the chosen points only."""
+    spec = campaign.load_spec({**SPEC, "seeds": 2})
+    every = campaign.points(spec)
+    keys = [p.key for p in every]
+    assert keys == [f"s2.65-Ga20-e0.9/theta{t}-L10-seed{s}" for t in (0.3, 0.4) for s in (0, 1)]
+    picked = campaign.select(every, ["*theta0.4-*", "*-seed0", "*theta0.4-L10-seed1"])
+    assert [p.key for p in picked] == [keys[2], keys[3], keys[0]]
+    assert campaign.select(every, None) == every
+    with pytest.raises(ValueError, match="'theta9' matches no point"):
+        campaign.select(every, ["*-seed1", "theta9"])
+    assert [p.key for p in campaign.select(campaign.shard_points(spec, (1, 2)), ["*0.4*"])] == [
+        keys[3]]
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(json.dumps({**SPEC, "seeds": 2}))
+    assert main(["campaign", str(spec_file), "--out", str(tmp_path), "--status",
+                 "--only", "*-seed1", "--only", "*theta0.3*"]) == 0
+    listed = [line.split(":")[0].strip() for line in
+              capsys.readouterr().out.strip().splitlines()[:-1]]
+    assert listed == [keys[1], keys[3], keys[0]]
+    assert main(["campaign", str(spec_file), "--out", str(tmp_path), "--status",
+                 "--only", "nothing*"]) == 2
+    assert "'nothing*' matches no point" in capsys.readouterr().err
+
+
+def test_status_times_a_point_by_its_own_domain_length(tmp_path, monkeypatch, capsys):
+    """A condition run on two domains (viscous saltation on 800 d and 1 181 d) times its
+    points on each by that domain's own, not by the other's."""
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(json.dumps(SPEC))
+    hour = 3600.0
+    rows = [dict(key="v/theta0.2-L800-seed0", state="done", t=400.0, wall_s=0.5 * hour,
+                 averaged=200.0, longest=500.0, steady=True, died_at=None),
+            dict(key="v/theta0.2-L800-seed1", state="to run", t=None, wall_s=0.0,
+                 averaged=0.0, longest=500.0),  # 0.5 h
+            dict(key="v/theta0.3-L1181-seed0", state="started", t=100.0, wall_s=1 * hour,
+                 averaged=0.0, longest=500.0)]  # 36 s per unit: 4 h left at most
+    monkeypatch.setattr(campaign, "status", lambda *args, **kwargs: rows)
+    assert main(["campaign", str(spec_file), "--out", str(tmp_path), "--status",
+                 "--jobs", "1"]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "≈ 0.5 h left at 1 at a time" in last, last
+    assert "≤ 4.0 h for 1 point(s)" in last, last
+
 _ORPHAN = """
 import os, sys, time, concurrent.futures, multiprocessing
 from jaxsed import campaign

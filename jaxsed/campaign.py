@@ -726,6 +726,8 @@ def collect(out, write: bool = True) -> dict:
         try:
             fit = threshold(theta=[r["theta"] for r in members],
                             M=[_number((r["bagnold"] or {}).get("M")) for r in members],
+                            M_err=[_number((r.get("bagnold_stderr") or {}).get("M"))
+                                   for r in members],
                             alive=[r["steady"]["died_at"] is None for r in members],
                             steady=[r["steady"]["reached"] for r in members]).to_dict()
         except ValueError as error:

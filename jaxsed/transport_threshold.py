@@ -5,7 +5,16 @@ the model's units (τ − τ_t = μ_b P_zz(z_r) and P_zz(z_r) = M g̃), so a str
 M(Θ) meets M = 0 at Θ_t and its slope is ≈ 1/μ_b. With several seeds per Θ the line is a
 weighted least-squares fit with the seeds' standard error of the mean as the error of each
 point, and the uncertainties follow from the fit's covariance (Θ_t by first-order propagation);
-with one seed per Θ the errors come from the scatter about the line (≥ 3 distinct Θ needed).
+with one seed per Θ the errors come from the scatter about the line (≥ 3 distinct Θ needed),
+and where each member's own standard error is given (`M_err`: a campaign's batch-means error)
+Θ_t's error is never below what those errors propagate to through the same line (its
+covariance (XᵀX)⁻¹ Xᵀ diag(σ²) X (XᵀX)⁻¹): three points that happen to fall on a line leave
+one degree of freedom, and a residual scatter of nearly 0 made Θ_t's error nearly 0 (viscous
+saltation, 2026-12-21: 0.0003 from Θ = 0.14, 0.2, 0.3, where each M is ± 0.002–0.007). The
+line itself stays unweighted, as with seeds: near Θ_t M and its error are small, and a fit
+weighted by them would pin the line to the lowest stage, where M(Θ) already bends
+(transitional bedload, 2026-12-21: weighted 0.158 ± 0.0006 at χ²_red = 15, unweighted
+0.167 ± 0.007).
 
 With seeds, every member is one point of the fit and the error of a point is the seed-to-seed
 scatter pooled over all Θ (a variance estimated from 3 seeds at each Θ alone made 2σ intervals
@@ -39,18 +48,19 @@ class ThresholdFit:
     M: np.ndarray
     """Mean M at each Θ over its seeds."""
     M_err: np.ndarray
-    """Standard error of each mean from the pooled seed scatter (NaN with one seed)."""
+    """Standard error of each mean: from the pooled seed scatter, or from the members' own
+    errors where those set the uncertainty (NaN otherwise with one seed)."""
     used: np.ndarray
     """Indices of the members that entered the fit."""
     rejected: dict[int, str]
     """Member index → why it was left out (failed, transport died, Θ above theta_max, M not
     finite)."""
     errors_from: str
-    """"seeds" or "residuals": where the uncertainties come from."""
+    """"seeds", "point errors" or "residuals": where the uncertainties come from."""
     chi2_reduced: float
-    """Scatter of the means about the line over the seeds' scatter, per degree of freedom:
-    ≈ 1 when the line describes M(Θ), ≫ 1 when M bends (Θ too close to Θ_t or too large).
-    1 by construction when the errors come from the residuals."""
+    """Scatter of the means about the line over the seeds' scatter (or the points' errors),
+    per degree of freedom: ≈ 1 when the line describes M(Θ), ≫ 1 when M bends (Θ too close to
+    Θ_t or too large). 1 by construction when the errors come from the residuals."""
 
     @property
     def mu_b_estimate(self) -> float:
@@ -66,8 +76,11 @@ class ThresholdFit:
 
 
 def threshold(res=None, *, theta=None, M=None, alive=None, status=None, steady=None,
-              theta_max: float = 0.5) -> ThresholdFit:
+              M_err=None, theta_max: float = 0.5) -> ThresholdFit:
     """Θ_t by linear extrapolation of M(Θ) to M = 0, from a `SweepResult` or from arrays.
+
+    `M_err`: each member's own standard error of M (e.g. from its batch means), used where the
+    members give no seed scatter (one seed per Θ; module docstring); ignored with seeds.
 
     Members that failed (status ≠ 0), whose transport died (alive False), that were not steady
     (`steady` False: a campaign's `js.run_to_steady` verdicts), with Θ > `theta_max` (MODEL.md
@@ -83,6 +96,10 @@ def threshold(res=None, *, theta=None, M=None, alive=None, status=None, steady=N
     alive = np.ones(theta.size, bool) if alive is None else np.asarray(alive, bool).ravel()
     status = np.zeros(theta.size, int) if status is None else np.asarray(status).ravel()
     steady = np.ones(theta.size, bool) if steady is None else np.asarray(steady, bool).ravel()
+    own = None if M_err is None else np.asarray(
+        [np.nan if e is None else e for e in np.ravel(M_err)], np.float64)
+    if own is not None and own.shape != theta.shape:
+        raise ValueError(f"threshold: theta has {theta.size} values, M_err has {own.size}")
     rejected = {}
     for i in range(theta.size):
         if status[i]:
@@ -116,12 +133,22 @@ def threshold(res=None, *, theta=None, M=None, alive=None, status=None, steady=N
         variance = sum(float(np.sum((g - g.mean()) ** 2)) for g in groups) / dof
     else:
         variance = misfit / (levels.size - 2)
-    cov = cov * variance
-    errs = np.sqrt(variance / counts) if seeds else np.full(levels.size, np.nan)
-    chi2 = misfit / variance / max(levels.size - 2, 1) if variance > 0 else np.nan
     theta_t = -intercept / slope
     grad = np.asarray([-1.0 / slope, intercept / slope**2])
-    return ThresholdFit(theta_t=float(theta_t), theta_t_err=float(np.sqrt(grad @ cov @ grad)),
-                        slope=float(slope), slope_err=float(np.sqrt(cov[1, 1])), theta=levels,
+    errs = np.sqrt(variance / counts) if seeds else np.full(levels.size, np.nan)
+    chi2 = misfit / variance / max(levels.size - 2, 1) if variance > 0 else np.nan
+    source, fitted = "seeds" if seeds else "residuals", cov * variance
+    if not seeds and own is not None and np.all(np.isfinite(own[used])):
+        # each mean's error from its members' own; the same line's covariance from them
+        sigma = np.asarray([np.sqrt(np.sum(own[used][theta[used] == t] ** 2)) / n
+                            for t, n in zip(levels, counts)])
+        spread = design.T @ (((counts * sigma) ** 2)[:, None] * design)
+        propagated = cov @ spread @ cov
+        if grad @ propagated @ grad > grad @ fitted @ grad:
+            source, fitted, errs = "point errors", propagated, sigma
+            chi2 = float(np.sum((resid / sigma) ** 2)) / (levels.size - 2)
+    return ThresholdFit(theta_t=float(theta_t), theta_t_err=float(np.sqrt(grad @ fitted @ grad)),
+                        slope=float(slope), slope_err=float(np.sqrt(fitted[1, 1])), theta=levels,
                         M=means, M_err=errs, used=used, rejected=rejected,
-                        errors_from="seeds" if seeds else "residuals", chi2_reduced=float(chi2))
+                        errors_from=source, chi2_reduced=float(chi2))
+

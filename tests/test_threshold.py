@@ -70,3 +70,48 @@ def test_members_that_were_not_steady_are_rejected():
     fit = js.threshold(theta=theta, M=M, steady=[True] * 5 + [False])
     assert fit.rejected == {5: "not steady"}
     assert fit.theta_t == pytest.approx(0.05, abs=0.01)
+
+
+def test_one_seed_with_point_errors_is_not_trusted_below_them():
+    """Three points that fall on a line by chance: the residuals alone give Θ_t an error of
+    nearly 0; with each member's own error (M_err) it is what those errors propagate to through
+    the same (unweighted) line; where the scatter is larger, the scatter's error stays."""
+    theta = np.asarray([0.14, 0.2, 0.3])
+    M = SLOPE * (theta - THETA_T) + np.asarray([1e-5, -2e-5, 1e-5])
+    sigma = np.asarray([0.004, 0.002, 0.007])
+    bare = js.threshold(theta=theta, M=M)
+    fit = js.threshold(theta=theta, M=M, M_err=sigma)
+    assert bare.errors_from == "residuals" and bare.theta_t_err < 1e-4
+    assert fit.errors_from == "point errors" and fit.chi2_reduced < 1
+    assert fit.theta_t == bare.theta_t  # the line is the same
+    # the OLS line's covariance from the points' errors, by hand: Θ_t = −a/b, σ² = g C gᵀ
+    X = np.stack([np.ones(3), theta], axis=1)
+    A = np.linalg.inv(X.T @ X) @ X.T
+    C = A @ np.diag(sigma**2) @ A.T
+    g = np.asarray([-1 / SLOPE, -THETA_T / SLOPE])  # (−1/b, a/b²) with a = −b Θ_t
+    assert fit.theta_t == pytest.approx(THETA_T, abs=1e-4)
+    assert fit.theta_t_err == pytest.approx(np.sqrt(g @ C @ g), rel=1e-3)
+    assert fit.slope_err == pytest.approx(np.sqrt(C[1, 1]), rel=1e-3)
+    assert fit.M_err == pytest.approx(sigma)
+    # errors far below the scatter: the scatter's error, as without them
+    theta6, M6 = synthetic(np.random.default_rng(3), seeds=1)
+    scattered = js.threshold(theta=theta6, M=M6, M_err=np.full(theta6.size, NOISE / 100))
+    alone = js.threshold(theta=theta6, M=M6)
+    assert scattered.errors_from == "residuals"
+    assert scattered.theta_t_err == alone.theta_t_err and scattered.theta_t == alone.theta_t
+    # with seeds the seeds' scatter is used, whatever M_err says
+    theta4, M4 = synthetic(np.random.default_rng(4), seeds=2)
+    assert js.threshold(theta=theta4, M=M4, M_err=np.full(theta4.size, 1.0)).errors_from == "seeds"
+    with pytest.raises(ValueError, match="M_err has 2"):
+        js.threshold(theta=theta, M=M, M_err=[0.1, 0.1])
+
+
+def test_point_error_coverage_is_honest_for_one_seed():
+    """With one seed per Θ and each member's true error given, 2σ holds at least ≈ 95 %."""
+    rng = np.random.default_rng(5)
+    inside, draws = 0, 400
+    for _ in range(draws):
+        theta, M = synthetic(rng, seeds=1)
+        fit = js.threshold(theta=theta, M=M, M_err=np.full(theta.size, NOISE))
+        inside += abs(fit.theta_t - THETA_T) < 2 * fit.theta_t_err
+    assert 0.94 < inside / draws <= 1.0

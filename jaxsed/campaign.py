@@ -60,6 +60,7 @@ from .scene import LIGHT_FLUID, Numerics, Scene
 from .batch import batch_states, member
 from .steady import SteadyCriteria, batch_stderr, load_progress, run_to_steady, save_progress
 from .steady_batch import run_to_steady_batch
+from .step import time_step
 from .transport_threshold import threshold
 
 __all__ = ["Spec", "Point", "load_spec", "points", "run_point", "run_campaign", "collect",
@@ -187,6 +188,15 @@ def shard_points(spec: Spec, shard: tuple[int, int] = (0, 1)) -> list[Point]:
     if not (count >= 1 and 0 <= index < count):
         raise ValueError(f"shard = {shard!r}: allowed is (i, n) with 0 <= i < n")
     return [p for k, p in enumerate(points(spec)) if k % count == index]
+
+
+def point_load(point: Point) -> float:
+    """L/Δt of a point: its cost per time unit up to a constant (its grains ∝ L, its steps
+    ∝ 1/Δt, Δt of its stiffness and smallest grain, 1 − polydispersity): what times a point by
+    the finished ones of its condition on another domain or stiffness (`--status`)."""
+    scene = point.scene
+    return float(scene.length) / time_step(scene, point.numerics,
+                                           1.0 - float(scene.polydispersity))
 
 
 def select(chosen: list[Point], only: list[str] | None) -> list[Point]:
@@ -607,7 +617,9 @@ def status(spec: Spec, out, shard: tuple[int, int] = (0, 1),
     "state": "done" | "running" (another process holds its lock) | "started" (a checkpoint,
     nobody on it) | "to run", "t" (the checkpoint's time, or the run's end), "wall_s" (so far),
     "averaged" (time averaged so far), "longest" (the time a run may take at most: its spin-up
-    bound plus its average), and for a finished point "steady", "died_at"}."""
+    bound plus its average), "load" (its cost per time unit up to a constant: L/Δt, its grains
+    ∝ L and its steps ∝ 1/Δt at its stiffness and smallest grain, `point_load`), and for a
+    finished point "steady", "died_at"}."""
     import fcntl
 
     from .checkpoint import Manager
@@ -617,7 +629,7 @@ def status(spec: Spec, out, shard: tuple[int, int] = (0, 1),
     for point in select(shard_points(spec, shard), only):
         result_path, _, work = _paths(out, point)
         row = dict(key=point.key, state="to run", t=None, wall_s=0.0, averaged=0.0,
-                   longest=point.criteria.max_time + point.average)
+                   longest=point.criteria.max_time + point.average, load=point_load(point))
         if result_path.exists():
             r = json.loads(result_path.read_text())
             row.update(state="done", steady=r["steady"]["reached"], died_at=r["steady"]["died_at"],

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import re
 import math
 import platform
 import sys
@@ -672,32 +671,31 @@ def _campaign_status(campaign, spec, args) -> int:
     every = campaign.status(spec, args.out, shard=args.shard)  # the paces: all the shard's
     rows = every if args.only is None else campaign.status(spec, args.out, shard=args.shard,
                                                            only=args.only)
-
-    def group(key):  # a condition on one domain: "name/theta0.3-L1181-seed0" -> (name, "1181")
-        length = re.search(r"-L([^-/]+)-seed", key)
-        return key.split("/")[0], length and length.group(1)
-
-    walls: dict = {}  # (condition, L) -> its finished points' wall times
-    paces: dict = {}  # (condition, L) -> wall seconds per time unit of its started points
+    # per condition: seconds per unit of load × time (load = L/Δt, campaign.point_load) of its
+    # finished points, and their mean run time; else its started points' pace
+    finished: dict = {}
+    started: dict = {}
     for row in every:
-        condition = group(row["key"])
+        condition = row["key"].split("/")[0]
         if row["state"] == "done":
-            walls.setdefault(condition, []).append(row["wall_s"])
+            finished.setdefault(condition, []).append(row)
         elif row["t"]:
-            paces.setdefault(condition, []).append(row["wall_s"] / row["t"])
+            started.setdefault(condition, []).append(row["wall_s"] / (row["t"] * row["load"]))
     left, bound, paced, untimed = 0.0, 0.0, 0, 0
     for row in rows:
         where = "" if row["t"] is None else f" at t = {row['t']:.4g}"
         extra = ""
-        condition = group(row["key"])
+        condition = row["key"].split("/")[0]
         if row["state"] == "done":
             extra = " " + campaign.outcome(row["steady"], row["died_at"])
-        elif condition in walls:
-            typical = walls[condition]
-            left += max(0.0, sum(typical) / len(typical) - row["wall_s"])
-        elif condition in paces:  # none finished: its started ones' pace, to the longest run
-            pace = sum(paces[condition]) / len(paces[condition])
-            bound += max(0.0, pace * row["longest"] - row["wall_s"])
+        elif condition in finished:
+            done = finished[condition]
+            pace = sum(r["wall_s"] for r in done) / sum(r["t"] * r["load"] for r in done)
+            typical = sum(r["t"] for r in done) / len(done)
+            left += max(0.0, pace * typical * row["load"] - row["wall_s"])
+        elif condition in started:  # none finished: its started ones' pace, to the longest run
+            pace = sum(started[condition]) / len(started[condition])
+            bound += max(0.0, pace * row["longest"] * row["load"] - row["wall_s"])
             paced += 1
         else:
             untimed += 1
@@ -707,7 +705,7 @@ def _campaign_status(campaign, spec, args) -> int:
                                                               "to run")}
     jobs = campaign.default_jobs() if args.jobs is None else args.jobs
     estimate = (f"≈ {left / 3600 / jobs:.1f} h left at {jobs} at a time (each point as long as "
-                "its condition's finished ones on its domain)")
+                "its condition's finished ones, scaled by its grains and steps per time unit)")
     if paced:
         estimate += (f", and ≤ {bound / 3600 / jobs:.1f} h for {paced} point(s) of conditions "
                      "with none finished (at their started points' pace, each to its longest "

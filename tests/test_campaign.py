@@ -323,12 +323,13 @@ def test_status_times_a_condition_none_finished_by_its_started_points_pace(
     spec_file.write_text(json.dumps(SPEC))
     hour = 3600.0
     rows = [dict(key="a/p1", state="done", t=400.0, wall_s=2 * hour, averaged=200.0,
-                 longest=500.0, steady=True, died_at=None),
-            dict(key="a/p2", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0),
+                 longest=500.0, load=1.0, steady=True,
+                 died_at=None),
+            dict(key="a/p2", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0, load=1.0),
             dict(key="b/p1", state="started", t=100.0, wall_s=1 * hour, averaged=0.0,
-                 longest=500.0),  # 36 s per unit: 5 h at most, 4 h of it left
-            dict(key="b/p2", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0),
-            dict(key="c/p1", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0)]
+                 longest=500.0, load=1.0),  # 36 s per unit: 5 h at most, 4 h of it left
+            dict(key="b/p2", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0, load=1.0),
+            dict(key="c/p1", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0, load=1.0)]
     monkeypatch.setattr(campaign, "status", lambda *args, **kwargs: rows)
     assert main(["campaign", str(spec_file), "--out", str(tmp_path), "--status",
                  "--jobs", "1"]) == 0
@@ -367,24 +368,30 @@ def test_only_picks_points_by_key_pattern_in_the_patterns_order(tmp_path, capsys
     assert "'nothing*' matches no point" in capsys.readouterr().err
 
 
-def test_status_times_a_point_by_its_own_domain_length(tmp_path, monkeypatch, capsys):
-    """A condition run on two domains (viscous saltation on 800 d and 1 181 d) times its
-    points on each by that domain's own, not by the other's."""
+def test_status_scales_a_point_by_its_grains_and_steps(tmp_path, monkeypatch, capsys):
+    """A point on a longer domain or at a higher stiffness than its condition's finished ones
+    is timed by its load L/Δt (viscous saltation: 800 d, then 1 181 d at 5 to 70 × the
+    stiffness): a point of twice the length and twice the steps per time unit, 4 ×."""
+    spec = campaign.load_spec(SPEC)
+    base = campaign.points(spec)[0]
+    longer = dataclasses.replace(base, scene=base.scene.replace(length=2 * base.scene.length),
+                                 numerics=base.numerics.replace(stiffness=4 * base.numerics.stiffness))
+    assert campaign.point_load(longer) == pytest.approx(4 * campaign.point_load(base), rel=1e-6)
+    assert campaign.status(spec, tmp_path)[0]["load"] == campaign.point_load(base)
     spec_file = tmp_path / "spec.json"
     spec_file.write_text(json.dumps(SPEC))
     hour = 3600.0
     rows = [dict(key="v/theta0.2-L800-seed0", state="done", t=400.0, wall_s=0.5 * hour,
-                 averaged=200.0, longest=500.0, steady=True, died_at=None),
+                 averaged=200.0, longest=500.0, load=100.0, steady=True, died_at=None),
             dict(key="v/theta0.2-L800-seed1", state="to run", t=None, wall_s=0.0,
-                 averaged=0.0, longest=500.0),  # 0.5 h
-            dict(key="v/theta0.3-L1181-seed0", state="started", t=100.0, wall_s=1 * hour,
-                 averaged=0.0, longest=500.0)]  # 36 s per unit: 4 h left at most
+                 averaged=0.0, longest=500.0, load=100.0),  # 0.5 h
+            dict(key="v/theta0.45-L1181-seed0", state="started", t=100.0, wall_s=0.5 * hour,
+                 averaged=0.0, longest=500.0, load=400.0)]  # 2 h, 1.5 h of it left
     monkeypatch.setattr(campaign, "status", lambda *args, **kwargs: rows)
     assert main(["campaign", str(spec_file), "--out", str(tmp_path), "--status",
                  "--jobs", "1"]) == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
-    assert "≈ 0.5 h left at 1 at a time" in last, last
-    assert "≤ 4.0 h for 1 point(s)" in last, last
+    assert "≈ 2.0 h left at 1 at a time" in last, last
 
 _ORPHAN = """
 import os, sys, time, concurrent.futures, multiprocessing

@@ -366,6 +366,14 @@ def test_only_picks_points_by_key_pattern_in_the_patterns_order(tmp_path, capsys
     assert main(["campaign", str(spec_file), "--out", str(tmp_path), "--status",
                  "--only", "nothing*"]) == 2
     assert "'nothing*' matches no point" in capsys.readouterr().err
+    # a run over the chosen points only: here one, already finished, so nothing runs
+    done = campaign._paths(tmp_path, every[1])[0]
+    done.parent.mkdir(parents=True)
+    done.write_text(json.dumps({"key": keys[1]}))
+    lines = []
+    assert campaign.run_campaign(spec, tmp_path, only=["*theta0.3-L10-seed1"],
+                                 say=lines.append) == [{"key": keys[1]}]
+    assert lines[0].endswith("1 points in shard 0/1, 1 done, 0 to run (1 at a time)"), lines
 
 
 def test_status_scales_a_point_by_its_grains_and_steps(tmp_path, monkeypatch, capsys):

@@ -613,13 +613,13 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
 
 def status(spec: Spec, out, shard: tuple[int, int] = (0, 1),
            only: list[str] | None = None) -> list[dict]:
-    """Where every point of `spec` in `shard` (and `only`'s, as in `run_campaign`) stands, without running anything: {"key",
-    "state": "done" | "running" (another process holds its lock) | "started" (a checkpoint,
-    nobody on it) | "to run", "t" (the checkpoint's time, or the run's end), "wall_s" (so far),
-    "averaged" (time averaged so far), "longest" (the time a run may take at most: its spin-up
-    bound plus its average), "load" (its cost per time unit up to a constant: L/Δt, its grains
-    ∝ L and its steps ∝ 1/Δt at its stiffness and smallest grain, `point_load`), and for a
-    finished point "steady", "died_at"}."""
+    """Where every point of `spec` in `shard` (of those, `only`'s, as in `run_campaign`)
+    stands, without running anything: {"key", "state": "done" | "running" (another process
+    holds its lock) | "started" (a checkpoint, nobody on it) | "to run", "t" (the checkpoint's
+    time, or the run's end), "wall_s" (so far), "averaged" (time averaged so far), "longest"
+    (the time a run may take at most: its spin-up bound plus its average), "load" (its cost
+    per time unit up to a constant: L/Δt, its grains ∝ L and its steps ∝ 1/Δt at its stiffness
+    and smallest grain, `point_load`), and for a finished point "steady", "died_at"}."""
     import fcntl
 
     from .checkpoint import Manager

@@ -6,8 +6,8 @@ M(Θ) meets M = 0 at Θ_t and its slope is ≈ 1/μ_b. With several seeds per Θ
 weighted least-squares fit with the seeds' standard error of the mean as the error of each
 point, and the uncertainties follow from the fit's covariance (Θ_t by first-order propagation);
 with one seed per Θ the errors come from the scatter about the line (≥ 3 distinct Θ needed),
-and where each member's own standard error is given (`M_err`: a campaign's batch-means error)
-Θ_t's error is never below what those errors propagate to through the same line (its
+and where each member's own standard error is given (`M_err`: a campaign point's jackknife
+error) Θ_t's error is never below what those errors propagate to through the same line (its
 covariance (XᵀX)⁻¹ Xᵀ diag(σ²) X (XᵀX)⁻¹): three points that happen to fall on a line leave
 one degree of freedom, and a residual scatter of nearly 0 made Θ_t's error nearly 0 (viscous
 saltation, 2026-12-21: 0.0003 from Θ = 0.14, 0.2, 0.3, where each M is ± 0.002–0.007). The
@@ -79,7 +79,7 @@ def threshold(res=None, *, theta=None, M=None, alive=None, status=None, steady=N
               M_err=None, theta_max: float = 0.5) -> ThresholdFit:
     """Θ_t by linear extrapolation of M(Θ) to M = 0, from a `SweepResult` or from arrays.
 
-    `M_err`: each member's own standard error of M (e.g. from its batch means), used where the
+    `M_err`: each member's own standard error of M (e.g. its batches' jackknife), used where the
     members give no seed scatter (one seed per Θ; module docstring); ignored with seeds.
 
     Members that failed (status ≠ 0), whose transport died (alive False), that were not steady

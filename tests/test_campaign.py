@@ -325,11 +325,14 @@ def test_status_times_a_condition_none_finished_by_its_started_points_pace(
     rows = [dict(key="a/p1", state="done", t=400.0, wall_s=2 * hour, averaged=200.0,
                  longest=500.0, load=1.0, steady=True,
                  died_at=None),
-            dict(key="a/p2", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0, load=1.0),
+            dict(key="a/p2", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0,
+                 load=1.0),
             dict(key="b/p1", state="started", t=100.0, wall_s=1 * hour, averaged=0.0,
                  longest=500.0, load=1.0),  # 36 s per unit: 5 h at most, 4 h of it left
-            dict(key="b/p2", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0, load=1.0),
-            dict(key="c/p1", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0, load=1.0)]
+            dict(key="b/p2", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0,
+                 load=1.0),
+            dict(key="c/p1", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0,
+                 load=1.0)]
     monkeypatch.setattr(campaign, "status", lambda *args, **kwargs: rows)
     assert main(["campaign", str(spec_file), "--out", str(tmp_path), "--status",
                  "--jobs", "1"]) == 0
@@ -382,8 +385,9 @@ def test_status_scales_a_point_by_its_grains_and_steps(tmp_path, monkeypatch, ca
     stiffness): a point of twice the length and twice the steps per time unit, 4 ×."""
     spec = campaign.load_spec(SPEC)
     base = campaign.points(spec)[0]
-    longer = dataclasses.replace(base, scene=base.scene.replace(length=2 * base.scene.length),
-                                 numerics=base.numerics.replace(stiffness=4 * base.numerics.stiffness))
+    longer = dataclasses.replace(
+        base, scene=base.scene.replace(length=2 * base.scene.length),
+        numerics=base.numerics.replace(stiffness=4 * base.numerics.stiffness))
     assert campaign.point_load(longer) == pytest.approx(4 * campaign.point_load(base), rel=1e-6)
     assert campaign.status(spec, tmp_path)[0]["load"] == campaign.point_load(base)
     spec_file = tmp_path / "spec.json"

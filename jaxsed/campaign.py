@@ -634,7 +634,7 @@ def status(spec: Spec, out, shard: tuple[int, int] = (0, 1),
             r = json.loads(result_path.read_text())
             row.update(state="done", steady=r["steady"]["reached"], died_at=r["steady"]["died_at"],
                        wall_s=r["run_info"]["wall_s"], averaged=r["averaged_time"],
-                       t=(r["averaged_from"] or 0.0) + r["averaged_time"])
+                       t=_run_end(r))
             rows.append(row)
             continue
         lock = work.with_name(work.name + ".lock")
@@ -659,6 +659,15 @@ def status(spec: Spec, out, shard: tuple[int, int] = (0, 1),
                 manager.close()
         rows.append(row)
     return rows
+
+
+def _run_end(result: dict) -> float:
+    """The time a finished point's run ended: its average's start (or, where nothing was
+    averaged, the end of its spin-up) plus the time averaged."""
+    start = result["averaged_from"]
+    if start is None:
+        start = result["steady"].get("spinup_time") or 0.0
+    return float(start) + result["averaged_time"]
 
 
 class CampaignError(RuntimeError):

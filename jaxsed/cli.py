@@ -677,9 +677,9 @@ def _campaign_status(campaign, spec, args) -> int:
     started: dict = {}
     for row in every:
         condition = row["key"].split("/")[0]
-        if row["state"] == "done":
+        if row["state"] == "done" and row["t"]:
             finished.setdefault(condition, []).append(row)
-        elif row["t"]:
+        elif row["state"] != "done" and row["t"]:
             started.setdefault(condition, []).append(row["wall_s"] / (row["t"] * row["load"]))
     left, bound, paced, untimed = 0.0, 0.0, 0, 0
     for row in rows:

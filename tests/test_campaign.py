@@ -79,6 +79,9 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
     assert [r["state"] for r in where] == ["done", "started"]
     assert where[1]["t"] == pytest.approx(2.0, abs=0.01) and where[1]["averaged"] == 0.0
     assert [r["longest"] for r in where] == [5.0, 5.0]  # max_spinup 3 + average 2
+    first_result = json.loads(done.read_text())  # its run's end: spin-up, then what it averaged
+    assert where[0]["t"] == pytest.approx(first_result["steady"]["spinup_time"]
+                                          + first_result["averaged_time"]) and where[0]["t"] > 0
     assert main(["campaign", str(spec_file), "--out", str(tmp_path / "killed"), "--status"]) == 0
     monkeypatch.setattr(campaign, "save_progress", real_save)
     lines = []

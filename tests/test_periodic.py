@@ -1,5 +1,7 @@
 """The periodic direction has no preferred place: a coupled bed moved along x runs the same run."""
 
+import functools
+
 import equinox as eqx
 import numpy as np
 import pytest
@@ -24,6 +26,14 @@ def _moved(scene, numerics, state, shift):
     return with_accelerations(scene, numerics, moved)
 
 
+@functools.cache
+def _kicked_bed(scene):
+    """The bed both kernels start from, built once with the default kernel (the XLA one builds
+    the same bed 4× slower on a CPU; `_moved` rebuilds the contacts with the run's kernel)."""
+    numerics = js.Numerics(dtype="float64")
+    return kick(js.init(scene, numerics, seed=0), fraction=0.3, speed=2.0, seed=1)
+
+
 @pytest.mark.parametrize("kernel", ["xla", "native"])
 def test_a_bed_moved_along_the_periodic_direction_runs_the_same_run(kernel):
     """Turbulent bedload (Θ = 0.3, 30 % of the surface kicked) on 20 d, float64, run for 2 time
@@ -37,7 +47,7 @@ def test_a_bed_moved_along_the_periodic_direction_runs_the_same_run(kernel):
     if kernel == "native" and native.unavailable_reason() is not None:
         pytest.skip(native.unavailable_reason())
     numerics = js.Numerics(dtype="float64", kernel=kernel)
-    state = kick(js.init(scene, numerics, seed=0), fraction=0.3, speed=2.0, seed=1)
+    state = _kicked_bed(scene)
     shift = 7.3
     here = js.simulate(scene, _moved(scene, numerics, state, 0.0), 2.0, numerics, average=0,
                        progress=False).state.particles

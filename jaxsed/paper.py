@@ -6,8 +6,9 @@ PD18-PRF Secs. III–IV beside the campaign's values and whether they agree, and
 `draw_figures`: the paper's Figs. 2, 3, 4, 5(a) and 8 and M against Θ − Θ_t, ours. Only steady
 points whose transport lived enter. A claim agrees (✓) when every value it concerns lies within
 two standard errors of the stated range, disagrees (✗) otherwise, and is "–" where the campaign
-has no point it concerns yet (e.g. no Θ_t fitted). The ranges are the paper's words made
-numbers; each is stated in the claim's text, with the figure it comes from.
+has no point it concerns yet (e.g. no Θ_t fitted); a domain check (one stage of a condition on
+another L) is judged with its ladder's Θ_t (`threshold_source`). The ranges are the paper's
+words made numbers; each is stated in the claim's text, with the figure it comes from.
 
     python docs/reproduction/figures.py docs/reproduction/paper
 """
@@ -23,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["Verdict", "load", "verdicts", "verdict_table", "point_table", "draw_figures",
-           "impact_number", "property3_ratio", "measured_threshold"]
+           "impact_number", "property3_ratio", "measured_threshold", "threshold_source"]
 
 REFERENCE = {(2.65, 0.1): "viscous bedload", (2.65, 20.0): "turbulent bedload",
              (2000.0, 5.0): "turbulent saltation"}
@@ -149,9 +150,35 @@ def _high_stage(cond):
 
 
 def verdicts(results: dict) -> list[Verdict]:
-    """Every claim against every condition it concerns (module docstring)."""
-    out = [v for cond in results["conditions"] for v in _condition_verdicts(cond)]
+    """Every claim against every condition it concerns (module docstring). A condition without
+    a Θ_t fit of its own and one stage takes that of the condition with the same s, Ga and e
+    that has one (`threshold_source`: a domain check, one stage on another L, takes its
+    ladder's), and is given none of the claims on a ladder (Θ_t, μ_b's Θ-independence, M's
+    slope; nor the claims its point does not reach): they are its ladder's."""
+    out = []
+    for cond in results["conditions"]:
+        source = threshold_source(results, cond)
+        if source is not None:
+            cond = dict(cond, theta_t=source["theta_t"], theta_t_err=source["theta_t_err"],
+                        condition=f"{cond['condition']} (Θ_t of {source['condition']})")
+        out += _condition_verdicts(cond, ladder=source is None)
     return out + _restitution_claims(results) + _domain_claims(results)
+
+
+def _stages(cond: dict) -> int:
+    return len({p["theta"] for p in cond["points"]})
+
+
+def threshold_source(results: dict, cond: dict) -> dict | None:
+    """The condition whose Θ_t a one-stage `cond` without a fit of its own borrows: of the
+    conditions with its s, Ga and e that have a fit, the one with the most points (None where
+    there is none, or `cond` has its own fit or several stages)."""
+    if cond.get("theta_t") is not None or _stages(cond) > 1:
+        return None
+    scene = (cond["s"], cond["Ga"], cond["e"])
+    fitted = [c for c in results["conditions"] if c is not cond and c.get("theta_t") is not None
+              and (c["s"], c["Ga"], c["e"]) == scene]
+    return max(fitted, key=lambda c: len(c["points"]), default=None)
 
 
 DOMAIN_FIELDS = ("M", "Q", "mu_b", "Q_r_over_Q", "tau_f_r")
@@ -198,23 +225,18 @@ def _error(f):
     return lambda p: _err(p, f)
 
 
-def _condition_verdicts(cond: dict) -> list[Verdict]:
-    out = [_threshold_claim(cond)]
+def _condition_verdicts(cond: dict, ladder: bool = True) -> list[Verdict]:
+    """The claims on one condition; `ladder` False (a domain check): only those its points
+    check one by one and reach."""
+    out = [_threshold_claim(cond)] if ladder else []
     im, name, usable = impact_number(cond), cond["condition"], _usable(cond)
     out.append(_range_claim("Q_r/Q between 0.8 and 1.0 (Property 1; Figs. 3a, 4a)", cond,
                             usable, _field("Q_r_over_Q"), _error("Q_r_over_Q"), 0.8, 1.0))
     out.append(_range_claim("μ_b between 0.5 and 0.9 (Property 2; Fig. 3b)", cond, usable,
                             _field("mu_b"), _error("mu_b"), 0.5, 0.9))
     high = _high_stage(cond)
-    if len(high) >= 2:
-        mean = float(np.mean([p["mu_b"] for p in high]))
-        out.append(_range_claim("μ_b nearly independent of Θ: within ±0.1 of its mean over "
-                                "Θ ≥ 2 Θ_t (Fig. 3b's bars)", cond, high, _field("mu_b"),
-                                _error("mu_b"), mean - 0.1, mean + 0.1))
-    else:
-        out.append(Verdict("μ_b nearly independent of Θ: within ±0.1 of its mean over "
-                           "Θ ≥ 2 Θ_t (Fig. 3b's bars)", name, "< 2 points at Θ ≥ 2 Θ_t",
-                           None))
+    if ladder:
+        out.append(_independence_claim(cond, high))
     t, te = cond.get("theta_t"), cond.get("theta_t_err") or 0.0
     if im >= 10:
         claim = "−(τ − τ_t)/P_zx(z_r) ≈ 1 (0.8–1.2) at Θ ≥ 2 Θ_t for √s Ga ≳ 10 (Fig. 3c)"
@@ -270,18 +292,30 @@ def _condition_verdicts(cond: dict) -> list[Verdict]:
         out.append(_range_claim("P^t_zz/P_zz(z_r) ≪ 1 (≤ 0.3) in bedload (Fig. 8c)", cond,
                                 high or usable, _field("Pt_over_P_r"), _error("Pt_over_P_r"),
                                 0.0, 0.3))
+    if not ladder:  # what its point does not reach, its ladder's points do
+        return [v for v in out if v.holds is not None]
+    return out + [_slope_claim(cond, usable)]
+
+
+def _independence_claim(cond: dict, high: list[dict]) -> Verdict:
+    claim = ("μ_b nearly independent of Θ: within ±0.1 of its mean over Θ ≥ 2 Θ_t "
+             "(Fig. 3b's bars)")
+    if len(high) < 2:
+        return Verdict(claim, cond["condition"], "< 2 points at Θ ≥ 2 Θ_t", None)
+    mean = float(np.mean([p["mu_b"] for p in high]))
+    return _range_claim(claim, cond, high, _field("mu_b"), _error("mu_b"), mean - 0.1, mean + 0.1)
+
+
+def _slope_claim(cond: dict, usable: list[dict]) -> Verdict:
+    claim = "M = (Θ − Θ_t)/μ_b: the fit's slope × μ_b ≈ 1 (0.8–1.2)"
     fit = cond.get("threshold") or {}
-    if "slope" in fit and usable:
-        fitted = [p for p in usable if p["theta"] <= 0.5]
-        mu = float(np.mean([p["mu_b"] for p in fitted or usable]))
-        ratio, err = fit["slope"] * mu, fit["slope_err"] * mu
-        out.append(Verdict("M = (Θ − Θ_t)/μ_b: the fit's slope × μ_b ≈ 1 (0.8–1.2)", name,
-                           f"{ratio:.3g} ± {err:.2g} (slope {fit['slope']:.3g}, "
-                           f"μ_b {mu:.3g})", _within([ratio], [err], 0.8, 1.2)))
-    else:
-        out.append(Verdict("M = (Θ − Θ_t)/μ_b: the fit's slope × μ_b ≈ 1 (0.8–1.2)", name,
-                           "no Θ_t fit", None))
-    return out
+    if "slope" not in fit or not usable:
+        return Verdict(claim, cond["condition"], "no Θ_t fit", None)
+    fitted = [p for p in usable if p["theta"] <= 0.5]
+    mu = float(np.mean([p["mu_b"] for p in fitted or usable]))
+    ratio, err = fit["slope"] * mu, fit["slope_err"] * mu
+    return Verdict(claim, cond["condition"], f"{ratio:.3g} ± {err:.2g} (slope {fit['slope']:.3g}, "
+                   f"μ_b {mu:.3g})", _within([ratio], [err], 0.8, 1.2))
 
 
 def _restitution_claims(results: dict) -> list[Verdict]:
@@ -347,8 +381,11 @@ def verdict_table(results: dict) -> str:
     lines = ["| condition | √s Ga | Θ_t (M → 0) | measured cessation threshold (MODEL.md 8.4) "
              "| steady points |", "|---|---|---|---|---|"]
     for cond in results["conditions"]:
-        t = cond.get("theta_t")
-        theta_t = "no fit" if t is None else f"{t:.3g} ± {cond['theta_t_err']:.2g}"
+        source = threshold_source(results, cond) or cond
+        t = source.get("theta_t")
+        theta_t = "no fit" if t is None else f"{t:.3g} ± {source['theta_t_err']:.2g}"
+        if source is not cond:
+            theta_t += f" (of {source['condition']})"
         measured = measured_threshold(cond["s"], cond["Ga"])
         known = "none" if measured is None else f"{measured[0]:g}–{measured[1]:g} ({measured[2]})"
         lines.append(f"| {cond['condition']} | {impact_number(cond):.3g} | {theta_t} | {known} | "

@@ -151,3 +151,27 @@ def test_domain_length_figure_draws_the_same_point_on_three_lengths(tmp_path):
     (tmp_path / "results.json").write_text(json.dumps(dict(conditions=conditions[:1])))
     one_length = {p.name for p in paper.draw_figures(tmp_path, tmp_path / "one")}
     assert "domain_length.png" not in one_length and "fig3_interface.png" in one_length
+
+
+def test_a_one_stage_domain_check_takes_its_ladders_threshold_and_no_ladder_claims():
+    """A condition with one Θ and no fit (a domain check on another L) is judged with the Θ_t
+    of the condition with its s, Ga and e that has one; the claims only a ladder checks (Θ_t
+    against the measured one, μ_b's Θ-independence, M's slope) and those its point does not
+    reach (τ_f(z_r) ≈ τ_t at Θ ≤ 2 Θ_t) are not repeated for it. A ladder without a fit of its
+    own borrows nothing."""
+    ladder = _results([_point(0.1), _point(0.2), _point(0.3)])["conditions"][0]
+    check = dict(_results([dict(_point(0.2, tau_f_r=0.1), length=1181.0)],
+                          name="bedload-L1181")["conditions"][0], theta_t=None,
+                 theta_t_err=None, threshold={"error": "one stage"})
+    results = dict(conditions=[ladder, check])
+    assert paper.threshold_source(results, check) is ladder
+    theirs = [v for v in paper.verdicts(results) if v.condition.startswith("bedload-L1181")]
+    assert {v.condition for v in theirs} == {"bedload-L1181 (Θ_t of bedload)"}
+    claims = [v.claim for v in theirs]
+    assert not any(c.startswith(("Θ_t agrees", "μ_b nearly", "M = ")) for c in claims)
+    (p3,) = [v for v in theirs if v.claim.startswith("−(τ − τ_t)/P_zx(z_r) ≈ 1")]
+    assert p3.value.startswith("1.5 ±") and p3.holds is False  # (0.2 − 0.05)/(0.2 − 0.1)
+    assert len(theirs) == 7 and all(v.holds is not None for v in theirs)
+    assert "| bedload-L1181 | 32.6 | 0.05 ± 0.002 (of bedload) |" in paper.verdict_table(results)
+    unfitted = dict(ladder, condition="other", theta_t=None, theta_t_err=None)
+    assert paper.threshold_source(dict(conditions=[ladder, unfitted]), unfitted) is None

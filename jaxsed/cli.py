@@ -669,8 +669,12 @@ def _sweep(args) -> int:
 
 def _campaign_status(campaign, spec, args) -> int:
     every = campaign.status(spec, args.out, shard=args.shard)  # the paces: all the shard's
-    rows = every if args.only is None else campaign.status(spec, args.out, shard=args.shard,
-                                                           only=args.only)
+    if args.only is None:
+        rows = every
+    else:  # the chosen points' rows, in `--only`'s order (the checkpoints are read once)
+        by_key = {row["key"]: row for row in every}
+        rows = [by_key[p.key] for p in campaign.select(campaign.shard_points(spec, args.shard),
+                                                       args.only)]
     # per condition: seconds per unit of load × time (load = L/Δt, campaign.point_load) of its
     # finished points, and their mean run time; else its started points' pace
     finished: dict = {}

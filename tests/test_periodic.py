@@ -38,7 +38,9 @@ def _kicked_bed(scene):
 def test_a_bed_moved_along_the_periodic_direction_runs_the_same_run(kernel):
     """Turbulent bedload (Θ = 0.3, 30 % of the surface kicked) on 20 d, float64, run for 2 time
     units from its place and from 7.3 d further along: the grains end within 1e-8 d and 1e-7
-    √(g̃ d) of each other (measured 2.6e-10 d, 7.0e-9 √(g̃ d)). With the minimum image dropped
+    √(g̃ d) of each other (measured 2026-12-21 at 2f110dd, positions and vx, vz, ω: 1.7e-10 d
+    and 1.7e-8 with the XLA kernel, 2.6e-10 d and 4.1e-8 with the native one). With the minimum
+    image dropped
     from the branch vector (2026-12-21, by hand) the XLA case fails it and the native kernel's
     bed does not even settle. The test rules out a seam artefact as the cause of the
     domain-length difference of docs/reproduction/README.md (paper, "The domain"). Both

@@ -54,6 +54,7 @@ import numpy as np
 from .bed import default_kick_speed, init, kick
 from .checkpoint import field_values
 from .diagnostics import BagnoldInterface, bed_top
+from .parking import park, parked_meta, parked_path, unpark
 from .presets import get as preset_scene
 from .presets import numerics_for
 from .scene import LIGHT_FLUID, Numerics, Scene
@@ -64,7 +65,8 @@ from .step import time_step
 from .transport_threshold import threshold
 
 __all__ = ["Spec", "Point", "load_spec", "points", "run_point", "run_campaign", "collect",
-           "commit_point", "outcome", "status", "CampaignError", "PointBusy", "RUN_KEYS"]
+           "commit_point", "park_started", "outcome", "status", "CampaignError", "PointBusy",
+           "RUN_KEYS"]
 
 log = logging.getLogger("jaxsed")
 
@@ -242,18 +244,29 @@ def outcome(steady: bool, died_at: float | None) -> str:
 
 
 def commit_point(out, result: dict, say=print) -> bool:
-    """Commit a finished point's files (``DIR/points/<key>.json`` and ``.npz``) in the git
-    repository that holds `out`, those files only (whatever else is staged stays staged), so
-    that a campaign of days lands point by point; returns whether it did. Concurrent commits of
-    the same repository (another shard, the user) are waited out for up to a minute; a folder
-    outside a repository, or a failing git, is said and skipped — the files stay."""
+    """Commit a finished point's files (``DIR/points/<key>.json`` and ``.npz``, and the removal
+    of its parked checkpoint) in the git repository that holds `out`, those files only
+    (whatever else is staged stays staged), so that a campaign of days lands point by point;
+    returns whether it did."""
     stem = Path(out) / "points" / result["key"]
-    files = [str(f) for f in (stem.parent / (stem.name + ".json"),
-                              stem.parent / (stem.name + ".npz")) if f.exists()]
+    files = [f for f in (stem.parent / (stem.name + ".json"), stem.parent / (stem.name + ".npz"))
+             if f.exists()]
+    parked = parked_path(out, result["key"])
+    if parked.exists() or _git(out, "ls-files", "--error-unmatch", "--", str(parked)) is None:
+        files.append(parked)  # its removal, when it was committed
     steady = result["steady"]
     message = (f"campaign: {result['key']} ({outcome(steady['reached'], steady['died_at'])}, "
                f"{result['run_info']['wall_s']:.0f} s)")
-    failure = "no point files"
+    return commit_files(out, files if any(f.exists() for f in files) else [], message, say)
+
+
+def commit_files(out, files: list, message: str, say=print) -> bool:
+    """Commit `files` (present or removed) in the git repository that holds `out`, those files
+    only; returns whether it did. Concurrent commits of the same repository (another shard,
+    the user) are waited out for up to a minute; a folder outside a repository, or a failing
+    git, is said and skipped — the files stay."""
+    files = [str(f) for f in files]
+    failure = "no files"
     for _ in range(60 if files else 0):
         try:
             failure = (_git(out, "add", "--", *files)
@@ -266,8 +279,49 @@ def commit_point(out, result: dict, say=print) -> bool:
         if "index.lock" not in failure:  # not another commit under way: waiting won't help
             break
         time.sleep(1.0)
-    say(f"campaign: {result['key']} not committed: {failure}")
+    say(f"campaign: {message.split(':', 1)[-1].strip()} not committed: {failure}")
     return False
+
+
+def park_point(point: Point, out, commit: bool = False, say=print) -> dict | None:
+    """Pack a started point's newest checkpoint into ``DIR/parked/<key>.tar.xz``
+    (`jaxsed.parking`; committed with `commit`): the point then resumes there on another
+    machine, from a fresh clone. Returns {"key", "t", "bytes", "committed"}, None when the
+    point has no checkpoint."""
+    from .checkpoint import Manager
+
+    _, _, work = _paths(Path(out), point)
+    target = parked_path(out, point.key)
+    step = park(work, target)
+    if step is None:
+        return None
+    manager = Manager(work)
+    try:
+        t = float(manager.meta(int(step.name))["t"])
+    except FileNotFoundError:  # the run dropped it since: the archive is whole all the same
+        t = float("nan")
+    finally:
+        manager.close()
+    row = dict(key=point.key, t=t, bytes=target.stat().st_size, committed=False)
+    say(f"{point.key}: parked at t = {t:.4g} ({row['bytes'] / 1e6:.1f} MB, {target})")
+    if commit:
+        row["committed"] = commit_files(out, [target], f"campaign: park {point.key} at "
+                                        f"t = {t:.4g}", say)
+    return row
+
+
+def park_started(spec: Spec, out, shard: tuple[int, int] = (0, 1),
+                 only: list[str] | None = None, commit: bool = False, say=print) -> list[dict]:
+    """`park_point` every unfinished point of `spec` in `shard` (of those, `only`'s) that has
+    a checkpoint — running or not: a checkpoint folder is whole once it has its name — so that
+    the campaign resumes on another machine. Returns park_point's rows."""
+    rows = []
+    for point in select(shard_points(spec, shard), only):
+        if not _paths(Path(out), point)[0].exists():
+            row = park_point(point, out, commit, say)
+            if row is not None:
+                rows.append(row)
+    return rows
 
 
 def _git(folder, *args) -> str | None:
@@ -326,9 +380,11 @@ def _point_lock(work: Path):
         yield
 
 
-def run_point(point: Point, out, progress: bool | None = False, say=print) -> dict:
+def run_point(point: Point, out, progress: bool | None = False, say=print,
+              park_every: float | None = None, commit: bool = False) -> dict:
     """Run (or resume, or skip when finished) one point; returns its result dict. Raises
-    `PointBusy` when another process is running it."""
+    `PointBusy` when another process is running it. Every `park_every` seconds of its run
+    (None: never) its newest checkpoint is parked (`park_point`; committed with `commit`)."""
     out = Path(out)
     result_path, _, work = _paths(out, point)
     if result_path.exists():
@@ -336,24 +392,43 @@ def run_point(point: Point, out, progress: bool | None = False, say=print) -> di
     with _point_lock(work):
         if result_path.exists():  # finished by the process that held the lock
             return json.loads(result_path.read_text())
-        return _run_locked(point, out, progress, say)
+        return _run_locked(point, out, progress, say, park_every, commit)
 
 
-def _run_locked(point: Point, out: Path, progress, say) -> dict:
-    _, _, work = _paths(out, point)
-    state, resume = _start(point, work, say)
+def _run_locked(point: Point, out: Path, progress, say, park_every, commit) -> dict:
+    state, resume = _start(point, out, say)
     resumed_at = None if resume is None else float(resume.state.t)  # resume moves on as it runs
     run = run_to_steady(point.scene, state, point.numerics, average=point.average,
                         criteria=point.criteria, average_inertia=point.average_inertia,
                         progress=progress, on_window=_reporter(point, say),
-                        resume=resume,
-                        on_progress=lambda p: save_progress(work, p, point.scene, point.numerics))
+                        resume=resume, on_progress=_saver(point, out, park_every, commit, say))
     return _finish(point, out, run, resumed_at, say)
 
 
-def _start(point: Point, work: Path, say, fresh=True):
+def _saver(point: Point, out: Path, park_every: float | None, commit: bool, say):
+    """A running point's checkpoint writer (`on_progress`): `save_progress` after every window
+    and, once `park_every` seconds have passed since the run began or last parked (None:
+    never), `park_point`."""
+    _, _, work = _paths(out, point)
+    last = time.monotonic()
+
+    def save(progress):
+        nonlocal last
+        save_progress(work, progress, point.scene, point.numerics)
+        if park_every is not None and time.monotonic() - last >= park_every:
+            park_point(point, out, commit, say)
+            last = time.monotonic()
+
+    return save
+
+
+def _start(point: Point, out: Path, say, fresh=True):
     """(state, None) of a point not started (its bed built unless `fresh` is False: then
-    state is None), or (None, its SteadyProgress) from its last checkpoint."""
+    state is None), or (None, its SteadyProgress) from its last checkpoint (a parked one,
+    `jaxsed.parking`, when work/ holds none)."""
+    _, _, work = _paths(out, point)
+    if unpark(parked_path(out, point.key), work):
+        say(f"{point.key}: unparked {parked_path(out, point.key)}")
     resume = load_progress(work, point.scene, point.numerics)
     state = None
     if resume is None and fresh:
@@ -419,6 +494,7 @@ def _finish(point: Point, out: Path, run, resumed_at, say, batch_members: int = 
         _write_atomic(profile_path, write_profiles)
     _write_atomic(result_path, lambda p: p.write_text(_json(result)))
     shutil.rmtree(work, ignore_errors=True)
+    parked_path(out, point.key).unlink(missing_ok=True)
     say(f"{point.key}: {'STEADY' if run.steady else 'NOT STEADY'}: {run.reason} "
         f"({share:.0f} s)")
     return result
@@ -432,7 +508,8 @@ def _batch_key(point: Point):
 
 
 def run_points_batched(todo: list[Point], out, say=print, vectorize: bool | None = None,
-                       devices=None, on_result=None) -> list[dict]:
+                       devices=None, on_result=None, park_every: float | None = None,
+                       commit: bool = False) -> list[dict]:
     """Run the unfinished points of `todo` as `js.run_to_steady_batch`es, one per group of
     points that differ in Θ and the seed only (a condition on one domain): the points not
     started get their beds together (`batch_states`: one fluid grid, one program), started ones
@@ -440,7 +517,8 @@ def run_points_batched(todo: list[Point], out, say=print, vectorize: bool | None
     each window and writes its result file as it finishes, as `run_point` does; results are
     those of run_point's files (a point another process holds is skipped: {"key", "busy"}; a
     member that went unstable: {"key", "error"}), each also given to `on_result` as it lands
-    (its file written the moment the member is done)."""
+    (its file written the moment the member is done). `park_every`, `commit`: as in
+    `run_point`, for each member."""
     out = Path(out)
     groups: dict = {}
     for point in todo:
@@ -464,7 +542,7 @@ def run_points_batched(todo: list[Point], out, say=print, vectorize: bool | None
                         on_result(results[-1])
                     continue
                 members.append(point)
-                resumes.append(_start(point, work, say, fresh=False)[1])
+                resumes.append(_start(point, out, say, fresh=False)[1])
             resumed_at = [None if r is None else float(r.state.t) for r in resumes]
             if not members:
                 continue
@@ -480,7 +558,7 @@ def run_points_batched(todo: list[Point], out, say=print, vectorize: bool | None
                     say(f"{members[i].key}: started (a batch of {len(fresh)})")
             first = members[0]
             reporters = [_reporter(p, say) for p in members]
-            works = [(_paths(out, p)[2], p.scene, p.numerics) for p in members]
+            savers = [_saver(p, out, park_every, commit, say) for p in members]
 
             def finished(i, run, members=members, resumed_at=resumed_at):
                 point = members[i]
@@ -498,16 +576,16 @@ def run_points_batched(todo: list[Point], out, say=print, vectorize: bool | None
                 criteria=first.criteria, average_inertia=first.average_inertia,
                 resumes=resumes, vectorize=vectorize, devices=devices,
                 on_window=lambda i, *args, r=reporters: r[i](*args),
-                on_progress=lambda i, p, w=works: save_progress(w[i][0], p, *w[i][1:]),
+                on_progress=lambda i, p, w=savers: w[i](p),
                 on_done=finished)
     return results
 
 
-def _guarded(point: Point, out, say=print) -> dict:
+def _guarded(point: Point, out, say=print, park_every=None, commit=False) -> dict:
     """run_point, an exception returned as {"key", "error"}: one point that fails (a bug, a full
     disk) does not stop the others; its checkpoint stays for a rerun."""
     try:
-        return run_point(point, out, say=say)
+        return run_point(point, out, say=say, park_every=park_every, commit=commit)
     except PointBusy as busy:
         return {"key": point.key, "busy": str(busy)}
     except Exception as error:  # noqa: BLE001 — reported by run_campaign, never swallowed
@@ -517,7 +595,8 @@ def _guarded(point: Point, out, say=print) -> dict:
 
 def _run_one(args):
     """A worker process's entry (spawned: picklable arguments)."""
-    return _guarded(*args)
+    point, out, park_every, commit = args
+    return _guarded(point, out, print, park_every, commit)
 
 
 def _die_with_parent(parent: int) -> None:
@@ -546,7 +625,8 @@ def default_jobs() -> int:
 
 def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1,
                  say=print, batch: bool = False, vectorize: bool | None = None,
-                 on_point=None, only: list[str] | None = None) -> list[dict]:
+                 on_point=None, only: list[str] | None = None,
+                 park_every: float | None = None, commit_parked: bool = False) -> list[dict]:
     """Run every unfinished point of `spec` in shard (i, n) (points k with k mod n = i; with
     `only`, those of them whose keys match its patterns, in its order: `select`),
     `jobs` at a time (one process each; one per core gives the machine's most particle-steps
@@ -555,9 +635,13 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
     as in `js.run_to_steady_batch`); returns the shard's results. Progress: one line per
     point started, window and point finished, with the points left and an estimate of the time
     they need. `on_point(result)` is called in this process as each point's files land (e.g.
-    `commit_point`; the CLI's ``--commit``)."""
+    `commit_point`; the CLI's ``--commit``). Every `park_every` seconds of a point's run its
+    newest checkpoint is parked in ``DIR/parked/`` (`park_point`, committed with
+    `commit_parked`), for a campaign that outlives its machine (None: never)."""
     if jobs < 1:
         raise ValueError(f"jobs = {jobs!r}: allowed is an integer >= 1")
+    if park_every is not None and not park_every > 0:
+        raise ValueError(f"park_every = {park_every!r}: allowed is seconds > 0, or None")
     if batch and jobs > 1:
         raise ValueError(f"jobs = {jobs} with batch: a batch runs its points in one process "
                          "(its vmapped program fills the device): allowed is jobs = 1")
@@ -589,10 +673,11 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
             f"min more at this pace)")
 
     if batch:
-        run_points_batched(todo, out, say, vectorize, on_result=done)
+        run_points_batched(todo, out, say, vectorize, on_result=done, park_every=park_every,
+                           commit=commit_parked)
     elif jobs == 1:
         for point in todo:
-            done(_guarded(point, out, say))
+            done(_guarded(point, out, say, park_every, commit_parked))
     else:
         import concurrent.futures
         import multiprocessing
@@ -601,7 +686,8 @@ def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1
         with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context,
                                                     initializer=_die_with_parent,
                                                     initargs=(os.getpid(),)) as pool:
-            running = [pool.submit(_run_one, (p, out)) for p in todo]
+            running = [pool.submit(_run_one, (p, out, park_every, commit_parked))
+                       for p in todo]
             for finished_point in concurrent.futures.as_completed(running):
                 done(finished_point.result())  # as each lands, not in the spec's order
     if failed:
@@ -615,7 +701,8 @@ def status(spec: Spec, out, shard: tuple[int, int] = (0, 1),
            only: list[str] | None = None) -> list[dict]:
     """Where every point of `spec` in `shard` (of those, `only`'s, as in `run_campaign`)
     stands, without running anything: {"key", "state": "done" | "running" (another process
-    holds its lock) | "started" (a checkpoint, nobody on it) | "to run", "t" (the checkpoint's
+    holds its lock) | "started" (a checkpoint, nobody on it) | "parked" (a parked checkpoint
+    only: `park_point`; it resumes from it) | "to run", "t" (the checkpoint's
     time, or the run's end), "wall_s" (so far), "averaged" (time averaged so far), "longest"
     (the time a run may take at most: its spin-up bound plus its average), "load" (its cost
     per time unit up to a constant: L/Δt, its grains ∝ L and its steps ∝ 1/Δt at its stiffness
@@ -645,18 +732,25 @@ def status(spec: Spec, out, shard: tuple[int, int] = (0, 1),
                     fcntl.flock(handle, fcntl.LOCK_UN)
                 except BlockingIOError:
                     row["state"] = "running"
+        meta = None
         if work.exists():
             manager = Manager(work)
             try:
                 if manager.latest() is not None:
                     meta = manager.meta()
-                    progress = meta["extra"]["steady_progress"]
-                    row.update(t=float(meta["t"]), wall_s=float(progress["wall"]),
-                               averaged=sum(w["t1"] - w["t0"] for w in progress["averaged"]))
                     if row["state"] == "to run":
                         row["state"] = "started"
             finally:
                 manager.close()
+        parked = parked_path(out, point.key)
+        if meta is None and parked.exists():
+            meta = parked_meta(parked)
+            if row["state"] == "to run":
+                row["state"] = "parked"
+        if meta is not None:
+            progress = meta["extra"]["steady_progress"]
+            row.update(t=float(meta["t"]), wall_s=float(progress["wall"]),
+                       averaged=sum(w["t1"] - w["t0"] for w in progress["averaged"]))
         rows.append(row)
     return rows
 

@@ -5,6 +5,7 @@
                [--duration T --average T] [--dtype float32|float64] [--out DIR] [--resume]
     jaxsed sweep --preset NAME --theta 0.05,0.1,0.2 [--e 0.9,0.5] [--seeds N] --out DIR
     jaxsed campaign SPEC --out DIR [--shard I/N] [--jobs N | --batch] [--commit] [--status]
+                    [--park-every MIN] [--park]
 
 `run` builds and settles the bed of the scene, relaxes the fluid column over it, switches Θ on
 (kicking a few surface grains for saltation, --kick), spins the transport up with a light fluid
@@ -14,7 +15,9 @@ with checkpoints in DIR/checkpoints (--resume). `sweep` runs every (Θ, e, seed)
 program (`js.sweep`), fits the threshold (`js.threshold`) and writes DIR/sweep.json (one entry
 per run plus the fit) and DIR/sweep.png (the seed paper's Fig. 4 layout). `campaign` runs
 every point of a spec to its steady state, one result file per point, resumable
-(`jaxsed.campaign`), and pools the seeds into DIR/results.json.
+(`jaxsed.campaign`), and pools the seeds into DIR/results.json; `--park` packs each started
+point's newest checkpoint into DIR/parked/ (committed with --commit: the campaign resumes from
+a fresh clone on another machine), `--park-every MIN` does so while the points run.
 """
 
 from __future__ import annotations
@@ -118,6 +121,13 @@ def _parser() -> argparse.ArgumentParser:
     campaign.add_argument("--status", action="store_true",
                           help="run nothing: say which points are done, running, started (and "
                                "where their checkpoint is) or to run, and the time left")
+    campaign.add_argument("--park", action="store_true",
+                          help="run nothing: pack each started point's newest checkpoint into "
+                               "DIR/parked/ (with --commit, commit it), so that a rerun on "
+                               "another machine, from a fresh clone, resumes it there")
+    campaign.add_argument("--park-every", type=float, default=None, metavar="MIN",
+                          help="while a point runs, park its newest checkpoint every MIN "
+                               "minutes of its run (committed with --commit; default never)")
     campaign.add_argument("--no-compile-cache", action="store_true",
                           help="do not keep compiled programs in ~/.cache/jaxsed")
     return parser
@@ -706,7 +716,7 @@ def _campaign_status(campaign, spec, args) -> int:
         print(f"  {row['key']}: {row['state']}{where}{extra} ({row['wall_s'] / 60:.0f} min, "
               f"{row['averaged']:.0f} averaged)")
     counts = {s: sum(r["state"] == s for r in rows) for s in ("done", "running", "started",
-                                                              "to run")}
+                                                              "parked", "to run")}
     jobs = campaign.default_jobs() if args.jobs is None else args.jobs
     estimate = (f"≈ {left / 3600 / jobs:.1f} h left at {jobs} at a time (each point as long as "
                 "its condition's finished ones, scaled by its grains and steps per time unit)")
@@ -730,6 +740,18 @@ def _campaign(args) -> int:
         except (ValueError, FileNotFoundError) as error:
             print(f"jaxsed: error: {error}", file=sys.stderr)
             return 2
+    if args.park:
+        try:
+            spec = campaign.load_spec(args.spec)
+        except (ValueError, FileNotFoundError) as error:
+            print(f"jaxsed: error: {error}", file=sys.stderr)
+            return 2
+        rows = campaign.park_started(spec, args.out, shard=args.shard, only=args.only,
+                                     commit=args.commit)
+        print(f"campaign {spec.name!r}: parked {len(rows)} started point(s), "
+              f"{sum(r['bytes'] for r in rows) / 1e6:.1f} MB"
+              + (f", {sum(r['committed'] for r in rows)} committed" if args.commit else ""))
+        return 0 if all(r["committed"] for r in rows) or not args.commit else 1
     failed = None
     try:
         spec = campaign.load_spec(args.spec)
@@ -738,7 +760,8 @@ def _campaign(args) -> int:
         results = campaign.run_campaign(
             spec, args.out, shard=args.shard, jobs=jobs, batch=args.batch,
             on_point=(lambda r: campaign.commit_point(args.out, r)) if args.commit else None,
-            only=args.only)
+            only=args.only, commit_parked=args.commit,
+            park_every=None if args.park_every is None else args.park_every * 60.0)
     except (ValueError, FileNotFoundError) as error:
         print(f"jaxsed: error: {error}", file=sys.stderr)
         return 2

@@ -456,3 +456,59 @@ def _running(pid):
         return False
     with open(f"/proc/{pid}/stat") as stat:  # a zombie is dead, only not reaped
         return stat.read().split()[2] != "Z"
+
+
+def test_a_parked_point_resumes_from_a_fresh_clone(tmp_path, monkeypatch):
+    """A started point parked (while it runs, --park-every; after, --park) and committed
+    resumes in a fresh clone — no work/ folder — to the uninterrupted result; its finishing
+    commit drops the parked file."""
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(json.dumps({**SPEC, "condition": [{**SPEC["condition"][0],
+                                                             "theta": [0.3]}]}))
+    _git(tmp_path, "init", "-q")
+    _git(tmp_path, "config", "user.email", "test@example.org")
+    _git(tmp_path, "config", "user.name", "test")
+    (tmp_path / ".gitignore").write_text("work/\n")  # as the project's: checkpoints stay out
+    _git(tmp_path, "add", "spec.json", ".gitignore")
+    _git(tmp_path, "commit", "-q", "-m", "spec")
+    spec = campaign.load_spec(spec_file)
+    (point,) = campaign.points(spec)
+    whole = campaign.run_campaign(spec, tmp_path / "whole")[0]
+
+    saves = []
+    real_save = steady.save_progress
+
+    def save_then_die(folder, progress, *args, **kwargs):
+        real_save(folder, progress, *args, **kwargs)
+        saves.append(folder)
+        if len(saves) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(campaign, "save_progress", save_then_die)
+    with pytest.raises(KeyboardInterrupt):  # parks (and commits) after the first window
+        campaign.run_campaign(spec, tmp_path / "killed", park_every=1e-9, commit_parked=True)
+    monkeypatch.setattr(campaign, "save_progress", real_save)
+    parked = f"killed/parked/{point.key}.tar.xz"
+    assert _git(tmp_path, "log", "-1", "--format=%s", "--name-only").split() == [
+        "campaign:", "park", point.key, "at", "t", "=", "1", parked]
+    assert main(["campaign", str(spec_file), "--out", str(tmp_path / "killed"), "--park",
+                 "--commit"]) == 0  # the newest checkpoint, t = 2
+    assert "t = 2" in _git(tmp_path, "log", "-1", "--format=%s")
+    assert _git(tmp_path, "status", "--porcelain", "--", "killed/parked") == ""
+
+    _git(tmp_path, "clone", "-q", str(tmp_path), str(tmp_path / "clone"))
+    out = tmp_path / "clone" / "killed"
+    assert not (out / "work").exists()
+    assert [r["state"] for r in campaign.status(spec, out)] == ["parked"]
+    assert campaign.status(spec, out)[0]["t"] == pytest.approx(2.0, abs=0.01)
+    _git(out, "config", "user.email", "test@example.org")
+    _git(out, "config", "user.name", "test")
+    lines = []
+    result = campaign.run_campaign(spec, out, say=lines.append,
+                                   on_point=lambda r: campaign.commit_point(out, r))[0]
+    assert any("unparked" in line for line in lines) and any("resumed at t = 2" in line
+                                                             for line in lines), lines
+    assert _physics(result) == _physics(whole)
+    assert not (out / "parked" / (point.key + ".tar.xz")).exists()
+    assert parked not in _git(out, "ls-files").split()  # its removal committed with the point
+    assert _git(out, "status", "--porcelain", "--", ".") == ""

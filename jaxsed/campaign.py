@@ -288,20 +288,11 @@ def park_point(point: Point, out, commit: bool = False, say=print) -> dict | Non
     (`jaxsed.parking`; committed with `commit`): the point then resumes there on another
     machine, from a fresh clone. Returns {"key", "t", "bytes", "committed"}, None when the
     point has no checkpoint."""
-    from .checkpoint import Manager
-
     _, _, work = _paths(Path(out), point)
     target = parked_path(out, point.key)
-    step = park(work, target)
-    if step is None:
+    if park(work, target) is None:
         return None
-    manager = Manager(work)
-    try:
-        t = float(manager.meta(int(step.name))["t"])
-    except FileNotFoundError:  # the run dropped it since: the archive is whole all the same
-        t = float("nan")
-    finally:
-        manager.close()
+    t = float(parked_meta(target)["t"])  # from the archive: the run may have dropped the folder
     row = dict(key=point.key, t=t, bytes=target.stat().st_size, committed=False)
     say(f"{point.key}: parked at t = {t:.4g} ({row['bytes'] / 1e6:.1f} MB, {target})")
     if commit:

@@ -40,13 +40,35 @@ def _git(folder, *args):
                           check=True).stdout
 
 
+def _repo(folder, init=True):
+    """A git repository at `folder` (made unless `init` is False: a clone) with an author."""
+    if init:
+        _git(folder, "init", "-q")
+    _git(folder, "config", "user.email", "test@example.org")
+    _git(folder, "config", "user.name", "test")
+
+
+def _die_after_saves(monkeypatch, n):
+    """Have the campaign's checkpoint writes raise KeyboardInterrupt (a kill) right after the
+    n-th lands; returns the folders written, in order, and the undo."""
+    saves = []
+    real_save = steady.save_progress
+
+    def save_then_die(folder, progress, *args, **kwargs):
+        real_save(folder, progress, *args, **kwargs)
+        saves.append(folder)
+        if len(saves) == n:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(campaign, "save_progress", save_then_die)
+    return saves, lambda: monkeypatch.setattr(campaign, "save_progress", real_save)
+
+
 def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkeypatch):
     spec_file = tmp_path / "spec.json"
     spec_file.write_text(json.dumps(SPEC))
     # the uninterrupted run commits each point's files as they land (--commit), nothing else
-    _git(tmp_path, "init", "-q")
-    _git(tmp_path, "config", "user.email", "test@example.org")
-    _git(tmp_path, "config", "user.name", "test")
+    _repo(tmp_path)
     _git(tmp_path, "add", str(spec_file))  # staged, and staged it stays
     assert main(["campaign", str(spec_file), "--out", str(tmp_path / "whole"),
                  "--jobs", "1", "--commit"]) == 0
@@ -58,16 +80,8 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
             assert (f"whole/points/{p.key}{suffix}" in log) == written, log
     assert _git(tmp_path, "diff", "--cached", "--name-only").split() == ["spec.json"]
 
-    saves = []
-    real_save = steady.save_progress
-
-    def save_then_die(folder, progress, *args, **kwargs):
-        real_save(folder, progress, *args, **kwargs)
-        saves.append(folder)
-        if len(saves) == 5:  # point 1 done (3 windows), point 2 checkpointed twice
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(campaign, "save_progress", save_then_die)
+    # killed once point 1 is done (3 windows) and point 2 has checkpointed twice
+    _, undo = _die_after_saves(monkeypatch, 5)
     spec = campaign.load_spec(spec_file)
     with pytest.raises(KeyboardInterrupt):
         campaign.run_campaign(spec, tmp_path / "killed")
@@ -83,7 +97,7 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
     assert where[0]["t"] == pytest.approx(first_result["steady"]["spinup_time"]
                                           + first_result["averaged_time"]) and where[0]["t"] > 0
     assert main(["campaign", str(spec_file), "--out", str(tmp_path / "killed"), "--status"]) == 0
-    monkeypatch.setattr(campaign, "save_progress", real_save)
+    undo()
     lines = []
     results = campaign.run_campaign(spec, tmp_path / "killed", say=lines.append)
     assert done.stat().st_mtime_ns == stamp  # skipped, not rerun
@@ -105,9 +119,7 @@ def test_a_point_commit_waits_out_another_commit_and_says_when_it_cannot(tmp_pat
 
     repo = tmp_path / "repo"
     (repo / "out" / "points").mkdir(parents=True)
-    _git(repo, "init", "-q")
-    _git(repo, "config", "user.email", "test@example.org")
-    _git(repo, "config", "user.name", "test")
+    _repo(repo)
     result = {"key": "c/theta0.3-L10-seed0", "steady": {"reached": True, "died_at": None},
               "run_info": {"wall_s": 12.0}}
     point = repo / "out" / "points" / "c" / "theta0.3-L10-seed0.json"
@@ -142,20 +154,11 @@ def test_a_killed_batched_campaign_resumes_to_the_uninterrupted_results(tmp_path
     spec = campaign.load_spec(spec_file)
     with pytest.raises(ValueError, match="allowed is jobs = 1"):
         campaign.run_campaign(spec, tmp_path / "x", jobs=2, batch=True)
-    saves = []
-    real_save = steady.save_progress
-
-    def save_then_die(folder, progress, *args, **kwargs):
-        real_save(folder, progress, *args, **kwargs)
-        saves.append(folder)
-        if len(saves) == 3:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(campaign, "save_progress", save_then_die)
+    saves, undo = _die_after_saves(monkeypatch, 3)
     with pytest.raises(KeyboardInterrupt):
         campaign.run_campaign(spec, tmp_path / "killed", batch=True)
     assert len(set(saves)) == 2  # both members checkpointed
-    monkeypatch.setattr(campaign, "save_progress", real_save)
+    undo()
     lines = []
     results = campaign.run_campaign(spec, tmp_path / "killed", batch=True, say=lines.append)
     assert sum("resumed at t = " in line for line in lines) == 2, lines
@@ -465,9 +468,7 @@ def test_a_parked_point_resumes_from_a_fresh_clone(tmp_path, monkeypatch):
     spec_file = tmp_path / "spec.json"
     spec_file.write_text(json.dumps({**SPEC, "condition": [{**SPEC["condition"][0],
                                                              "theta": [0.3]}]}))
-    _git(tmp_path, "init", "-q")
-    _git(tmp_path, "config", "user.email", "test@example.org")
-    _git(tmp_path, "config", "user.name", "test")
+    _repo(tmp_path)
     (tmp_path / ".gitignore").write_text("work/\n")  # as the project's: checkpoints stay out
     _git(tmp_path, "add", "spec.json", ".gitignore")
     _git(tmp_path, "commit", "-q", "-m", "spec")
@@ -475,19 +476,10 @@ def test_a_parked_point_resumes_from_a_fresh_clone(tmp_path, monkeypatch):
     (point,) = campaign.points(spec)
     whole = campaign.run_campaign(spec, tmp_path / "whole")[0]
 
-    saves = []
-    real_save = steady.save_progress
-
-    def save_then_die(folder, progress, *args, **kwargs):
-        real_save(folder, progress, *args, **kwargs)
-        saves.append(folder)
-        if len(saves) == 2:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(campaign, "save_progress", save_then_die)
+    _, undo = _die_after_saves(monkeypatch, 2)
     with pytest.raises(KeyboardInterrupt):  # parks (and commits) after the first window
         campaign.run_campaign(spec, tmp_path / "killed", park_every=1e-9, commit_parked=True)
-    monkeypatch.setattr(campaign, "save_progress", real_save)
+    undo()
     parked = f"killed/parked/{point.key}.tar.xz"
     assert _git(tmp_path, "log", "-1", "--format=%s", "--name-only").split() == [
         "campaign:", "park", point.key, "at", "t", "=", "1", parked]
@@ -501,8 +493,7 @@ def test_a_parked_point_resumes_from_a_fresh_clone(tmp_path, monkeypatch):
     assert not (out / "work").exists()
     assert [r["state"] for r in campaign.status(spec, out)] == ["parked"]
     assert campaign.status(spec, out)[0]["t"] == pytest.approx(2.0, abs=0.01)
-    _git(out, "config", "user.email", "test@example.org")
-    _git(out, "config", "user.name", "test")
+    _repo(out, init=False)
     lines = []
     result = campaign.run_campaign(spec, out, say=lines.append,
                                    on_point=lambda r: campaign.commit_point(out, r))[0]

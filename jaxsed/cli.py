@@ -717,6 +717,8 @@ def _campaign_status(campaign, spec, args) -> int:
               f"{row['averaged']:.0f} averaged)")
     counts = {s: sum(r["state"] == s for r in rows) for s in ("done", "running", "started",
                                                               "parked", "to run")}
+    if not counts["parked"]:  # a fresh clone's state: named where there is one
+        del counts["parked"]
     jobs = campaign.default_jobs() if args.jobs is None else args.jobs
     estimate = (f"≈ {left / 3600 / jobs:.1f} h left at {jobs} at a time (each point as long as "
                 "its condition's finished ones, scaled by its grains and steps per time unit)")

@@ -230,7 +230,7 @@ def test_a_failing_point_does_not_stop_the_others(tmp_path, monkeypatch):
     first, second = campaign.points(spec)
     ran = []
 
-    def fake(point, out, progress=False, say=print):
+    def fake(point, out, progress=False, say=print, **parking):
         ran.append(point.key)
         if point.key == first.key:
             raise OSError("disk full")
@@ -461,7 +461,7 @@ def _running(pid):
         return stat.read().split()[2] != "Z"
 
 
-def test_a_parked_point_resumes_from_a_fresh_clone(tmp_path, monkeypatch):
+def test_a_parked_point_resumes_from_a_fresh_clone(tmp_path, monkeypatch, capsys):
     """A started point parked (while it runs, --park-every; after, --park) and committed
     resumes in a fresh clone — no work/ folder — to the uninterrupted result; its finishing
     commit drops the parked file."""
@@ -493,6 +493,9 @@ def test_a_parked_point_resumes_from_a_fresh_clone(tmp_path, monkeypatch):
     assert not (out / "work").exists()
     assert [r["state"] for r in campaign.status(spec, out)] == ["parked"]
     assert campaign.status(spec, out)[0]["t"] == pytest.approx(2.0, abs=0.01)
+    capsys.readouterr()
+    assert main(["campaign", str(spec_file), "--out", str(out), "--status"]) == 0
+    assert "0 started, 1 parked, 0 to run" in capsys.readouterr().out
     _repo(out, init=False)
     lines = []
     result = campaign.run_campaign(spec, out, say=lines.append,

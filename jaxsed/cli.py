@@ -125,7 +125,7 @@ def _parser() -> argparse.ArgumentParser:
                           help="run nothing: pack each started point's newest checkpoint into "
                                "DIR/parked/ (with --commit, commit it), so that a rerun on "
                                "another machine, from a fresh clone, resumes it there")
-    campaign.add_argument("--park-every", type=float, default=None, metavar="MIN",
+    campaign.add_argument("--park-every", type=_minutes, default=None, metavar="MIN",
                           help="while a point runs, park its newest checkpoint every MIN "
                                "minutes of its run (committed with --commit; default never)")
     campaign.add_argument("--no-compile-cache", action="store_true",
@@ -150,6 +150,16 @@ def _shard(text: str) -> tuple[int, int]:
     if not (count >= 1 and 0 <= index < count):
         raise argparse.ArgumentTypeError(f"{text!r}: allowed is 0 <= I < N")
     return index, count
+
+
+def _minutes(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give minutes, e.g. 60") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: allowed is minutes > 0")
+    return value
 
 
 def _numbers(text: str) -> list[float]:

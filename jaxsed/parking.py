@@ -9,15 +9,16 @@ next machine (a fresh clone) where the last one stopped.
 
 A checkpoint folder (`jaxsed.checkpoint.Manager`, numbered by the windows run) is the unit:
 the newest one is packed whole (xz: a 1181 d bed of 15 000 grains with its averaged windows is
-a few MB), so the resumed run restores the exact state (`jaxsed.steady.load_progress`). The
-work/ folder wins over a parked file when it holds a checkpoint: it is the same run, as new or
-newer. A finished point's parked file is dropped with its checkpoints (`jaxsed.campaign`).
+a few MB), so the resumed run restores the exact state (`jaxsed.steady.load_progress`). Of the
+work/ folder's newest checkpoint and the parked one, the later in simulated time is resumed.
+A finished point's parked file is dropped with its checkpoints (`jaxsed.campaign`).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import tarfile
 from pathlib import Path
 
@@ -65,11 +66,18 @@ def park(work, target) -> Path | None:
 
 
 def unpark(target, work) -> bool:
-    """Unpack parked checkpoint `target` into `work` when `work` holds no checkpoint; returns
-    whether it did."""
+    """Unpack parked checkpoint `target` into `work` when `work` holds no checkpoint, or only
+    older ones (a machine that ran the point before another one parked it further: those are
+    dropped); returns whether it did."""
     target, work = Path(target), Path(work)
-    if not target.exists() or latest_step(work) is not None:
+    if not target.exists():
         return False
+    step = latest_step(work)
+    if step is not None:
+        here = json.loads((step / "meta" / "metadata").read_text())["t"]
+        if here >= parked_meta(target)["t"]:
+            return False
+        shutil.rmtree(work)
     work.mkdir(parents=True, exist_ok=True)
     with tarfile.open(target, "r:xz") as archive:
         names = archive.getnames()

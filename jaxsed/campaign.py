@@ -265,7 +265,7 @@ def commit_files(out, files: list, message: str, say=print) -> bool:
     only; returns whether it did. Concurrent commits of the same repository (another shard,
     the user) are waited out for up to a minute; a folder outside a repository, or a failing
     git, is said and skipped — the files stay."""
-    files = [str(f) for f in files]
+    files = [str(Path(f).absolute()) for f in files]  # git runs in `out`, not here
     failure = "no files"
     for _ in range(60 if files else 0):
         try:

@@ -113,7 +113,8 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
 
 def test_a_point_commit_waits_out_another_commit_and_says_when_it_cannot(tmp_path, monkeypatch):
     """commit_point, as a shard finishing beside another's commit sees it: a held index.lock is
-    waited out (the files land once it goes), and a folder outside any repository is said and
+    waited out (the files land once it goes), a folder named relative to the working directory
+    commits as well (git runs in the folder), and a folder outside any repository is said and
     skipped with the files kept."""
     import threading
 
@@ -129,7 +130,8 @@ def test_a_point_commit_waits_out_another_commit_and_says_when_it_cannot(tmp_pat
     lock.write_text("")  # another process is committing: git alone would refuse at once
     threading.Timer(2.5, lock.unlink).start()
     said = []
-    assert campaign.commit_point(repo / "out", result, say=said.append), said
+    monkeypatch.chdir(tmp_path)
+    assert campaign.commit_point("repo/out", result, say=said.append), said
     assert _git(repo, "log", "--format=%s").strip() == (
         "campaign: c/theta0.3-L10-seed0 (steady, 12 s)")
     assert _git(repo, "ls-files").split() == ["out/points/c/theta0.3-L10-seed0.json"]

@@ -104,6 +104,17 @@ def extend_sums(sums: ProfileSums, bins: FluidGrid) -> ProfileSums:
                        length=sums.length)
 
 
+def kept_sums(sums: ProfileSums | None, dtype: str) -> ProfileSums | None:
+    """A closed window's sums kept at the run's precision `dtype` (Numerics.dtype): summed in
+    float64 while the window ran, rounded to float32 for a float32 run once it closed — the
+    averaged windows a checkpoint carries take half the space, and the Bagnold fields of their
+    average move by ≤ 6e-8 relative (docs/model-notes.md 26). Added up in float64 again
+    (`merge_sums`)."""
+    if sums is None or dtype == "float64":
+        return sums
+    return jax.tree.map(lambda a: jnp.asarray(a, dtype), sums)
+
+
 def on_common_bins(parts: list[ProfileSums]) -> list[ProfileSums]:
     """`parts` on the tallest of their bins (`extend_sums`): the windows of one run, whose bins
     grow with its fluid column, then add up."""

@@ -44,8 +44,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from .diagnostics import (BagnoldInterface, ProfileSums, bagnold, extend_sums, lower_bound,
-                          on_common_bins, profiles, shear_power)
+from .diagnostics import (BagnoldInterface, ProfileSums, bagnold, extend_sums, kept_sums,
+                          lower_bound, on_common_bins, profiles, shear_power)
 from .scene import LIGHT_FLUID, Numerics, Scene
 from .driver import Solution, TransportWatch, simulate, transport_speed
 from .state import SimState
@@ -225,7 +225,8 @@ def steady_verdict(windows: list[Window], theta: float, criteria: SteadyCriteria
 def merge_sums(parts) -> ProfileSums | None:
     """The sums of consecutive windows as one (ProfileSums are plain sums; windows whose bins
     grew with the fluid column are brought to the tallest first, `on_common_bins`)."""
-    parts = [p for p in parts if p is not None]
+    parts = [jax.tree.map(lambda a: a.astype(np.float64), p) for p in parts
+             if p is not None]  # float64 again: a float32 run's windows are kept in float32
     if not parts:
         return None
     parts = on_common_bins(parts)
@@ -356,7 +357,7 @@ class SteadyRun:
             averaged_from=self.windows[0].t0 if self.windows else None)
 
 
-def _window(scene: Scene, sol: Solution, t0: float, impulse0: float) -> Window:
+def _window(scene: Scene, sol: Solution, t0: float, impulse0: float, dtype: str) -> Window:
     s = sol.samples
     M = z_r = math.nan
     phi = grid = None
@@ -372,7 +373,7 @@ def _window(scene: Scene, sol: Solution, t0: float, impulse0: float) -> Window:
     return Window(t0=t0, t1=float(s["t"][-1]), Q=float(np.mean(s["Q"])), M=M,
                   fluid_momentum=float(np.mean(s["fluid_momentum"])),
                   bottom_impulse=(float(s["bottom_impulse"][-1]) - impulse0) / scene.length,
-                  sums=sol.sums, z_r=z_r, phi=phi, grid=grid)
+                  sums=kept_sums(sol.sums, dtype), z_r=z_r, phi=phi, grid=grid)
 
 
 @dataclasses.dataclass
@@ -494,7 +495,7 @@ def _steady_loop(scene, p, average, criteria, light, averaging, save_every, on_w
         p.state = sol.state
         p.steps += sol.n_steps * p.state.particles.count
         p.series.append({**sol.samples, "phase": np.full(len(sol.samples["t"]), phase, float)})
-        return _window(scene, sol, t0, impulse0), sol.died_at
+        return _window(scene, sol, t0, impulse0, nums.dtype), sol.died_at
 
     def checkpoint():
         p.wall = time.perf_counter() - tic
@@ -594,7 +595,7 @@ def _summarise(scene, state, verdict, averaged, criteria, samples, spun, died_at
         return [float(getattr(bag, f)) for f in fields]
 
     if len(groups) > 1:
-        # the sums are plain float64 sums: all but batch i is the total minus batch i's
+        # the merged sums are plain float64 sums: all but batch i is the total minus batch i's
         without = [profiles(jax.tree.map(lambda a, b: a - b, total, extend_sums(
             merge_sums(w.sums for w in group), total.bins)), scene) for group in groups]
         # z_r at the shear power's highest lower bound over the batches (model notes 24)

@@ -309,3 +309,42 @@ def test_the_death_floors_follow_the_grains_speed_scale():
         assert watch.dead(creep, None) is dead
     with pytest.raises(ValueError, match="speed"):
         TransportWatch(2.0, 0.0)
+
+
+def test_a_float32_runs_windows_keep_their_sums_in_float32(tmp_path):
+    """A closed window's float64 sums are kept at the run's precision (float32: half of a
+    parked checkpoint's averaged windows), added up in float64 again, and the average's
+    Bagnold fields move by < 1e-6 relative (6e-8 measured on 20 windows of viscous saltation
+    at Θ = 0.3, docs/model-notes.md 26); a float64 run's stay float64. Through a checkpoint
+    they come back as kept, bit for bit."""
+    import jax
+
+    from jaxsed import steady
+    from jaxsed.diagnostics import kept_sums
+
+    scene = js.presets.get("turbulent-bedload", theta=0.3, length=10.0)
+    numerics = js.Numerics(dtype="float32")
+    state, parts = js.init(scene, numerics, seed=0), []
+    for _ in range(2):
+        sol = js.simulate(scene, state, 0.5, numerics, save_every=0.25, progress=False)
+        state, parts = sol.state, parts + [sol.sums]
+    kept = [kept_sums(p, "float32") for p in parts]
+    assert {np.asarray(a).dtype for p in kept for a in jax.tree.leaves(p)} == {np.dtype("float32")}
+    assert kept_sums(parts[0], "float64") is parts[0]
+    merged, exact = steady.merge_sums(kept), steady.merge_sums(parts)
+    assert np.asarray(merged.particle).dtype == np.float64
+    whole, rounded = js.bagnold(js.profiles(exact, scene), scene), js.bagnold(
+        js.profiles(merged, scene), scene)
+    for field in js.BagnoldInterface.__dataclass_fields__:
+        a, b = float(getattr(whole, field)), float(getattr(rounded, field))
+        assert abs(a - b) <= 1e-6 * abs(a) + 1e-12, (field, a, b)
+
+    windows = [Window(k, k + 1.0, 0.1, 0.2, 3.0, 0.04, sums) for k, sums in enumerate(kept)]
+    progress = steady.SteadyProgress(state, [], windows, [dict(sol.samples)], 1.0, 100, 1.0,
+                                     None, (0.5, False))
+    steady.save_progress(tmp_path / "ck", progress, scene, numerics)
+    back = steady.load_progress(tmp_path / "ck", scene, numerics)
+    for w, k in zip(back.averaged, kept):
+        for a, b in zip(jax.tree.leaves(w.sums), jax.tree.leaves(k)):
+            assert np.asarray(a).dtype == np.float32
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -25,6 +25,8 @@ from pathlib import Path
 __all__ = ["parked_path", "latest_step", "park", "unpark", "parked_meta"]
 
 SUFFIX = ".tar.xz"
+META = ("meta", "metadata")
+"""Where in a checkpoint folder its JSON part lies (`jaxsed.checkpoint.Manager`'s "meta" item)."""
 
 
 def parked_path(out, key: str) -> Path:
@@ -74,7 +76,7 @@ def unpark(target, work) -> bool:
         return False
     step = latest_step(work)
     if step is not None:
-        here = json.loads((step / "meta" / "metadata").read_text())["t"]
+        here = json.loads(step.joinpath(*META).read_text())["t"]
         if here >= parked_meta(target)["t"]:
             return False
         shutil.rmtree(work)
@@ -96,6 +98,6 @@ def parked_meta(target) -> dict:
     with tarfile.open(target, "r:xz") as archive:
         for member in archive.getmembers():
             parts = Path(member.name).parts
-            if len(parts) == 3 and parts[1:] == ("meta", "metadata"):
+            if parts[1:] == META:
                 return json.loads(archive.extractfile(member).read())
     raise ValueError(f"{target}: no checkpoint metadata in it (not a parked checkpoint)")

@@ -608,8 +608,9 @@ def _die_with_parent(parent: int) -> None:
 
 def default_jobs() -> int:
     """Points a campaign runs at once by default: one per core this process may use (the
-    machine's most particle-steps per second: benchmarks/many_runs.py, figures in
-    benchmarks/RESULTS.md)."""
+    machine's most particle-steps per second for small beds, ×2.00 with two at 4 002 grains:
+    benchmarks/many_runs.py; at 14 999 one run keeps both cores busy and a second adds nothing,
+    0.99×: benchmarks/grain_order.py; figures in benchmarks/RESULTS.md)."""
     cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     return len(cores) if cores else (os.cpu_count() or 1)
 

@@ -175,3 +175,20 @@ def test_a_one_stage_domain_check_takes_its_ladders_threshold_and_no_ladder_clai
     assert "| bedload-L1181 | 32.6 | 0.05 ± 0.002 (of bedload) |" in paper.verdict_table(results)
     unfitted = dict(ladder, condition="other", theta_t=None, theta_t_err=None)
     assert paper.threshold_source(dict(conditions=[ladder, unfitted]), unfitted) is None
+
+
+def test_the_paper_campaigns_results_lie_where_the_api_says():
+    """shared/API.md §7: the paper's campaign is at docs/reproduction/results.json (a link to
+    the campaign folder's own, which `figures.py` rewrites), in the documented shape."""
+    from pathlib import Path
+
+    results = json.loads((Path(__file__).parents[1] / "docs" / "reproduction"
+                          / "results.json").read_text())
+    keys = {"theta", "length", "seeds", "averaged", "steady", "mu_b", "mu_b_err", "Q", "Q_err",
+            "M", "M_err", "Q_r_over_Q", "Q_r_over_Q_err", "phi_r", "tau_f_r", "P_zx_r", "vx_bar",
+            "vx_bar_err", "z_r", "mu_t_b", "mu_c_b", "Pt_over_P_r"}
+    assert len(results["conditions"]) >= 6
+    for condition in results["conditions"]:
+        assert {"s", "Ga", "e", "theta_t", "theta_t_err", "points"} <= set(condition)
+        for point in condition["points"]:
+            assert keys <= set(point), keys - set(point)

@@ -124,6 +124,8 @@ class Window:
     bottom_impulse: float
     """Impulse reaching the bottom during the window (per bed length: divide by the duration)."""
     sums: ProfileSums | None
+    """The window's profile sums, at the run's precision (`diagnostics.kept_sums`; `merge_sums`
+    adds windows in float64)."""
     z_r: float = math.nan
     """The window's own interface (the "centroid" z_r of its sums; NaN without profiles)."""
     phi: np.ndarray | None = None

@@ -355,7 +355,8 @@ def _outcome(p: dict) -> str:
 
 
 def point_table(results: dict) -> str:
-    """Every point of every condition (seeds pooled) as Markdown: the outcome, the fields the
+    """Every point of every condition (seeds pooled) as Markdown: each seed's batches (what
+    its error bars rest on: one batch gives none, two a rough one), the outcome, the fields the
     claims use, and z_r − the bed's top (`diagnostics.bed_top`: within a grain in bedload,
     many diameters up where a saltation interface went into the cloud)."""
     fields = ("M", "Q", "mu_b", "Q_r_over_Q", "phi_r", "tau_f_r", "Pt_over_P_r", "z_r_above_bed")
@@ -363,14 +364,15 @@ def point_table(results: dict) -> str:
     for cond in results["conditions"]:
         lines += [f"**{cond['condition']}** (s = {cond['s']:g}, Ga = {cond['Ga']:g}, "
                   f"e = {cond['e']:g}, √s Ga = {impact_number(cond):.3g})", "",
-                  "| Θ | L | seeds | averaged | outcome | " + " | ".join(fields) + " |",
-                  "|" + "---|" * (5 + len(fields))]
+                  "| Θ | L | seeds | averaged | batches | outcome | " + " | ".join(fields)
+                  + " |", "|" + "---|" * (6 + len(fields))]
         for p in cond["points"]:
             live = p["steady"] or not any(d is not None for d in p["died_at"])
             cells = [_cell(p, f) if live else "–" for f in fields]
             lines.append(f"| {p['theta']:g} | {p['length']:g} | "
                          f"{','.join(str(s) for s in p['seeds'])} | {p['averaged']:.0f} | "
-                         f"{_outcome(p)} | " + " | ".join(cells) + " |")
+                         f"{','.join(str(b) for b in p['batches'])} | {_outcome(p)} | "
+                         + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
 

@@ -290,7 +290,7 @@ def test_seeds_pool_their_whole_averages_with_the_batches_errors(tmp_path):
     for seed, (whole, batches) in enumerate([(13.5, [15.0, 17.5]), (13.3, [13.4, 13.2])]):
         point = dict(condition="c", theta=0.03, length=200.0, seed=seed, scene=scene,
                      steady={"reached": True, "died_at": None}, averaged_time=100.0,
-                     bagnold={f: whole for f in fields},
+                     batches=len(batches), bagnold={f: whole for f in fields},
                      batch_values={f: batches for f in fields},
                      run_info={"wall_s": 100.0 + seed})
         (tmp_path / "points" / "c" / f"theta0.03-L200-seed{seed}.json").write_text(
@@ -298,6 +298,7 @@ def test_seeds_pool_their_whole_averages_with_the_batches_errors(tmp_path):
     result = campaign.collect(tmp_path, write=False)
     row = result["conditions"][0]["points"][0]
     assert row["z_r"] == pytest.approx(13.4) and row["seeds"] == [0, 1]
+    assert row["batches"] == [2, 2]
     assert row["wall_s"] == result["point_time_s"] == 201.0
     assert row["z_r_err"] == pytest.approx(np.std([15.0, 17.5, 13.4, 13.2], ddof=1) / 2)
     # two seeds 2.0 apart whose batches scatter by 0.1: the seeds' error, 1.0, is the larger

@@ -10,13 +10,13 @@ from jaxsed import paper
 
 def _point(theta, **fields):
     base = dict(theta=theta, length=300.0, seeds=[0], steady=True, died_at=[None], averaged=200.0,
-                Q_r_over_Q=0.9, mu_b=0.7, mu_t_b=0.7, mu_c_b=0.7, phi_r=0.05, Pt_over_P_r=0.1,
+                batches=[5], Q_r_over_Q=0.9, mu_b=0.7, mu_t_b=0.7, mu_c_b=0.7, phi_r=0.05, Pt_over_P_r=0.1,
                 M=(theta - 0.05) / 0.7, Q=0.5, z_r=10.0)
     base.update(fields)
     base.setdefault("tau_f_r", 0.05)
     out = dict(base)
     for f in list(base):
-        if f not in ("theta", "length", "seeds", "steady", "died_at", "averaged"):
+        if f not in ("theta", "length", "seeds", "steady", "died_at", "averaged", "batches"):
             out[f + "_err"] = 0.005
     return out
 
@@ -95,7 +95,7 @@ def test_draw_figures_and_table_from_a_campaign_directory(tmp_path):
     assert all(p.stat().st_size > 10_000 for p in written)
     table = paper.verdict_table(res)
     assert "| bedload | 32.6 | 0.05 ± 0.002 | 0.02–0.05 (turbulent bedload" in table
-    assert "| 0.2 | 300 | 0 | 200 | steady | 0.214 ± 0.005 |" in table  # M = (Θ − 0.05)/0.7
+    assert "| 0.2 | 300 | 0 | 200 | 5 | steady | 0.214 ± 0.005 |" in table  # M = (Θ − 0.05)/0.7
 
 
 def test_theta_t_is_set_beside_the_measured_cessation_threshold():
@@ -192,3 +192,10 @@ def test_the_paper_campaigns_results_lie_where_the_api_says():
         assert {"s", "Ga", "e", "theta_t", "theta_t_err", "points"} <= set(condition)
         for point in condition["points"]:
             assert keys <= set(point), keys - set(point)
+
+
+def test_the_point_table_says_how_many_batches_each_seeds_errors_rest_on():
+    table = paper.point_table(_results([_point(0.2, seeds=[0, 1], batches=[2, 1])]))
+    header, _, row = table.splitlines()[2:5]
+    assert header.startswith("| Θ | L | seeds | averaged | batches | outcome |")
+    assert row.startswith("| 0.2 | 300 | 0,1 | 200 | 2,1 | steady |"), row

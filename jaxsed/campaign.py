@@ -793,7 +793,8 @@ def collect(out, write: bool = True) -> dict:
     {"conditions": [{"condition", "s", "Ga", "e", "theta_t", "theta_t_err" (null without a
     fit), "threshold": js.threshold's fit of every steady, live seed (or {"error"}), "points":
     [{"theta", "length", "seeds", "steady", "died_at", "averaged", "batches" (each seed's
-    batches behind its errors: `SteadyRun.batches`), "wall_s" (the seeds' run times summed), field, field_err, …, "P_zx_r", "P_zx_r_err", "z_r_above_bed" (z_r minus
+    batches behind its errors: `SteadyRun.batches`), "wall_s" (the seeds' run times summed),
+    field, field_err, …, "P_zx_r", "P_zx_r_err", "z_r_above_bed" (z_r minus
     `diagnostics.bed_top` of the saved profiles, seeds' mean)}]}], "point_time_s": the sum of
     every point's wall time}. A field's value is the mean over the seeds
     of each one's value from its whole average (not the mean of its batches' values: in a dilute

@@ -10,8 +10,8 @@ from jaxsed import paper
 
 def _point(theta, **fields):
     base = dict(theta=theta, length=300.0, seeds=[0], steady=True, died_at=[None], averaged=200.0,
-                batches=[5], Q_r_over_Q=0.9, mu_b=0.7, mu_t_b=0.7, mu_c_b=0.7, phi_r=0.05, Pt_over_P_r=0.1,
-                M=(theta - 0.05) / 0.7, Q=0.5, z_r=10.0)
+                batches=[5], Q_r_over_Q=0.9, mu_b=0.7, mu_t_b=0.7, mu_c_b=0.7, phi_r=0.05,
+                Pt_over_P_r=0.1, M=(theta - 0.05) / 0.7, Q=0.5, z_r=10.0)
     base.update(fields)
     base.setdefault("tau_f_r", 0.05)
     out = dict(base)

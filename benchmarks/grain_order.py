@@ -40,11 +40,12 @@ from jaxsed.parking import unpark
 
 
 def load(checkpoint: Path):
-    """(scene, numerics, state, t) of the newest checkpoint in a work/ folder or parked archive."""
+    """(scene, numerics, state) of the newest checkpoint in a work/ folder or parked archive
+    (unpacked into a temporary folder, dropped once read)."""
     if checkpoint.is_file():
-        folder = Path(tempfile.mkdtemp(prefix="grain-order-"))
-        unpark(checkpoint, folder)
-        checkpoint = folder
+        with tempfile.TemporaryDirectory(prefix="grain-order-") as folder:
+            unpark(checkpoint, Path(folder))
+            return load(Path(folder))
     manager = Manager(checkpoint)
     try:
         ckpt = manager.restore()

@@ -2,6 +2,8 @@
 
     python benchmarks/saltation_profile.py                      # 4 002 grains, float32
     python benchmarks/saltation_profile.py --state /tmp/salt-4k # reuse (or keep) the spun-up bed
+    python benchmarks/saltation_profile.py --checkpoint <a campaign point's work/ folder or
+        parked archive> --no-dry             # a campaign's own state (e.g. 1 181 d, k_n 118 000)
 
 The saltation case of `throughput.py` (s = 2000, Ga = 5, Θ = 0.1, the stiffness of
 `presets.numerics_for`, after 30 time units from a kicked bed, profile sampling on) runs the
@@ -15,7 +17,9 @@ same 1 000-step chunk from the same start in interleaved rounds:
   springs carried over), a fluid update and a profile sample. The chunk's time is split as
   steps × a step + rebuilds × a rebuild + updates × an update + samples × a sample.
 
-The dry shaken bed of the same size runs in the same rounds, so the ratio to it is of one run.
+The dry shaken bed of the same size runs in the same rounds, so the ratio to it is of one run
+(`--no-dry`: not run). With `--checkpoint` the state is a campaign point's newest checkpoint
+(`grain_order.load`), with its own scene and numerics, in place of the built saltation bed.
 Results: benchmarks/results/saltation-profile-<date>.json with the machine and versions.
 """
 
@@ -29,7 +33,9 @@ from pathlib import Path
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+import grain_order
 import jaxsed as js
 import throughput
 from jaxsed import neighbors
@@ -52,9 +58,10 @@ def fastest(call, repeats: int) -> float:
     return min(walls)
 
 
-def part_seconds(arr, numerics, state, dt, sums, repeats: int) -> dict:
+def part_seconds(arr, numerics, state, dt, sums, repeats: int, only=None) -> dict:
     """Seconds of one step, rebuild, fluid update (where there is a fluid) and profile sample,
-    each alone (loops of PART_CALLS inside one program; the fastest of `repeats`)."""
+    each alone (loops of PART_CALLS inside one program; the fastest of `repeats`); `only`:
+    those parts."""
     def looped(body, calls):
         @eqx.filter_jit
         def run(state, sums):
@@ -68,8 +75,49 @@ def part_seconds(arr, numerics, state, dt, sums, repeats: int) -> dict:
                  profile_sample=(lambda k, c: (c[0], accumulate(c[1], k, c[0])), PART_CALLS))
     if state.fluid is None:
         del parts["fluid_update"]
+    if only is not None:
+        parts = {name: parts[name] for name in only}
     return {name: fastest(looped(body, calls), repeats) / calls
             for name, (body, calls) in parts.items()}
+
+
+def rebuild_horizon(state, dt) -> dict:
+    """Steps until the next neighbour rebuild at the state's speeds, by the table's criterion
+    (every grain within skin/2 of where the table was built: at most (skin/2) / (max |v| Δt))
+    and by a per-grain one a table could carry instead: grain i may travel half its clearance
+    c_i, the surface gap to the nearest grain not in its table — the nearest grain with a gap
+    ≥ skin, or, nearer, any grain outside the 3 × 3 cells it is searched in (centre beyond the
+    block's edge, gap ≥ edge distance − R_i − R_max). A pair outside the table then cannot
+    close: t_i + t_j < (c_i + c_j)/2 ≤ its gap. Needs scipy (the `test` extra)."""
+    from scipy.spatial import cKDTree
+
+    p, c = state.particles, state.contacts
+    skin, height, width = float(c.skin), float(c.cell_height), float(p.cell_width)
+    x = np.asarray(p.cell, float) * width + np.asarray(p.x_local, float)
+    z, d = np.asarray(p.z, float), np.asarray(p.diameter, float)
+    speed = np.hypot(np.asarray(p.vx, float), np.asarray(p.vz, float))
+    mobile = ~np.asarray(p.fixed)
+    length = width * int(p.n_cells)
+    points = np.c_[x % length, z]
+    distance, index = cKDTree(points, boxsize=[length, 2 * z.max() + 10]).query(
+        points, k=min(48, len(z)))
+    gap = distance - 0.5 * (d[:, None] + d[index])
+    nearest_outside = np.where((gap >= skin) & (index != np.arange(len(z))[:, None]),
+                               gap, np.inf).min(axis=1)
+    x_in, cz = np.asarray(p.x_local, float), np.floor(z / height)
+    edge = np.minimum.reduce([x_in + width, 2 * width - x_in, z - (cz - 1) * height,
+                              (cz + 2) * height - z])
+    clearance = np.maximum(np.minimum(nearest_outside, edge - 0.5 * d - 0.5 * d.max()), skin)
+    step_travel = np.maximum(speed[mobile], 1e-12) * float(dt)
+    per_grain = clearance[mobile] / 2 / step_travel
+    limiting = np.argsort(per_grain)[:10]
+    return dict(table_criterion_steps=float(skin / 2 / step_travel.max()),
+                per_grain_clearance_steps=float(per_grain.min()),
+                limiting_speeds=speed[mobile][limiting].tolist(),
+                limiting_heights=z[mobile][limiting].tolist(),
+                limiting_clearances=clearance[mobile][limiting].tolist(),
+                speed_percentiles={q: float(np.percentile(speed[mobile], q))
+                                   for q in (50, 90, 99, 100)})
 
 
 def saltation_start(size: str, dtype: str, state_path: str | None):
@@ -85,13 +133,16 @@ def saltation_start(size: str, dtype: str, state_path: str | None):
 
 
 def with_skin(state, numerics, skin: float, extra_slots: int = 0):
-    """The state with its table rebuilt for `skin` (cells of largest diameter + skin), at least
-    as wide as the state's own, plus `extra_slots`."""
+    """The state with its table rebuilt for `skin` (cells of largest diameter + skin), as wide
+    as that skin needs (with `numerics.capacity_safety`'s headroom, as a run sizes it) plus
+    `extra_slots`: a narrower skin has fewer slots for every step to pay for."""
     p, c = state.particles, state.contacts
     cell_height = float(jnp.max(p.diameter)) + skin
+    sized = neighbors.new_contacts(p, cell_height, skin, numerics.capacity_safety, previous=c,
+                                   kernel="native")
     contacts = neighbors.new_contacts(p, cell_height, skin, numerics.capacity_safety,
                                       previous=c, kernel="native",
-                                      at_least=(c.window, c.capacity + extra_slots))
+                                      at_least=(sized.window, sized.capacity + extra_slots))
     return eqx.tree_at(lambda s: s.contacts, state, contacts), numerics.replace(skin=skin)
 
 
@@ -103,10 +154,20 @@ def main():
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--skins", default="0.15,0.25,0.35,0.5")
     parser.add_argument("--state", default=None, help="checkpoint of the spun-up saltation bed")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="a campaign point's work/ folder or parked archive (its newest state)")
+    parser.add_argument("--no-dry", action="store_true", help="no dry shaken bed beside it")
+    parser.add_argument("--horizon", action="store_true",
+                        help="also the steps to the next rebuild by the table's criterion and a "
+                             "per-grain clearance (rebuild_horizon; needs scipy)")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results"))
     args = parser.parse_args()
 
-    scene, numerics, start = saltation_start(args.size, args.dtype, args.state)
+    if args.checkpoint is not None:
+        scene, numerics, start = grain_order.load(args.checkpoint)
+        args.dtype = numerics.dtype
+    else:
+        scene, numerics, start = saltation_start(args.size, args.dtype, args.state)
     dt = jnp.asarray(time_step(scene, numerics, float(jnp.min(start.particles.diameter))),
                      args.dtype)
     arr = scene_arrays(scene, args.dtype)
@@ -117,12 +178,13 @@ def main():
     for skin in (float(s) for s in args.skins.split(",")):
         variants.setdefault(f"skin {skin:g}", with_skin(start, numerics, skin))
 
-    dry_scene, dry_bed, _ = throughput.dry_bed(args.size, args.dtype)
-    dry_numerics = js.Numerics(dtype=args.dtype)
-    dry_start = throughput.shaken(dry_scene, dry_numerics, dry_bed, seed=0)
-    dry_dt = jnp.asarray(time_step(dry_scene, dry_numerics,
-                                   float(jnp.min(dry_start.particles.diameter))), args.dtype)
-    dry_arr = scene_arrays(dry_scene, args.dtype)
+    if not args.no_dry:
+        dry_scene, dry_bed, _ = throughput.dry_bed(args.size, args.dtype)
+        dry_numerics = js.Numerics(dtype=args.dtype)
+        dry_start = throughput.shaken(dry_scene, dry_numerics, dry_bed, seed=0)
+        dry_dt = jnp.asarray(time_step(dry_scene, dry_numerics,
+                                       float(jnp.min(dry_start.particles.diameter))), args.dtype)
+        dry_arr = scene_arrays(dry_scene, args.dtype)
 
     def chunk(name):
         if name == "dry shaken bed":
@@ -134,7 +196,7 @@ def main():
         jax.block_until_ready(out)
         return int(out.error), int(out.contacts.n_rebuilds) - int(first.contacts.n_rebuilds)
 
-    names = list(variants) + ["dry shaken bed"]
+    names = list(variants) + ([] if args.no_dry else ["dry shaken bed"])
     rebuilds = {}
     for name in names:  # compiles; a wider skin's table grows until its chunk fits
         error, rebuilds[name] = chunk(name)
@@ -152,6 +214,9 @@ def main():
             walls[name].append(time.perf_counter() - tic)
 
     parts = part_seconds(arr, numerics, start, dt, sums, args.rounds)
+    # a step alone at every skin: the table's width (its slots) is what a step pays for
+    step_ms = {name: 1e3 * part_seconds(arr, nums, first, dt, sums, args.rounds, ["step"])["step"]
+               for name, (first, nums) in variants.items()}
     calls = dict(step=args.steps, rebuild=rebuilds[default],
                  fluid_update=args.steps / numerics.fluid_every,
                  profile_sample=args.steps / numerics.profile_every)
@@ -162,33 +227,48 @@ def main():
     rows = []
     for name in names:
         wall = statistics.median(walls[name])
-        first = dry_start if name == "dry shaken bed" else variants[name][0]
+        first = variants[name][0] if name in variants else dry_start
         rows.append(dict(variant=name, particles=first.particles.count,
                          particle_steps_per_second=first.particles.count * args.steps / wall,
                          all_walls=walls[name], rebuilds_per_1000_steps=1000.0 * rebuilds[name]
                          / args.steps, neighbour_slots=first.contacts.capacity,
+                         step_ms=step_ms.get(name),
                          window=first.contacts.window))
     by = {r["variant"]: r for r in rows}
     shares = dict(
         part_ms={name: 1e3 * v for name, v in parts.items()},
         share_of_fastest_chunk=split, fastest_chunk_s=fastest_chunk,
-        ratio_to_dry=by[default]["particle_steps_per_second"]
+        ratio_to_dry=None if args.no_dry else by[default]["particle_steps_per_second"]
         / by["dry shaken bed"]["particle_steps_per_second"])
     for r in rows:
         print(f"{r['variant']:18s} N={r['particles']:5d} {r['particle_steps_per_second']:.3g} "
               f"particle-steps/s  rebuilds/1000 steps {r['rebuilds_per_1000_steps']:.0f}  "
-              f"slots {r['neighbour_slots']}", flush=True)
+              f"slots {r['neighbour_slots']}"
+              + ("" if r["step_ms"] is None else f"  a step alone {r['step_ms']:.3f} ms"),
+              flush=True)
     print(f"at the default skin, the fastest chunk {fastest_chunk:.3f} s = "
           + ", ".join(f"{calls[k]:g} × {name} {1e3 * parts[k]:.3f} ms ({100 * split[k]:.1f} %)"
                       for k, name in [("step", "a step"), ("rebuild", "a rebuild"),
                                       ("fluid_update", "a fluid update"),
                                       ("profile_sample", "a sample")])
-          + f" (sum {100 * sum(split.values()):.0f} %); "
-          f"{shares['ratio_to_dry']:.2f}× the dry shaken bed of {count} grains")
+          + f" (sum {100 * sum(split.values()):.0f} %)"
+          + ("" if args.no_dry else
+             f"; {shares['ratio_to_dry']:.2f}× the dry shaken bed of {count} grains"))
+    if args.horizon:
+        shares["rebuild_horizon"] = horizon = rebuild_horizon(start, dt)
+        print(f"steps to the next rebuild: {horizon['table_criterion_steps']:.1f} by the table's "
+              f"criterion, {horizon['per_grain_clearance_steps']:.1f} by a per-grain clearance "
+              f"(limiting grains at {np.round(horizon['limiting_heights'][:3], 1)} d, speeds "
+              f"{np.round(horizon['limiting_speeds'][:3], 0)}, clearances "
+              f"{np.round(horizon['limiting_clearances'][:3], 2)} d)")
     path = throughput.write_results(
-        throughput.results_path(args.out, "saltation-profile"), size=args.size, dtype=args.dtype,
-        steps=args.steps, rounds=args.rounds, theta=throughput.SALTATION_THETA,
-        spinup=throughput.SALTATION_SPINUP, results=rows, **shares)
+        throughput.results_path(args.out, "saltation-profile"),
+        size=None if args.checkpoint is not None else args.size, dtype=args.dtype,
+        steps=args.steps, rounds=args.rounds, theta=float(scene.theta),
+        particles=count, t=float(start.t),
+        checkpoint=None if args.checkpoint is None else str(args.checkpoint),
+        spinup=None if args.checkpoint is not None else throughput.SALTATION_SPINUP,
+        results=rows, **shares)
     print(f"wrote {path}")
 
 

@@ -59,7 +59,8 @@ from .presets import get as preset_scene
 from .presets import numerics_for
 from .scene import LIGHT_FLUID, Numerics, Scene
 from .batch import batch_states, member
-from .steady import SteadyCriteria, batch_stderr, load_progress, run_to_steady, save_progress
+from .steady import (SteadyCriteria, SteadyProgress, batch_stderr, load_progress, run_to_steady,
+                     save_progress)
 from .steady_batch import run_to_steady_batch
 from .step import time_step
 from .transport_threshold import threshold
@@ -387,8 +388,12 @@ def run_point(point: Point, out, progress: bool | None = False, say=print,
 
 
 def _run_locked(point: Point, out: Path, progress, say, park_every, commit) -> dict:
+    wall, cpu = time.perf_counter(), time.process_time()
     state, resume = _start(point, out, say)
     resumed_at = None if resume is None else float(resume.state.t)  # resume moves on as it runs
+    if resume is None:  # a fresh start: its bed's building is timed into its checkpoints
+        resume = SteadyProgress(state, [], [], [], setup_wall=time.perf_counter() - wall,
+                                setup_cpu=time.process_time() - cpu)
     run = run_to_steady(point.scene, state, point.numerics, average=point.average,
                         criteria=point.criteria, average_inertia=point.average_inertia,
                         progress=progress, on_window=_reporter(point, say),
@@ -451,6 +456,10 @@ def _finish(point: Point, out: Path, run, resumed_at, say, batch_members: int = 
     result_path, profile_path, work = _paths(out, point)
     summary = run.summary()
     share = run.wall_time / batch_members
+    # a batch's beds are built together, untimed (setup 0): their build is not said; a run
+    # resumed from a checkpoint of before 2026-12-21 says null (NaN: not timed)
+    build = (dict(build_s=run.setup_wall, build_cpu_s=run.setup_cpu) if run.setup_wall != 0
+             else {})
     result = dict(
         key=point.key, condition=point.condition, theta=point.theta, seed=point.seed,
         length=float(point.scene.length), scene=field_values(point.scene),
@@ -465,7 +474,7 @@ def _finish(point: Point, out: Path, run, resumed_at, say, batch_members: int = 
         averaged_time=summary["averaged_time"], slides=summary["slides"],
         averaged_from=summary["averaged_from"], particles=int(run.state.particles.count),
         run_info=dict(finished=datetime.datetime.now().isoformat(timespec="seconds"),
-                      wall_s=share,
+                      wall_s=share, cpu_s=run.cpu_time / batch_members, **build,
                       particle_steps_per_second=run.particle_steps_per_second * batch_members,
                       resumed_at=resumed_at,
                       commit=_git_commit(), jax=jax.__version__,
@@ -778,6 +787,15 @@ def _pooled_error(seed_values: list[float], batch_values: list[float]) -> float:
     return error
 
 
+def _cpu_seconds(runs: list[dict]) -> float | None:
+    """The seed runs' process CPU time with their beds' building, summed (None unless each has
+    both: `run_info` "cpu_s" and "build_cpu_s")."""
+    parts = [(r["run_info"].get("cpu_s"), r["run_info"].get("build_cpu_s")) for r in runs]
+    if any(v is None for pair in parts for v in pair):
+        return None
+    return float(sum(a + b for a, b in parts))
+
+
 def _bed_top(point_file: Path) -> float:
     """`diagnostics.bed_top` of a point's saved profiles (NaN without them)."""
     saved = point_file.with_suffix(".npz")
@@ -794,9 +812,12 @@ def collect(out, write: bool = True) -> dict:
     fit), "threshold": js.threshold's fit of every steady, live seed (or {"error"}), "points":
     [{"theta", "length", "seeds", "steady", "died_at", "averaged", "batches" (each seed's
     batches behind its errors: `SteadyRun.batches`), "wall_s" (the seeds' run times summed),
+    "cpu_s" (the seeds' process CPU times, their beds' building included, summed; null unless
+    every seed was timed: points finished since 2026-12-21),
     field, field_err, …, "P_zx_r", "P_zx_r_err", "z_r_above_bed" (z_r minus
     `diagnostics.bed_top` of the saved profiles, seeds' mean)}]}], "point_time_s": the sum of
-    every point's wall time}. A field's value is the mean over the seeds
+    every point's wall time (beds' building not in it), "cpu_time_s": the sum of the timed points'
+    "cpu_s", "cpu_timed_runs": the seed runs behind it}. A field's value is the mean over the seeds
     of each one's value from its whole average (not the mean of its batches' values: in a dilute
     saltation cloud a 45-unit batch's z_r lands in the cloud where the whole average finds the
     bed, docs/reproduction/README.md), its error the standard error over all batches (batches
@@ -820,7 +841,8 @@ def collect(out, write: bool = True) -> dict:
                        died_at=[r["steady"]["died_at"] for r in runs],
                        averaged=sum(r["averaged_time"] for r in runs),
                        batches=[r["batches"] for r in runs],
-                       wall_s=sum(r["run_info"]["wall_s"] for r in runs))
+                       wall_s=sum(r["run_info"]["wall_s"] for r in runs),
+                       cpu_s=_cpu_seconds(runs))
             for f in fields:
                 whole = [_number((r["bagnold"] or {}).get(f)) for r in runs]
                 row[f] = float(np.mean(whole))
@@ -844,8 +866,11 @@ def collect(out, write: bool = True) -> dict:
         conditions.append(dict(condition=label, s=first["s"], Ga=first["Ga"], e=first["e"],
                                theta_t=fit.get("theta_t"), theta_t_err=fit.get("theta_t_err"),
                                threshold=fit, points=rows))
+    timed = [p for c in conditions for p in c["points"] if p["cpu_s"] is not None]
     result = dict(conditions=conditions, point_time_s=sum(
-        p["wall_s"] for c in conditions for p in c["points"]))
+        p["wall_s"] for c in conditions for p in c["points"]),
+        cpu_time_s=sum(p["cpu_s"] for p in timed),
+        cpu_timed_runs=sum(len(p["seeds"]) for p in timed))
     if write:
         _write_atomic(out / "results.json", lambda p: p.write_text(_json(result)))
     return result

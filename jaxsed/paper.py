@@ -395,7 +395,10 @@ def verdict_table(results: dict) -> str:
     lines += ["", "| claim | condition | ours | verdict |", "|---|---|---|---|"]
     lines += [f"| {v.claim} | {v.condition} | {v.value} | {v.mark} |" for v in verdicts(results)]
     hours = results.get("point_time_s", 0.0) / 3600.0
-    return ("\n".join(lines) + f"\n\n## Points ({hours:.1f} h of point time in all)\n\n"
+    timed = results.get("cpu_timed_runs", 0)
+    cpu = (f"; CPU time of the {timed} runs timed, their beds' building included: "
+           f"{results['cpu_time_s'] / 3600.0:.1f} h" if timed else "")
+    return ("\n".join(lines) + f"\n\n## Points ({hours:.1f} h of point time in all{cpu})\n\n"
             + point_table(results))
 
 

@@ -314,6 +314,12 @@ class SteadyRun:
     particle_steps_per_second: float
     slides: int = 0
     """Times the averaged phase slid forward (`SteadyCriteria.slide`)."""
+    cpu_time: float = math.nan
+    """Process CPU time of the run (s, every thread's; NaN where part of it was not timed)."""
+    setup_wall: float = 0.0
+    """`SteadyProgress.setup_wall`: the start's making (a bed), not in `wall_time`."""
+    setup_cpu: float = 0.0
+    """`SteadyProgress.setup_cpu`, not in `cpu_time`."""
 
     @property
     def steady(self) -> bool:
@@ -404,6 +410,14 @@ class SteadyProgress:
     """Times the averaged phase failed its own test and its first half joined the spin-up."""
     reached_windows: int | None = None
     """Spin-up windows when the spin-up's test first held (None: not yet)."""
+    cpu: float = 0.0
+    """Process CPU time so far (s, every thread's; NaN where part of the run was not timed:
+    a checkpoint written before 2026-12-21)."""
+    setup_wall: float = 0.0
+    """Wall time spent making the start before the first window (s; a campaign's bed
+    building: `campaign.run_point`), not in `wall`; NaN where it was not timed."""
+    setup_cpu: float = 0.0
+    """Process CPU time of that setup (s), not in `cpu`."""
 
 
 @dataclasses.dataclass
@@ -487,6 +501,7 @@ def _steady_loop(scene, p, average, criteria, light, averaging, save_every, on_w
     import time
 
     tic = time.perf_counter() - p.wall
+    cpu_tic = time.process_time() - p.cpu  # NaN stays NaN: a part of the run was not timed
     watch = TransportWatch(criteria.dead_after, transport_speed(scene))
     watch.last_live, watch.quiet = p.watch
     theta = float(scene.theta)
@@ -501,6 +516,7 @@ def _steady_loop(scene, p, average, criteria, light, averaging, save_every, on_w
 
     def checkpoint():
         p.wall = time.perf_counter() - tic
+        p.cpu = time.process_time() - cpu_tic
         p.watch = (watch.last_live, watch.quiet)
         if on_progress is not None:
             on_progress(p)
@@ -556,7 +572,8 @@ def _steady_loop(scene, p, average, criteria, light, averaging, save_every, on_w
                if p.series else {})
     run = _summarise(scene, p.state, verdict, p.averaged, criteria, samples, p.elapsed,
                      p.died_at, time.perf_counter() - tic, p.steps)
-    return dataclasses.replace(run, slides=p.slides)
+    return dataclasses.replace(run, slides=p.slides, cpu_time=time.process_time() - cpu_tic,
+                               setup_wall=p.setup_wall, setup_cpu=p.setup_cpu)
 
 
 def _forget_profiles(windows: list[Window]) -> None:
@@ -633,6 +650,11 @@ def combine(runs: list[SteadyRun], scene: Scene):
     return whole, errors
 
 
+def _finite_or_none(value: float) -> float | None:
+    """A time for a checkpoint's JSON: None where it is NaN (not timed)."""
+    return float(value) if math.isfinite(value) else None
+
+
 _WINDOW_SCALARS = ("t0", "t1", "Q", "M", "fluid_momentum", "bottom_impulse", "z_r")
 
 
@@ -662,6 +684,8 @@ def save_progress(folder, progress: SteadyProgress, scene: Scene, numerics: Nume
                 series=[{k: np.asarray(v).tolist() for k, v in s.items()}
                         for s in progress.series],
                 elapsed=progress.elapsed, steps=progress.steps, wall=progress.wall,
+                **{k: _finite_or_none(getattr(progress, k))
+                   for k in ("cpu", "setup_wall", "setup_cpu")},
                 died_at=progress.died_at, watch=list(progress.watch), slides=progress.slides,
                 reached_windows=progress.reached_windows,
                 grids=[[g.tolist() for g in grid] for grid in grids])
@@ -708,6 +732,9 @@ def load_progress(folder, scene: Scene | None = None,
     spin = [window(w, None) for w in meta["spin"]]
     averaged = [window(w, s) for w, s in zip(meta["averaged"], sums)]
     series = [{k: np.asarray(v) for k, v in s.items()} for s in meta["series"]]
+    timed = {k: math.nan if meta.get(k) is None else float(meta[k])  # None: not timed
+             for k in ("cpu", "setup_wall", "setup_cpu")}
     return SteadyProgress(ckpt.state, spin, averaged, series, meta["elapsed"], meta["steps"],
-                          meta["wall"], meta["died_at"], tuple(meta["watch"]),
-                          meta.get("slides", 0), meta.get("reached_windows"))
+                          meta["wall"], died_at=meta["died_at"], watch=tuple(meta["watch"]),
+                          slides=meta.get("slides", 0),
+                          reached_windows=meta.get("reached_windows"), **timed)

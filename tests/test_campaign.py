@@ -106,9 +106,15 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
              for p in (first, second)]
     assert [_physics(r) for r in results] == [_physics(r) for r in whole]
     assert results[1]["run_info"]["resumed_at"] == pytest.approx(2.0, abs=0.01)
+    # CPU time and the bed's building are timed, and carried across the kill by the checkpoints
+    for info in [r["run_info"] for r in results + whole]:
+        assert info["cpu_s"] > 0 and info["build_s"] > 0 and info["build_cpu_s"] > 0, info
     pooled = json.loads((tmp_path / "whole" / "results.json").read_text())
     rows = pooled["conditions"][0]["points"]
     assert [r["theta"] for r in rows] == [0.3, 0.4] and rows[0]["seeds"] == [0]
+    assert pooled["cpu_time_s"] == pytest.approx(sum(
+        r["run_info"]["cpu_s"] + r["run_info"]["build_cpu_s"] for r in whole))
+    assert pooled["cpu_timed_runs"] == 2
 
 
 def test_a_point_commit_waits_out_another_commit_and_says_when_it_cannot(tmp_path, monkeypatch):
@@ -292,7 +298,7 @@ def test_seeds_pool_their_whole_averages_with_the_batches_errors(tmp_path):
                      steady={"reached": True, "died_at": None}, averaged_time=100.0,
                      batches=len(batches), bagnold={f: whole for f in fields},
                      batch_values={f: batches for f in fields},
-                     run_info={"wall_s": 100.0 + seed})
+                     run_info={"wall_s": 100.0 + seed, "cpu_s": 150.0, "build_cpu_s": 10.0})
         (tmp_path / "points" / "c" / f"theta0.03-L200-seed{seed}.json").write_text(
             json.dumps(point))
     result = campaign.collect(tmp_path, write=False)
@@ -300,6 +306,14 @@ def test_seeds_pool_their_whole_averages_with_the_batches_errors(tmp_path):
     assert row["z_r"] == pytest.approx(13.4) and row["seeds"] == [0, 1]
     assert row["batches"] == [2, 2]
     assert row["wall_s"] == result["point_time_s"] == 201.0
+    assert row["cpu_s"] == result["cpu_time_s"] == 320.0 and result["cpu_timed_runs"] == 2
+    untimed = tmp_path / "points" / "c" / "theta0.03-L200-seed0.json"  # from before 2026-12-21
+    old = json.loads(untimed.read_text())
+    old["run_info"] = {"wall_s": 100.0}
+    untimed.write_text(json.dumps(old))
+    result = campaign.collect(tmp_path, write=False)
+    assert result["conditions"][0]["points"][0]["cpu_s"] is None
+    assert result["cpu_time_s"] == 0.0 and result["cpu_timed_runs"] == 0
     assert row["z_r_err"] == pytest.approx(np.std([15.0, 17.5, 13.4, 13.2], ddof=1) / 2)
     # two seeds 2.0 apart whose batches scatter by 0.1: the seeds' error, 1.0, is the larger
     assert campaign._pooled_error([1.0, 3.0], [0.95, 1.05, 2.95, 3.05]) == pytest.approx(1.0)

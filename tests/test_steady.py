@@ -340,9 +340,13 @@ def test_a_float32_runs_windows_keep_their_sums_in_float32(tmp_path):
 
     windows = [Window(k, k + 1.0, 0.1, 0.2, 3.0, 0.04, sums) for k, sums in enumerate(kept)]
     progress = steady.SteadyProgress(state, [], windows, [dict(sol.samples)], 1.0, 100, 1.0,
-                                     None, (0.5, False))
+                                     None, (0.5, False), cpu=1.5, setup_wall=float("nan"),
+                                     setup_cpu=0.25)
     steady.save_progress(tmp_path / "ck", progress, scene, numerics)
     back = steady.load_progress(tmp_path / "ck", scene, numerics)
+    # the times come back, an untimed one as NaN (a checkpoint from before they were kept)
+    assert (back.wall, back.cpu, back.setup_cpu) == (1.0, 1.5, 0.25)
+    assert math.isnan(back.setup_wall)
     for w, k in zip(back.averaged, kept):
         for a, b in zip(jax.tree.leaves(w.sums), jax.tree.leaves(k)):
             assert np.asarray(a).dtype == np.float32

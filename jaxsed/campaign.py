@@ -244,7 +244,13 @@ def outcome(steady: bool, died_at: float | None) -> str:
     return "steady" if steady else ("died" if died_at is not None else "NOT steady")
 
 
-def commit_point(out, result: dict, say=print) -> bool:
+def say_now(line: str) -> None:
+    """A progress line, printed at once (a campaign's log is a file someone tails: a buffered
+    print would hold its lines for minutes)."""
+    print(line, flush=True)
+
+
+def commit_point(out, result: dict, say=say_now) -> bool:
     """Commit a finished point's files (``DIR/points/<key>.json`` and ``.npz``, and the removal
     of its parked checkpoint) in the git repository that holds `out`, those files only
     (whatever else is staged stays staged), so that a campaign of days lands point by point;
@@ -261,7 +267,7 @@ def commit_point(out, result: dict, say=print) -> bool:
     return commit_files(out, files if any(f.exists() for f in files) else [], message, say)
 
 
-def commit_files(out, files: list, message: str, say=print) -> bool:
+def commit_files(out, files: list, message: str, say=say_now) -> bool:
     """Commit `files` (present or removed) in the git repository that holds `out`, those files
     only; returns whether it did. Concurrent commits of the same repository (another shard,
     the user) are waited out for up to a minute; a folder outside a repository, or a failing
@@ -284,7 +290,7 @@ def commit_files(out, files: list, message: str, say=print) -> bool:
     return False
 
 
-def park_point(point: Point, out, commit: bool = False, say=print) -> dict | None:
+def park_point(point: Point, out, commit: bool = False, say=say_now) -> dict | None:
     """Pack a started point's newest checkpoint into ``DIR/parked/<key>.tar.xz``
     (`jaxsed.parking`; committed with `commit`): the point then resumes there on another
     machine, from a fresh clone. Returns {"key", "t", "bytes", "committed"}, None when the
@@ -303,7 +309,7 @@ def park_point(point: Point, out, commit: bool = False, say=print) -> dict | Non
 
 
 def park_started(spec: Spec, out, shard: tuple[int, int] = (0, 1),
-                 only: list[str] | None = None, commit: bool = False, say=print) -> list[dict]:
+                 only: list[str] | None = None, commit: bool = False, say=say_now) -> list[dict]:
     """`park_point` every unfinished point of `spec` in `shard` (of those, `only`'s) that has
     a checkpoint — running or not: a checkpoint folder is whole once it has its name — so that
     the campaign resumes on another machine. Returns park_point's rows."""
@@ -372,7 +378,7 @@ def _point_lock(work: Path):
         yield
 
 
-def run_point(point: Point, out, progress: bool | None = False, say=print,
+def run_point(point: Point, out, progress: bool | None = False, say=say_now,
               park_every: float | None = None, commit: bool = False) -> dict:
     """Run (or resume, or skip when finished) one point; returns its result dict. Raises
     `PointBusy` when another process is running it. Every `park_every` seconds of its run
@@ -428,14 +434,17 @@ def _start(point: Point, out: Path, say, fresh=True):
     resume = load_progress(work, point.scene, point.numerics)
     state = None
     if resume is None and fresh:
+        say(f"{point.key}: building its bed (L = {float(point.scene.length):g} d; minutes at "
+            "1 181 d)")
+        tic = time.perf_counter()
         state = init(point.scene, point.numerics, seed=point.seed,
                      settle_friction=point.settle_friction)
         if point.kick > 0:
             state = kick(state, fraction=0.05, speed=point.kick, seed=point.seed)
+        say(f"{point.key}: started ({state.particles.count} grains, bed built in "
+            f"{time.perf_counter() - tic:.0f} s)")
     if resume is not None:
         say(f"{point.key}: resumed at t = {float(resume.state.t):.4g}")
-    elif fresh:
-        say(f"{point.key}: started")
     return state, resume
 
 
@@ -507,7 +516,7 @@ def _batch_key(point: Point):
         point.criteria)), point.kick, point.average_inertia, point.settle_friction, _json(scene))
 
 
-def run_points_batched(todo: list[Point], out, say=print, vectorize: bool | None = None,
+def run_points_batched(todo: list[Point], out, say=say_now, vectorize: bool | None = None,
                        devices=None, on_result=None, park_every: float | None = None,
                        commit: bool = False) -> list[dict]:
     """Run the unfinished points of `todo` as `js.run_to_steady_batch`es, one per group of
@@ -581,7 +590,7 @@ def run_points_batched(todo: list[Point], out, say=print, vectorize: bool | None
     return results
 
 
-def _guarded(point: Point, out, say=print, park_every=None, commit=False) -> dict:
+def _guarded(point: Point, out, say=say_now, park_every=None, commit=False) -> dict:
     """run_point, an exception returned as {"key", "error"}: one point that fails (a bug, a full
     disk) does not stop the others; its checkpoint stays for a rerun."""
     try:
@@ -596,7 +605,7 @@ def _guarded(point: Point, out, say=print, park_every=None, commit=False) -> dic
 def _run_one(args):
     """A worker process's entry (spawned: picklable arguments)."""
     point, out, park_every, commit = args
-    return _guarded(point, out, print, park_every, commit)
+    return _guarded(point, out, say_now, park_every, commit)
 
 
 def _die_with_parent(parent: int) -> None:
@@ -625,7 +634,7 @@ def default_jobs() -> int:
 
 
 def run_campaign(spec: Spec, out, shard: tuple[int, int] = (0, 1), jobs: int = 1,
-                 say=print, batch: bool = False, vectorize: bool | None = None,
+                 say=say_now, batch: bool = False, vectorize: bool | None = None,
                  on_point=None, only: list[str] | None = None,
                  park_every: float | None = None, commit_parked: bool = False) -> list[dict]:
     """Run every unfinished point of `spec` in shard (i, n) (points k with k mod n = i; with

@@ -1,13 +1,17 @@
 """Where the time of a DEM step goes (a benchmark, not a test).
 
     python benchmarks/profile_step.py [--dtype float32] [--cores 1] [--case coupled]
+    python benchmarks/profile_step.py --checkpoint <a campaign point's work/ folder or archive>
 
 On the shaken 15 004-grain bed of throughput.py (`--case coupled`: the turbulent-bedload bed of
 its coupled case, fluid spun up) it times, in one process: the step alone in a `fori_loop` (no
 rebuilds, no fluid updates), the step with the contact kernel replaced by zero forces, and for
 the coupled bed also with the fluid's forces on the grains zeroed and with both zeroed; then one
 neighbour rebuild (and one fluid update). `--cores 1` pins the process to one core before JAX
-starts, to see how much XLA uses the second one. Prints ms per step and particle-steps/s.
+starts, to see how much XLA uses the second one. `--checkpoint`: a campaign point's newest
+state (`grain_order.load`) with its own scene and numerics instead (coupled: a transport layer
+that hundreds of time units have made, e.g. a saltation cloud). Prints ms per step and
+particle-steps/s.
 """
 
 from __future__ import annotations
@@ -23,6 +27,8 @@ def main():
     parser.add_argument("--cores", type=int, default=0, help="pin to this many cores (0 = all)")
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--case", choices=("dry", "coupled"), default="dry")
+    parser.add_argument("--checkpoint", default=None,
+                        help="a campaign point's work/ folder or parked archive (its newest state)")
     args = parser.parse_args()
     if args.cores:
         os.sched_setaffinity(0, set(range(args.cores)))
@@ -37,7 +43,16 @@ def main():
     from jaxsed.neighbors import rebuild
     from throughput import coupled_bed, settled_bed, shaken
 
-    if args.case == "coupled":
+    if args.checkpoint is not None:
+        from pathlib import Path
+
+        import grain_order
+
+        scene, numerics, state = grain_order.load(Path(args.checkpoint))
+        args.dtype, args.case = numerics.dtype, "coupled" if state.fluid is not None else "dry"
+        print(f"{args.checkpoint}: t = {float(state.t):.4g}, {state.particles.count} grains, "
+              f"{state.contacts.capacity} slots, k_n = {numerics.stiffness:g}, {args.dtype}")
+    elif args.case == "coupled":
         numerics = js.Numerics(dtype=args.dtype, fluid_every=10)
         _, scene, state, _ = coupled_bed("large", args.dtype)
     else:

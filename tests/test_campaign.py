@@ -97,6 +97,8 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
     assert where[0]["t"] == pytest.approx(first_result["steady"]["spinup_time"]
                                           + first_result["averaged_time"]) and where[0]["t"] > 0
     assert main(["campaign", str(spec_file), "--out", str(tmp_path / "killed"), "--status"]) == 0
+    before = steady.load_progress(campaign._paths(tmp_path / "killed", second)[2])
+    assert before.cpu > 0 and before.setup_wall > 0 and before.setup_cpu > 0
     undo()
     lines = []
     results = campaign.run_campaign(spec, tmp_path / "killed", say=lines.append)
@@ -109,6 +111,9 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
     # CPU time and the bed's building are timed, and carried across the kill by the checkpoints
     for info in [r["run_info"] for r in results + whole]:
         assert info["cpu_s"] > 0 and info["build_s"] > 0 and info["build_cpu_s"] > 0, info
+    resumed = results[1]["run_info"]  # the killed process's share is in it, its bed's as built
+    assert resumed["cpu_s"] > before.cpu
+    assert (resumed["build_s"], resumed["build_cpu_s"]) == (before.setup_wall, before.setup_cpu)
     pooled = json.loads((tmp_path / "whole" / "results.json").read_text())
     rows = pooled["conditions"][0]["points"]
     assert [r["theta"] for r in rows] == [0.3, 0.4] and rows[0]["seeds"] == [0]

@@ -24,6 +24,9 @@ Every point (condition, Θ, seed) is a `js.run_to_steady` from `js.init(scene, s
 checkpointed after every window in ``DIR/work/…`` and written, when done, as one small JSON file
 ``DIR/points/<condition>/theta<Θ>-L<L>-seed<seed>.json`` (atomically: written beside and
 renamed), with the averaged profiles beside it (``.npz``, float32, up to 40 d above z_r).
+Its "run_info" says what the point cost, summed over every process that ran a part of it:
+"wall_s" (the steady run, wall clock), "cpu_s" (its process CPU time, every thread's),
+"build_s" and "build_cpu_s" (its bed's building, not in the other two).
 With ``--batch`` the points of each condition and domain run together as one
 `js.run_to_steady_batch` (one vmapped program on an accelerator), each member checkpointing
 and finishing as a point of its own. A rerun skips finished points and resumes a started one

@@ -127,7 +127,8 @@ def equal_shapes(states: list[SimState], numerics: Numerics,
         c = s.contacts
         if (c.window, c.capacity) != (window, capacity):
             c = new_contacts(s.particles, c.cell_height, c.skin, 1.0, previous=c,
-                             at_least=(window, capacity), kernel=native.resolve(numerics.kernel))
+                             at_least=(window, capacity), kernel=native.resolve(numerics.kernel),
+                             bed_skin=c.bed_skin)
             s = eqx.tree_at(lambda q: q.contacts, s, c)
         out.append(s)
     return out

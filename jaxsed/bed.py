@@ -107,7 +107,8 @@ def init_particles(scene: Scene, numerics: Numerics | None = None, x=None, z=Non
                           fixed=jnp.asarray(fixed), cell_width=grid.cell_width,
                           n_cells=grid.n_cells)
     contacts = new_contacts(particles, grid.cell_height, numerics.skin,
-                            numerics.capacity_safety, kernel=native.resolve(numerics.kernel))
+                            numerics.capacity_safety, kernel=native.resolve(numerics.kernel),
+                            bed_skin=numerics.bed_skin)
     state = SimState(particles=particles, contacts=contacts, fluid=None,
                      t=jnp.zeros((), jnp.float64),
                      error=jnp.zeros((), jnp.int32), error_particle=jnp.full((), -1, jnp.int32),
@@ -311,7 +312,7 @@ def loose_bed(scene: Scene, numerics: Numerics, seed: int = 0,
     c = state.contacts
     state = eqx.tree_at(lambda s: s.contacts, state, new_contacts(
         state.particles, c.cell_height, c.skin, numerics.capacity_safety, previous=c,
-        at_least=DENSE_CAPACITY, kernel=native.resolve(numerics.kernel)))
+        at_least=DENSE_CAPACITY, kernel=native.resolve(numerics.kernel), bed_skin=c.bed_skin))
     return state
 
 
@@ -380,7 +381,8 @@ def tile(scene: Scene, numerics: Numerics, state: SimState, copies: int) -> SimS
                            (jnp.asarray(mapped, jnp.int32), jnp.tile(c.xi, (1, copies)),
                             jnp.tile(c.xi_wall, copies)))
     contacts = new_contacts(tiled.particles, c.cell_height, c.skin, numerics.capacity_safety,
-                            previous=previous, kernel=native.resolve(numerics.kernel))
+                            previous=previous, kernel=native.resolve(numerics.kernel),
+                            bed_skin=c.bed_skin)
     # the column is per unit bed area: the tiled bed has the same one
     tiled = eqx.tree_at(lambda s: (s.contacts, s.fluid), tiled, (contacts, state.fluid),
                         is_leaf=lambda x: x is None)

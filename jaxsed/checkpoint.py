@@ -25,13 +25,15 @@ import orbax.checkpoint as ocp
 
 from .scene import EXECUTION_FIELDS, Numerics, PhysicalScales, Scene
 from .sharding import on_one_device
-from .state import SimState
+from .state import Contacts, SimState
 
 __all__ = ["Checkpoint", "save_checkpoint", "load_checkpoint", "read_checkpoint", "Manager",
            "CheckpointMismatch", "field_values"]
 
-FORMAT = 2
-"""Checkpoint layout version (2 since SimState lost its unused PRNG key, 2026-12-18)."""
+FORMAT = 3
+"""Checkpoint layout version (2 since SimState lost its unused PRNG key, 2026-12-18; 3 since
+the neighbour table keeps a margin per grain, 2026-12-21). Layout 2 still restores
+(`_from_layout_2`)."""
 
 
 class CheckpointMismatch(ValueError):
@@ -70,11 +72,46 @@ def _items(state: SimState, scene: Scene, numerics: Numerics, sums, extra):
                               meta=ocp.args.JsonSave(meta))
 
 
+_LAYOUT_2_CONTACT_ARRAYS = ("nbr", "xi", "reach", "sqrt_m_red", "xi_wall", "travel",
+                            "n_rebuilds")
+
+
+def _layout_2_skeleton(abstract: dict) -> tuple[dict, object]:
+    """(the skeleton of a layout-2 checkpoint made restorable, its old `Contacts`): the contacts
+    (unpickled without the fields they did not have) become the dict of the arrays they saved."""
+    state = abstract["state"]
+    old = state.contacts
+    object.__setattr__(state, "contacts",
+                       {name: getattr(old, name) for name in _LAYOUT_2_CONTACT_ARRAYS})
+    return abstract, old
+
+
+def _from_layout_2(tree: dict, old) -> dict:
+    """A layout-2 state in layout 3: the one skin of its table as every grain's margin (h = skin/2,
+    the same table) and its travel, a displacement bound in d, as the share of h it used (`old`:
+    the skeleton's contacts, whose static fields are right)."""
+    import jax.numpy as jnp
+
+    state = tree["state"]
+    arrays = state.contacts
+    half = 0.5 * old.skin
+    contacts = Contacts(**{**arrays, "travel": arrays["travel"] / half},
+                        margin=jnp.full(arrays["xi_wall"].shape, half, arrays["xi_wall"].dtype),
+                        window=old.window, cell_height=old.cell_height, skin=old.skin,
+                        bed_skin=old.skin)
+    return {**tree, "state": dataclasses.replace(state, contacts=contacts)}
+
+
 def _restore(meta: dict, read_arrays) -> Checkpoint:
-    if meta.get("format") != FORMAT:
-        raise CheckpointMismatch(f"checkpoint format {meta.get('format')!r} is not {FORMAT}")
+    layout = meta.get("format")
+    if layout not in (2, FORMAT):
+        raise CheckpointMismatch(f"checkpoint format {layout!r} is not {FORMAT} (nor 2)")
     abstract = pickle.loads(base64.b64decode(meta["skeleton"]))
+    if layout == 2:
+        abstract, old = _layout_2_skeleton(abstract)
     tree = read_arrays(abstract)
+    if layout == 2:
+        tree = _from_layout_2(tree, old)
     scene = dict(meta["scene"])
     if scene.get("scales") is not None:
         scene["scales"] = PhysicalScales(**scene["scales"])

@@ -195,6 +195,21 @@ def grow_fluid(scene: Scene, state: SimState, numerics: Numerics, failed: SimSta
     return eqx.tree_at(lambda s: s.fluid, state, column)
 
 
+def with_bed_skin(state: SimState, numerics: Numerics) -> SimState:
+    """`state` with its neighbour table rebuilt for `numerics.bed_skin` where it was built for
+    another (an execution choice: a checkpoint resumes under any value), springs and window
+    kept, the slots sized anew; else `state` itself."""
+    c = state.contacts
+    wanted = c.skin if numerics.bed_skin is None else min(numerics.bed_skin, c.skin)
+    if wanted == c.bed_skin or not state.particles.count:
+        return state
+    contacts = new_contacts(state.particles, c.cell_height, c.skin, numerics.capacity_safety,
+                            previous=c, at_least=(c.window, 0),
+                            kernel=native.resolve(numerics.kernel), bed_skin=wanted)
+    log.info("jaxsed: neighbour table rebuilt for bed skin %g (was %g)", wanted, c.bed_skin)
+    return eqx.tree_at(lambda s: s.contacts, state, contacts)
+
+
 def grow_capacity(state: SimState, numerics: Numerics, code: int,
                   failed: SimState | None = None) -> SimState:
     """`state` with neighbour buffers large enough for the configuration `failed` where the
@@ -203,7 +218,7 @@ def grow_capacity(state: SimState, numerics: Numerics, code: int,
     kernel = native.resolve(numerics.kernel)
     at_least = grown_buffers(c, code, [] if failed is None else [failed.particles], kernel)
     contacts = new_contacts(state.particles, c.cell_height, c.skin, numerics.capacity_safety,
-                            previous=c, at_least=at_least, kernel=kernel)
+                            previous=c, at_least=at_least, kernel=kernel, bed_skin=c.bed_skin)
     log.info("jaxsed: neighbour buffers grown from (window %d, slots %d) to (%d, %d); chunk re-run",
              c.window, c.capacity, contacts.window, contacts.capacity)
     return eqx.tree_at(lambda s: s.contacts, state, contacts)
@@ -257,6 +272,7 @@ def simulate(scene: Scene, state: SimState, duration: float, numerics: Numerics 
     """
     numerics = Numerics() if numerics is None else numerics
     _check_state(state, numerics)
+    state = with_bed_skin(state, numerics)
     if not (math.isfinite(duration) and duration >= 0):
         raise ValueError(f"duration = {duration!r} is invalid: allowed is duration >= 0")
     if save_every is not None and not (math.isfinite(save_every) and save_every > 0):

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from . import native
 from .state import Contacts, ErrorCode, Particles
 
-__all__ = ["NeighborColumns", "branch", "build_table", "rebuild", "needs_rebuild",
+__all__ = ["NeighborColumns", "branch", "margins", "build_table", "rebuild", "needs_rebuild",
            "required_capacity", "new_contacts"]
 
 _KEY_SPACE = 2**31 - 1
@@ -72,16 +72,33 @@ def _candidates(p: Particles, cell_height: float, window: int):
     return cand, largest_window
 
 
-def build_table(p: Particles, cell_height: float, skin: float, window: int, capacity: int):
-    """Neighbour table [capacity, N] of pairs closer than R_i + R_j + skin, and the largest window
-    and neighbour count found (for overflow detection and sizing). Glued–glued pairs are left out:
-    their forces act on nothing."""
+def margins(p: Particles, skin: float, bed_skin: float):
+    """[N] margins h_i (half skins) for a table built now: h_i = |v_i| τ within [bed_skin/2,
+    skin/2], τ = (skin/2) / max|v| — the fastest grain gets skin/2, a grain at rest bed_skin/2,
+    so that at constant speeds every grain uses its margin up in the same time τ and the
+    table is as narrow as the bed's where the bed is still (docs/model-notes.md 27). One skin
+    (bed_skin = skin): skin/2 for every grain. Every pair then found lies within the cells'
+    cutoff, largest diameter + skin, as h_i + h_j ≤ skin."""
+    half = 0.5 * skin
+    if bed_skin >= skin:
+        return jnp.full(p.z.shape, half, p.z.dtype)
+    speed = jnp.sqrt(p.vx * p.vx + p.vz * p.vz)
+    fastest = jnp.max(jnp.where(jnp.isfinite(speed), speed, 0.0), initial=0.0)
+    share = jnp.where(fastest > 0, speed / jnp.where(fastest > 0, fastest, 1.0), 0.0)
+    # a numerical choice, not physics: no derivative flows through it (nor through √ at rest)
+    return jax.lax.stop_gradient(jnp.clip(half * share, 0.5 * bed_skin, half).astype(p.z.dtype))
+
+
+def build_table(p: Particles, cell_height: float, margin, window: int, capacity: int):
+    """Neighbour table [capacity, N] of pairs closer than R_i + R_j + h_i + h_j (`margin` [N]:
+    the h of `margins`), and the largest window and neighbour count found (for overflow
+    detection and sizing). Glued–glued pairs are left out: their forces act on nothing."""
     n = p.count
     cand, largest_window = _candidates(p, cell_height, window)
     j = jnp.minimum(cand, n - 1)
     dx, dz = branch(p.cell[:, None], p.x_local[:, None], p.z[:, None],
                     p.cell[j], p.x_local[j], p.z[j], p.cell_width, p.n_cells)
-    reach = 0.5 * (p.diameter[:, None] + p.diameter[j]) + skin
+    reach = 0.5 * (p.diameter[:, None] + p.diameter[j]) + (margin[:, None] + margin[j])
     keep = (cand < n) & (cand != jnp.arange(n)[:, None]) & (dx * dx + dz * dz < reach * reach)
     keep = keep & ~(p.fixed[:, None] & p.fixed[j])
     slot = jnp.cumsum(keep, axis=1) - 1
@@ -92,7 +109,7 @@ def build_table(p: Particles, cell_height: float, skin: float, window: int, capa
     return table[:, :capacity].T, largest_window, largest_count
 
 
-_build_table = jax.jit(build_table, static_argnums=(1, 2, 3, 4))
+_build_table = jax.jit(build_table, static_argnums=(1, 3, 4))
 _largest_window = jax.jit(lambda p, cell_height: _candidates(p, cell_height, 1)[1],
                           static_argnums=1)
 
@@ -122,28 +139,28 @@ def _slot_constants(p: Particles, nbr, everyone: Particles | None = None):
             jnp.where(valid, jnp.sqrt(1.0 / inv_sum), 0.0))
 
 
-def _contacts(p: Particles, nbr, xi, xi_wall, n_rebuilds, window, cell_height, skin,
-              everyone: Particles | None = None):
+def _contacts(p: Particles, nbr, xi, xi_wall, n_rebuilds, margin, window, cell_height, skin,
+              bed_skin, everyone: Particles | None = None):
     reach, sqrt_m_red = _slot_constants(p, nbr, everyone)
     return Contacts(nbr=nbr, xi=xi, reach=reach, sqrt_m_red=sqrt_m_red, xi_wall=xi_wall,
-                    travel=jnp.zeros((), p.z.dtype), n_rebuilds=n_rebuilds,
-                    window=window, cell_height=cell_height, skin=skin)
+                    margin=margin, travel=jnp.zeros((), p.z.dtype), n_rebuilds=n_rebuilds,
+                    window=window, cell_height=cell_height, skin=skin, bed_skin=bed_skin)
 
 
-def _table_xla(p: Particles, c: Contacts):
+def _table_xla(p: Particles, c: Contacts, margin):
     """(table, springs carried over, largest window, largest count) of `build_table` and
-    `_remap_history`: the reference formulation of `_table_native`."""
-    nbr, largest_window, largest_count = build_table(p, c.cell_height, c.skin, c.window,
+    `_remap_history` with the margins `margin`: the reference formulation of `_table_native`."""
+    nbr, largest_window, largest_count = build_table(p, c.cell_height, margin, c.window,
                                                      c.capacity)
     return (nbr, _remap_history(c.nbr, c.xi, nbr, p.count), largest_window.astype(jnp.int32),
             largest_count.astype(jnp.int32))
 
 
-def _native_table(p: Particles, old_nbr, old_xi, cell_height: float, skin: float, window: int,
+def _native_table(p: Particles, margin, old_nbr, old_xi, cell_height: float, window: int,
                   capacity: int):
     """(table [capacity, N], springs carried from (old_nbr, old_xi), largest window, largest
-    count) by the CPU custom call of `jaxsed/native/neighbor_table.cc`: `build_table` and
-    `_remap_history`, slot for slot."""
+    count) by the CPU custom call of `jaxsed/native/neighbor_table.cc`: `build_table` (margins
+    `margin`) and `_remap_history`, slot for slot."""
     native.load()
     dtype = p.z.dtype
     n = p.count
@@ -153,20 +170,20 @@ def _native_table(p: Particles, old_nbr, old_xi, cell_height: float, skin: float
                              jax.ShapeDtypeStruct((), jnp.int32),
                              jax.ShapeDtypeStruct((), jnp.int32)),
                             vmap_method="sequential")
-    return call(p.cell, p.x_local, p.z, p.diameter, p.fixed, old_nbr, old_xi.astype(dtype),
-                cell_height=float(cell_height), cell_width=float(p.cell_width),
-                skin=float(skin), window=int(window), n_cells=int(p.n_cells))
+    return call(p.cell, p.x_local, p.z, p.diameter, p.fixed, margin.astype(dtype), old_nbr,
+                old_xi.astype(dtype), cell_height=float(cell_height),
+                cell_width=float(p.cell_width), window=int(window), n_cells=int(p.n_cells))
 
 
-_native_table_jit = jax.jit(_native_table, static_argnums=(3, 4, 5, 6))
+_native_table_jit = jax.jit(_native_table, static_argnums=(4, 5, 6))
 
 
 @jax.custom_jvp
-def _table_native(p: Particles, c: Contacts):
+def _table_native(p: Particles, c: Contacts, margin):
     """`_table_xla` as the CPU custom call of `jaxsed/native/neighbor_table.cc`: the same
     table slot for slot, from one sort and one pass over the grains. Derivatives (of the
     carried springs; the table is integer): the XLA formulation's (custom JVP)."""
-    return _native_table(p, c.nbr, c.xi, c.cell_height, c.skin, c.window, c.capacity)
+    return _native_table(p, margin, c.nbr, c.xi, c.cell_height, c.window, c.capacity)
 
 
 @_table_native.defjvp
@@ -183,50 +200,58 @@ def rebuild(p: Particles, c: Contacts, everyone: Particles | None = None, first_
     `kernel` "native" builds the table of a whole (unsplit) set of grains with the CPU custom
     call (`_table_native`), else XLA builds it."""
     if everyone is None:
+        margin = margins(p, c.skin, c.bed_skin)
         table = _table_native if kernel == "native" and p.count else _table_xla
-        nbr, xi, largest_window, largest_count = table(p, c)
+        nbr, xi, largest_window, largest_count = table(p, c, margin)
     else:
-        nbr, largest_window, largest_count = build_table(everyone, c.cell_height, c.skin,
+        margin = margins(everyone, c.skin, c.bed_skin)
+        nbr, largest_window, largest_count = build_table(everyone, c.cell_height, margin,
                                                          c.window, c.capacity)
         nbr = jax.lax.dynamic_slice_in_dim(nbr, first_row, p.count, axis=1)
+        margin = jax.lax.dynamic_slice_in_dim(margin, first_row, p.count)
         xi = _remap_history(c.nbr, c.xi, nbr, everyone.count)
     error = jnp.where(largest_window > c.window, ErrorCode.WINDOW_OVERFLOW, 0)
     error = error | jnp.where(largest_count > c.capacity, ErrorCode.NEIGHBOR_OVERFLOW, 0)
-    new = _contacts(p, nbr, xi, c.xi_wall, c.n_rebuilds + 1, c.window, c.cell_height, c.skin,
-                    everyone)
+    new = _contacts(p, nbr, xi, c.xi_wall, c.n_rebuilds + 1, margin, c.window, c.cell_height,
+                    c.skin, c.bed_skin, everyone)
     return new, error.astype(jnp.int32)
 
 
 def needs_rebuild(c: Contacts):
-    """True once a particle may have moved more than skin/2 since the last rebuild."""
-    return c.travel > 0.5 * c.skin
+    """True once a grain may have moved more than its margin since the last rebuild."""
+    return c.travel > 1.0
 
 
 def required_capacity(p: Particles, cell_height: float, skin: float,
-                      kernel: str = "xla") -> tuple[int, int]:
-    """(window, neighbours): the largest cell window and neighbour count of this configuration.
+                      kernel: str = "xla", bed_skin: float | None = None) -> tuple[int, int]:
+    """(window, neighbours): the largest cell window and neighbour count of this configuration
+    with the margins of (skin, bed_skin) (`margins`; bed_skin None = skin).
     `kernel` "native": one custom call (a window of N takes every candidate) instead of two XLA
     programs, each compiled per shape and capacity (≈ 1.3 s apiece; 188 s of the test suite)."""
+    margin = margins(p, skin, skin if bed_skin is None else bed_skin)
     if kernel == "native":
         empty = jnp.zeros((0, p.count), jnp.int32)
-        _, _, window, count = _native_table_jit(p, empty, empty.astype(p.z.dtype), cell_height,
-                                                skin, max(p.count, 1), 1)
+        _, _, window, count = _native_table_jit(p, margin, empty, empty.astype(p.z.dtype),
+                                                cell_height, max(p.count, 1), 1)
         return max(int(window), 1), int(count)
     window = max(int(_largest_window(p, cell_height)), 1)
-    _, _, count = _build_table(p, cell_height, skin, window, 3 * window)
+    _, _, count = _build_table(p, cell_height, margin, window, 3 * window)
     return window, int(count)
 
 
 def new_contacts(p: Particles, cell_height: float, skin: float, safety: float,
                  previous: Contacts | None = None, at_least: tuple[int, int] = (0, 0),
-                 kernel: str = "xla") -> Contacts:
+                 kernel: str = "xla", bed_skin: float | None = None) -> Contacts:
     """Contacts sized for `p` with headroom `safety` (and at least `at_least` = (window, K)),
-    the table built by XLA or by the native call (`kernel`, as `Numerics.kernel` resolves).
+    the table built by XLA or by the native call (`kernel`, as `Numerics.kernel` resolves),
+    with the margins of (skin, bed_skin) (`margins`; bed_skin None = skin).
 
     The springs of `previous` are carried over, so growing the buffers keeps the contact history.
     """
     n = p.count
-    window, count = required_capacity(p, cell_height, skin, kernel) if n else (0, 0)
+    bed_skin = skin if bed_skin is None else min(bed_skin, skin)
+    margin = margins(p, skin, bed_skin)
+    window, count = required_capacity(p, cell_height, skin, kernel, bed_skin) if n else (0, 0)
     window = max(int(math.ceil(window * safety)) + 1, at_least[0])
     capacity = max(int(math.ceil(count * safety)) + 1, at_least[1])
     # without `previous` the old table is empty and every spring starts at 0
@@ -236,15 +261,16 @@ def new_contacts(p: Particles, cell_height: float, skin: float, safety: float,
         nbr = jnp.zeros((capacity, 0), jnp.int32)
         xi = jnp.zeros(nbr.shape, p.z.dtype)
     elif kernel == "native":
-        nbr, xi, _, _ = _native_table_jit(p, old_nbr, old_xi, cell_height, skin, window,
+        nbr, xi, _, _ = _native_table_jit(p, margin, old_nbr, old_xi, cell_height, window,
                                           capacity)
     else:
-        nbr, _, _ = _build_table(p, cell_height, skin, window, capacity)
+        nbr, _, _ = _build_table(p, cell_height, margin, window, capacity)
         xi = _remap_history(old_nbr, old_xi, nbr, n)
     if previous is None:
         xi_wall = jnp.zeros((n,), p.z.dtype)
         n_rebuilds = jnp.zeros((), jnp.int32)
     else:
         xi_wall, n_rebuilds = previous.xi_wall, previous.n_rebuilds
-    return jax.jit(_contacts, static_argnums=(5, 6, 7))(p, nbr, xi, xi_wall, n_rebuilds, window,
-                                                        cell_height, skin)
+    return jax.jit(_contacts, static_argnums=(6, 7, 8, 9))(p, nbr, xi, xi_wall, n_rebuilds,
+                                                           margin, window, cell_height, skin,
+                                                           bed_skin)

@@ -55,8 +55,8 @@ def grown_buffers(contacts: Contacts, codes, failed: Sequence[Particles],
     window, capacity = contacts.window, contacts.capacity
     if not np.any(codes & _BUFFERS):
         return window, capacity
-    need = ([required_capacity(p, contacts.cell_height, contacts.skin, kernel) for p in failed]
-            or [(window, capacity)])
+    need = ([required_capacity(p, contacts.cell_height, contacts.skin, kernel,
+                               contacts.bed_skin) for p in failed] or [(window, capacity)])
     if np.any(codes & ErrorCode.WINDOW_OVERFLOW):
         window = max(math.ceil(max(w for w, _ in need) * WINDOW_GROWTH), window + 1)
     if np.any(codes & ErrorCode.NEIGHBOR_OVERFLOW):

@@ -238,7 +238,7 @@ class Scene(eqx.Module):
 
 KERNELS = ("auto", "native", "xla")
 """Values of Numerics.kernel."""
-EXECUTION_FIELDS = ("devices", "kernel")
+EXECUTION_FIELDS = ("devices", "kernel", "bed_skin")
 """Numerics fields that choose how a run executes, not what it computes: a checkpoint resumes
 under any value of them."""
 
@@ -262,7 +262,14 @@ class Numerics(eqx.Module):
     """Normal contact stiffness k_n in m̄ g̃/d (m̄ = π/6; D12: 5000). Stiffer = smaller overlaps,
     smaller Δt (Δt ∝ k_n^(-1/2))."""
     skin: float = eqx.field(static=True, default=0.15)
-    """Verlet skin in d: larger = fewer neighbour rebuilds but more candidate pairs per step."""
+    """Verlet skin in d: larger = fewer neighbour rebuilds but more candidate pairs per step.
+    It sizes the neighbour search's cells and is the skin of the fastest grain (`bed_skin`)."""
+    bed_skin: float | None = eqx.field(static=True, default=None)
+    """Skin in d of a grain at rest (None = `skin`: one skin for all). Between the two each grain
+    gets a skin ∝ its speed at the rebuild, the fastest `skin` (docs/model-notes.md 27): in
+    saltation the bed keeps a narrow table while the cloud's fast grains keep a wide margin.
+    A pair is listed when its gap is below the mean of its grains' skins; it changes which
+    pairs are tested, never a force, so a checkpoint resumes under any value."""
     capacity_safety: float = eqx.field(static=True, default=1.0)
     """Neighbour slots and cell windows are sized as the current maximum times this factor,
     plus one. Every slot costs time in every step, and an overflow only costs the re-run of one
@@ -323,6 +330,9 @@ class Numerics(eqx.Module):
                              f"allowed values are {KERNELS}")
         if self.dt is not None and not (math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"Numerics.dt = {self.dt!r} is invalid: allowed is None or dt > 0")
+        if self.bed_skin is not None and not (0.01 <= self.bed_skin <= self.skin):
+            raise ValueError(f"Numerics.bed_skin = {self.bed_skin!r} is invalid: allowed is None "
+                             f"or 0.01 <= bed_skin <= skin = {self.skin!r}")
         checks = (("dt_fraction", self.dt_fraction, 5.0, "dt_fraction >= 5"),
                   ("stiffness", self.stiffness, 1e-300, "stiffness > 0"),
                   ("skin", self.skin, 0.01, "skin >= 0.01"),

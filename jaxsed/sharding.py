@@ -67,7 +67,8 @@ def device_mesh(count: int) -> Mesh:
 def _rows_of(state):
     """The state's per-grain leaves: every particle array and the table's (rows last)."""
     c = state.contacts
-    return (*jax.tree.leaves(state.particles), c.nbr, c.xi, c.reach, c.sqrt_m_red, c.xi_wall)
+    return (*jax.tree.leaves(state.particles), c.nbr, c.xi, c.reach, c.sqrt_m_red, c.xi_wall,
+            c.margin)
 
 
 def _state_specs(state):

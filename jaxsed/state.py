@@ -142,15 +142,23 @@ class Contacts(eqx.Module):
     """[K, N] sqrt of the pair's dry reduced mass (m_i against a glued partner), for γ_n."""
     xi_wall: jax.Array
     """[N] tangential spring of the contact with the bottom wall."""
+    margin: jax.Array
+    """[N] h_i, half of grain i's skin, fixed at the last rebuild (`neighbors.margins`): the
+    table holds every pair closer than R_i + R_j + h_i + h_j, so it stays valid while every
+    grain has moved less than its own h_i."""
     travel: jax.Array
-    """Upper bound of any particle's displacement since the last rebuild, Σ_steps Δt·max|v|: the
-    table is valid while it is below skin/2 (one reduction per step, no position bookkeeping)."""
+    """Upper bound of the largest share of its margin any grain has moved since the last
+    rebuild, Σ_steps Δt·max_i |v_i|/h_i: the table is valid while it is below 1 (one reduction
+    per step, no position bookkeeping)."""
     n_rebuilds: jax.Array
     """int32 number of rebuilds so far (reported, never used for control)."""
     window: int = eqx.field(static=True)
     """Candidate slots per 3-cell column window of the search."""
     cell_height: float = eqx.field(static=True)
     skin: float = eqx.field(static=True)
+    """Skin of the fastest grain (Numerics.skin), which sizes the search's cells."""
+    bed_skin: float = eqx.field(static=True)
+    """Skin of a grain at rest (Numerics.bed_skin; = skin for one skin for all)."""
 
     @property
     def capacity(self) -> int:

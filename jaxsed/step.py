@@ -207,8 +207,9 @@ class StepEnd(eqx.Module):
     """int32 OR of the grains' ErrorCode bits (0 = healthy)."""
     culprit: jax.Array
     """int32 index of the first grain with a bit (0 when none)."""
-    speed2: jax.Array
-    """Largest |v½|² (the distance the Verlet list's skin has used up this step / Δt)."""
+    pace2: jax.Array
+    """Largest |v½|²/h² (h the grain's margin, `Contacts.margin`): the share of its margin the
+    step has used up, / Δt, squared."""
     overlap: jax.Array
     """Largest overlap."""
     bottom: jax.Array
@@ -253,10 +254,12 @@ def _first_nonzero(codes):
     return jnp.where(first < n, first, 0).astype(jnp.int32)
 
 
-def _step_end_xla(k: StepConstants, p: Particles, half_kicked, res, bx, bz, top) -> StepEnd:
+def _step_end_xla(k: StepConstants, p: Particles, half_kicked, res, bx, bz, top,
+                  pace_weight) -> StepEnd:
     """The end of a step in XLA, the reference of `_step_end_native`: accelerations from the
     forces at the moved grains `p`, the final half kick of the velocities `half_kicked` (v½,
-    ω½), the error bits of the kicked grains and the step's reductions."""
+    ω½), the error bits of the kicked grains and the step's reductions (`pace_weight` [N]:
+    1/h² of each grain's margin)."""
     ax, az, alpha = _divide(k, res, bx, bz)
     vx_half, vz_half, omega_half = half_kicked
     half = 0.5 * k.dt
@@ -266,7 +269,8 @@ def _step_end_xla(k: StepConstants, p: Particles, half_kicked, res, bx, bz, top)
     bottom = jnp.sum(jnp.where(p.fixed, bx, -res.fx).astype(jnp.float64))
     return StepEnd(vx=vx, vz=vz, omega=omega_half + half * alpha, ax=ax, az=az, alpha=alpha,
                    raised=raised, culprit=culprit,
-                   speed2=_max_skipping_nan(vx_half * vx_half + vz_half * vz_half),
+                   pace2=_max_skipping_nan((vx_half * vx_half + vz_half * vz_half)
+                                           * pace_weight),
                    overlap=_max_skipping_nan(res.overlap), bottom=bottom)
 
 
@@ -278,7 +282,7 @@ def _max_skipping_nan(values):
 
 @jax.custom_jvp
 def _step_end_native(k: StepConstants, p: Particles, half_kicked, res, bx, bz,
-                     top) -> StepEnd:
+                     top, pace_weight) -> StepEnd:
     """`_step_end_xla` as the CPU custom call of `jaxsed/native/step_end.cc`: one pass over the
     grains instead of a dozen fusions and four reductions. Derivatives: the XLA formulation's
     (custom JVP)."""
@@ -294,7 +298,8 @@ def _step_end_native(k: StepConstants, p: Particles, half_kicked, res, bx, bz,
     scalars = jnp.stack([jnp.asarray(v, dtype) for v in (
         0.5 * k.dt, k.max_overlap, jnp.inf if top is None else top)])
     out = call(*half_kicked, res.fx, res.fz, res.torque, res.overlap, bx, bz,
-               k.inv_mass, k.inv_inertia, p.z, p.x_local, k.radius, p.fixed, scalars,
+               k.inv_mass, k.inv_inertia, p.z, p.x_local, k.radius, p.fixed, pace_weight,
+               scalars,
                non_finite=np.int64(ErrorCode.NON_FINITE), too_deep=np.int64(ErrorCode.OVERLAP),
                below_wall=np.int64(ErrorCode.BELOW_WALL),
                fluid_top=np.int64(ErrorCode.FLUID_TOP), check_top=top is not None)
@@ -306,10 +311,11 @@ def _step_end_native_jvp(primals, tangents):
     return jax.jvp(_step_end_xla, primals, tangents)
 
 
-def _step_end(k: StepConstants, p: Particles, half_kicked, res, bx, bz, top) -> StepEnd:
+def _step_end(k: StepConstants, p: Particles, half_kicked, res, bx, bz, top,
+              pace_weight) -> StepEnd:
     """`StepEnd` by XLA or by the native kernel (`ContactParams.kernel`)."""
     end = _step_end_native if k.contact.kernel == "native" else _step_end_xla
-    return end(k, p, half_kicked, res, bx, bz, top)
+    return end(k, p, half_kicked, res, bx, bz, top, pace_weight)
 
 
 def step(k: StepConstants, state: SimState) -> SimState:
@@ -327,7 +333,8 @@ def step(k: StepConstants, state: SimState) -> SimState:
                          omega_half + half * p.alpha))
     res, bx, bz = _forces(k, moved, c, state.fluid)
     top = None if k.fluid is None else state.fluid.grid.top
-    end = _step_end(k, moved, (vx_half, vz_half, omega_half), res, bx, bz, top)
+    end = _step_end(k, moved, (vx_half, vz_half, omega_half), res, bx, bz, top,
+                    1.0 / (c.margin * c.margin))
     t = state.t + dt.astype(state.t.dtype)
 
     particles = eqx.tree_at(lambda q: (q.vx, q.vz, q.omega, q.ax, q.az, q.alpha), moved,
@@ -336,7 +343,7 @@ def step(k: StepConstants, state: SimState) -> SimState:
     if k.shards > 1:
         raised, culprit = sharding.first_error(raised, culprit + sharding.first_row(p.count))
     first = (state.error == 0) & (raised != 0)
-    travel = c.travel + dt * jnp.sqrt(_largest(k, end.speed2))
+    travel = c.travel + dt * jnp.sqrt(_largest(k, end.pace2))
     contacts = eqx.tree_at(lambda q: (q.xi, q.xi_wall, q.travel), c, (res.xi, res.xi_wall, travel))
     state = eqx.tree_at(
         lambda s: (s.particles, s.contacts, s.t, s.error, s.error_particle, s.error_time,

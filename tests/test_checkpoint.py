@@ -88,3 +88,24 @@ def test_physical_scales_survive_a_checkpoint(tmp_path):
     state = js.init_particles(scene, numerics, x=[1.0, 4.0], z=[1.0, 1.0], fluid_surface=0.5)
     js.save_checkpoint(tmp_path / "c", state, scene, numerics)
     assert read_checkpoint(tmp_path / "c", scene, numerics).scene.scales == scene.scales
+
+
+def test_a_layout_2_checkpoint_restores_and_runs_on_as_it_did():
+    """A checkpoint of layout 2 (tests/data, written by the code of commit cda2f72, before the
+    table kept a margin per grain) restores with its one skin as every grain's margin and its
+    travel as the share of it used, and 1 time unit on it gives what that code gave."""
+    from pathlib import Path
+
+    data = Path(__file__).parent / "data"
+    ckpt = read_checkpoint(data / "format2-checkpoint")
+    c = ckpt.state.contacts
+    assert c.bed_skin == c.skin == 0.15
+    np.testing.assert_array_equal(c.margin, np.full(ckpt.state.particles.count, 0.075))
+    assert 0.0 < float(c.travel) < 1.0
+    later = js.simulate(ckpt.scene, ckpt.state, 1.0, ckpt.numerics, progress=False).state
+    expected = np.load(data / "format2-checkpoint-later.npz")
+    assert float(later.t) == pytest.approx(float(expected["t"]), abs=1e-12)
+    assert int(later.contacts.n_rebuilds) == int(expected["n_rebuilds"])
+    for name, value in (("z", later.particles.z), ("vx", later.particles.vx),
+                        ("x", later.particles.x)):
+        np.testing.assert_allclose(value, expected[name], rtol=0, atol=1e-9, err_msg=name)

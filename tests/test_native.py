@@ -193,20 +193,21 @@ def test_native_step_end_equals_xla_step_end(dtype):
                         overlap=jnp.asarray(rng.uniform(0.0, 0.01, n), dtype), n_contacts=None)
     half_kicked, bx, bz = (rows(), rows(), rows()), rows(0.1), rows(0.1) - 0.5
     top = float(jnp.max(p.z)) + 1.0
+    pace_weight = jnp.asarray(1.0 / rng.uniform(0.01, 0.25, n) ** 2, dtype)  # 1/h², h per grain
 
     @functools.partial(jax.jit, static_argnums=(0, 5, 6))
     def end(kernel, p, half_kicked, res, bx, top, jvp=False):
         k = make_constants(scene_arrays(scene, dtype), numerics, p, jnp.asarray(1e-3, dtype))
         f = _step_end_native if kernel == "native" else _step_end_xla
         if jvp:  # the derivative in bx: a_x changes by 1/m_eff
-            _, t = jax.jvp(lambda b: f(k, p, half_kicked, res, b, bz, top), (bx,),
+            _, t = jax.jvp(lambda b: f(k, p, half_kicked, res, b, bz, top, pace_weight), (bx,),
                            (jnp.ones_like(bx),))
             return t.ax, k.inv_mass
-        return f(k, p, half_kicked, res, bx, bz, top)
+        return f(k, p, half_kicked, res, bx, bz, top, pace_weight)
 
     def both(p, res, half_kicked, top):
         ends = [end(kernel, p, half_kicked, res, bx, top) for kernel in ("xla", "native")]
-        for name in ("vx", "vz", "omega", "ax", "az", "alpha", "raised", "culprit", "speed2",
+        for name in ("vx", "vz", "omega", "ax", "az", "alpha", "raised", "culprit", "pace2",
                      "overlap"):
             x, y = (np.asarray(getattr(end, name)) for end in ends)
             assert x.dtype == y.dtype, name  # a custom JVP needs the same dtypes
@@ -306,8 +307,9 @@ def test_native_kernel_under_vmap(dry_bed):
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_native_neighbor_table_equals_xla_table(dry_bed, dtype):
     """The rebuilt table slot for slot, the springs carried to their new slots and the largest
-    window and count, on a stirred bed with grains flung up and across the periodic seam; also
-    with a window and a table too small (the overflow counts)."""
+    window and count, on a stirred bed with grains flung up and across the periodic seam, with
+    one margin for all and with a margin per grain; also with a window and a table too small
+    (the overflow counts)."""
     scene, numerics, state = _stirred(dry_bed, dtype)
     p, c = state.particles, state.contacts
     rng = np.random.default_rng(4)
@@ -318,10 +320,12 @@ def test_native_neighbor_table_equals_xla_table(dry_bed, dtype):
     c = eqx.tree_at(lambda q: q.xi, c, springs)
     small_window = c.__class__(**{**vars(c), "window": 3})
     small_table = eqx.tree_at(lambda q: (q.nbr, q.xi), c, (c.nbr[:3], c.xi[:3]))
+    per_grain = jnp.asarray(rng.uniform(0.005, 0.5 * c.skin, p.count), dtype)
     tables = []
-    for contacts in (c, small_window, small_table):
-        xla = jax.jit(neighbors._table_xla)(p, contacts)
-        ours = jax.jit(neighbors._table_native)(p, contacts)
+    for contacts, margin in ((c, c.margin), (small_window, c.margin), (small_table, c.margin),
+                             (c, per_grain)):
+        xla = jax.jit(neighbors._table_xla)(p, contacts, margin)
+        ours = jax.jit(neighbors._table_native)(p, contacts, margin)
         for x, y, name in zip(xla, ours, ("table", "springs", "window", "count")):
             np.testing.assert_array_equal(y, x, err_msg=name)
             assert x.dtype == y.dtype, name  # a custom JVP needs the same dtypes
@@ -329,6 +333,13 @@ def test_native_neighbor_table_equals_xla_table(dry_bed, dtype):
     assert int(tables[1][2]) > 3 and int(tables[2][3]) > 3  # the small sizes overflow
     assert int(jnp.sum(tables[0][0] < p.count)) > 1000
     assert np.count_nonzero(np.asarray(tables[0][1])) > 100  # springs followed their pairs
+    # smaller margins, fewer pairs (each pair listed in its partner's row too)
+    listed = [int(jnp.sum(t[0] < p.count)) for t in (tables[0], tables[3])]
+    assert listed[1] < listed[0]
+    table = np.asarray(tables[3][0])
+    slot, row = np.nonzero(table < p.count)
+    pairs = set(zip(row.tolist(), table[slot, row].tolist()))
+    assert pairs == {(j, i) for i, j in pairs}
 
 
 def test_native_sizing_and_new_buffers_equal_xla_ones(dry_bed):

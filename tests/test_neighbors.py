@@ -9,12 +9,14 @@ from jaxsed.driver import grow_capacity
 from jaxsed.state import ErrorCode
 
 
-def brute_force_pairs(x, z, diameter, fixed, length, skin):
-    """Ordered pairs (i, j) closer than R_i + R_j + skin, minimum image in x, no glued–glued."""
+def brute_force_pairs(x, z, diameter, fixed, length, skin, margin=None):
+    """Ordered pairs (i, j) closer than R_i + R_j + skin (or + h_i + h_j, `margin` h), minimum
+    image in x, no glued–glued."""
     dx = x[None, :] - x[:, None]
     dx -= length * np.round(dx / length)
     dz = z[None, :] - z[:, None]
-    reach = 0.5 * (diameter[:, None] + diameter[None, :]) + skin
+    gap = skin if margin is None else margin[:, None] + margin[None, :]
+    reach = 0.5 * (diameter[:, None] + diameter[None, :]) + gap
     close = dx * dx + dz * dz < reach * reach
     np.fill_diagonal(close, False)
     close &= ~(fixed[:, None] & fixed[None, :])
@@ -53,13 +55,37 @@ def test_pair_set_equals_brute_force(seed, length, n, high):
     assert len(expected) > n  # the test is not vacuous
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_pair_set_with_a_skin_per_grain_equals_brute_force(seed):
+    """With `Numerics.bed_skin` each grain's margin is (skin/2)·|v|/max|v| within [bed_skin/2,
+    skin/2]; the table holds exactly the pairs closer than R_i + R_j + h_i + h_j."""
+    rng = np.random.default_rng(seed)
+    length, n = 30.0, 300
+    x, z, d, fixed = random_configuration(rng, n, length, 12.0, high=20)
+    speed = np.where(fixed, 0.0, 10.0 * rng.uniform(0.0, 1.0, n) ** 2)
+    angle = rng.uniform(0, 2 * np.pi, n)
+    vx, vz = speed * np.cos(angle), speed * np.sin(angle)
+    scene = js.Scene(fluid=False, length=length)
+    numerics = js.Numerics(skin=0.6, bed_skin=0.1)
+    state = js.init_particles(scene, numerics, x=x, z=z, vx=vx, vz=vz, diameter=d, fixed=fixed)
+    margin = np.clip(0.3 * speed / speed.max(), 0.05, 0.3)
+    np.testing.assert_allclose(np.asarray(state.contacts.margin), margin, rtol=1e-12)
+    between = np.mean((margin > 0.05) & (margin < 0.3))
+    assert np.mean(margin == 0.05) > 0.1 and between > 0.3, between  # margins of every kind
+    expected = brute_force_pairs(x % length, z, d, fixed, length, None, margin)
+    assert table_pairs(state) == expected
+    wide = brute_force_pairs(x % length, z, d, fixed, length, numerics.skin)
+    narrow = brute_force_pairs(x % length, z, d, fixed, length, numerics.bed_skin)
+    assert narrow < expected < wide  # neither skin alone
+
+
 def test_overflow_bits_are_set_not_silent():
     rng = np.random.default_rng(3)
     x, z, d, fixed = random_configuration(rng, 300, 20.0, 10.0)
     scene = js.Scene(fluid=False, length=20.0)
     state = js.init_particles(scene, js.Numerics(), x=x, z=z, diameter=d, fixed=fixed)
     c = state.contacts
-    _, window, count = build_table(state.particles, c.cell_height, c.skin, 2, 2)
+    _, window, count = build_table(state.particles, c.cell_height, c.margin, 2, 2)
     assert int(window) > 2 and int(count) > 2
 
 
@@ -85,10 +111,10 @@ def _shrunk(state, window, capacity):
 
     c = state.contacts
     small = js.Contacts(nbr=c.nbr[:capacity], xi=c.xi[:capacity], reach=c.reach[:capacity],
-                        sqrt_m_red=c.sqrt_m_red[:capacity], xi_wall=c.xi_wall,
+                        sqrt_m_red=c.sqrt_m_red[:capacity], xi_wall=c.xi_wall, margin=c.margin,
                         travel=c.travel,
                         n_rebuilds=c.n_rebuilds, window=window, cell_height=c.cell_height,
-                        skin=c.skin)
+                        skin=c.skin, bed_skin=c.bed_skin)
     return eqx.tree_at(lambda s: s.contacts, state, small)
 
 
@@ -131,13 +157,15 @@ def test_overflow_is_grown_and_rerun_gives_the_never_overflowed_result(caplog):
 
 def test_a_wider_skin_rebuilds_less_and_moves_the_grains_the_same():
     """The skin decides when the table is rebuilt, never which contacts act: grains raining onto
-    a bed at skin 0.5 (js.presets.FLIGHT_SKIN) follow the 0.15 d run to round-off."""
+    a bed at the flight skin (js.presets.FLIGHT_SKIN, one for all) follow the 0.15 d run to
+    round-off."""
     scene, numerics, state = _raining()
     p = state.particles
     wide_numerics = numerics.replace(skin=js.presets.FLIGHT_SKIN)
     wide = js.init_particles(scene, wide_numerics, x=np.asarray(p.x), z=np.asarray(p.z),
                              diameter=np.asarray(p.diameter), fixed=np.asarray(p.fixed))
-    assert wide.contacts.skin == 0.5 and wide.contacts.cell_height > state.contacts.cell_height
+    assert wide.contacts.skin == js.presets.FLIGHT_SKIN
+    assert wide.contacts.cell_height > state.contacts.cell_height
     narrow_run = js.simulate(scene, state, 3.0, numerics, save_every=0.5, average=0)
     wide_run = js.simulate(scene, wide, 3.0, wide_numerics, save_every=0.5, average=0)
     rebuilds = [int(r.state.contacts.n_rebuilds) for r in (narrow_run, wide_run)]
@@ -146,6 +174,49 @@ def test_a_wider_skin_rebuilds_less_and_moves_the_grains_the_same():
     for field in ("x", "z", "vx", "vz", "omega"):
         np.testing.assert_allclose(getattr(wide_run.state.particles, field),
                                    getattr(narrow_run.state.particles, field), rtol=0, atol=1e-7)
+
+
+def test_a_skin_per_grain_narrows_the_table_and_moves_the_grains_the_same():
+    """A skin per grain (skin 0.5 for the fastest, `bed_skin` 0.15 at rest) changes which pairs
+    are tested, never a force: grains raining onto a bed follow the one-skin 0.15 d run to
+    round-off, with fewer rebuilds than it, and a table narrower than the 0.5 d skin's."""
+    scene, numerics, state = _raining()
+    p = state.particles
+    runs = {}
+    for skin, bed_skin in ((0.15, None), (0.5, None), (0.5, 0.15)):
+        nums = numerics.replace(skin=skin, bed_skin=bed_skin)
+        start = js.init_particles(scene, nums, x=np.asarray(p.x), z=np.asarray(p.z),
+                                  diameter=np.asarray(p.diameter), fixed=np.asarray(p.fixed))
+        runs[skin, bed_skin] = js.simulate(scene, start, 3.0, nums, save_every=0.5, average=0)
+    one, wide, per_grain = (runs[key].state.contacts for key in runs)
+    listed = [int(np.sum(np.asarray(c.nbr) < p.count)) for c in (one, wide, per_grain)]
+    assert per_grain.bed_skin == 0.15 and listed[2] < 0.8 * listed[1], listed
+    assert int(per_grain.n_rebuilds) < 0.8 * int(one.n_rebuilds), (
+        int(one.n_rebuilds), int(per_grain.n_rebuilds))
+    assert float(np.min(per_grain.margin)) == 0.075 and float(np.max(per_grain.margin)) <= 0.25
+    for field in ("x", "z", "vx", "vz", "omega"):
+        np.testing.assert_allclose(getattr(runs[0.5, 0.15].state.particles, field),
+                                   getattr(runs[0.15, None].state.particles, field),
+                                   rtol=0, atol=1e-7)
+
+
+def test_a_run_adopts_the_numerics_bed_skin():
+    """`js.simulate` rebuilds a state's table for its numerics' bed_skin (an execution choice:
+    a checkpoint resumes under any value), keeping the springs."""
+    scene, numerics, bed = _bed()
+    wide = numerics.replace(skin=0.5)
+    state = js.init_particles(scene, wide, x=np.asarray(bed.particles.x),
+                              z=np.asarray(bed.particles.z),
+                              diameter=np.asarray(bed.particles.diameter),
+                              fixed=np.asarray(bed.particles.fixed))
+    assert state.contacts.bed_skin == 0.5
+    sol = js.simulate(scene, state, 0.2, wide.replace(bed_skin=0.2), average=0)
+    assert sol.state.contacts.bed_skin == 0.2
+    assert float(np.max(sol.state.contacts.margin)) <= 0.25
+    with pytest.raises(ValueError, match="bed_skin"):
+        js.Numerics(skin=0.5, bed_skin=0.6)
+    with pytest.raises(ValueError, match="bed_skin"):
+        js.Numerics(bed_skin=0.001)
 
 
 def test_window_overflow_is_grown_and_rerun_gives_the_never_overflowed_result():

@@ -1,13 +1,14 @@
 // The Verlet neighbour table of jaxsed.neighbors.rebuild as an XLA FFI custom call for the CPU:
-// the table of pairs closer than R_i + R_j + skin and the springs carried from the old table.
+// the table of pairs closer than R_i + R_j + h_i + h_j (h: each grain's margin, half its skin)
+// and the springs carried from the old table.
 //
 // Same table, slot for slot, as the XLA formulation (neighbors.build_table and
 // _remap_history; their docstrings give the construction): grains sorted by the key
 // (column, z-cell) with ties in index order (a stable sort, here by column first: a counting
 // sort, then each column's few grains); the candidates of grain i are the
 // first `window` grains of each of the three column windows (columns c − 1, c, c + 1, z-cells
-// cz − 1 … cz + 1) in that order; a candidate is kept when |r_ij|² < (R_i + R_j + skin)² and
-// not both are glued, and the kept ones fill the slots in order. XLA builds [N, 3·window]
+// cz − 1 … cz + 1) in that order; a candidate is kept when |r_ij|² < (R_i + R_j + h_i + h_j)²
+// and not both are glued, and the kept ones fill the slots in order. XLA builds [N, 3·window]
 // candidate arrays, a cumulative sum and a scatter (≈ 20 ms for 15 000 grains); here one
 // sort and one pass over the grains, split over XLA's threads.
 #include <algorithm>
@@ -29,15 +30,17 @@ template <typename T, ffi::DataType D>
 ffi::Error NeighborTable(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> cell_buffer,
                          ffi::Buffer<D> x_local_buffer, ffi::Buffer<D> z_buffer,
                          ffi::Buffer<D> diameter_buffer, ffi::Buffer<ffi::PRED> fixed_buffer,
+                         ffi::Buffer<D> margin_buffer,
                          ffi::Buffer<ffi::S32> old_nbr_buffer, ffi::Buffer<D> old_xi_buffer,
                          ffi::ResultBuffer<ffi::S32> nbr_out, ffi::ResultBuffer<D> xi_out,
                          ffi::ResultBuffer<ffi::S32> largest_window_out,
                          ffi::ResultBuffer<ffi::S32> largest_count_out, double cell_height,
-                         double cell_width, double skin, int64_t window, int64_t n_cells) {
+                         double cell_width, int64_t window, int64_t n_cells) {
   const int64_t n = int64_t(z_buffer.element_count());
   const int64_t capacity = n ? nbr_out->element_count() / n : 0;
   if (cell_buffer.element_count() != n || x_local_buffer.element_count() != n ||
       diameter_buffer.element_count() != n || fixed_buffer.element_count() != n ||
+      margin_buffer.element_count() != n ||
       capacity * n != nbr_out->element_count() || xi_out->element_count() != capacity * n ||
       old_nbr_buffer.element_count() % (n ? n : 1) != 0 ||
       old_xi_buffer.element_count() != old_nbr_buffer.element_count() || n_cells < 3 ||
@@ -49,6 +52,7 @@ ffi::Error NeighborTable(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> cell_buffer
   const T* z = z_buffer.typed_data();
   const T* diameter = diameter_buffer.typed_data();
   const bool* fixed = fixed_buffer.typed_data();
+  const T* margin = margin_buffer.typed_data();
   const int32_t* old_nbr = old_nbr_buffer.typed_data();
   const T* old_xi = old_xi_buffer.typed_data();
   const int64_t old_capacity = n ? old_nbr_buffer.element_count() / n : 0;
@@ -89,7 +93,7 @@ ffi::Error NeighborTable(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> cell_buffer
 
   const int64_t blocks = (n + kBlock - 1) / kBlock;
   std::vector<int64_t> widest(blocks, 0), fullest(blocks, 0);
-  const T w = T(cell_width), s = T(skin);
+  const T w = T(cell_width);
   const int32_t nc = int32_t(n_cells), half = nc / 2;
   auto rows = [&](int64_t lo, int64_t hi) {
     int64_t largest_window = 0, largest_count = 0;
@@ -111,7 +115,7 @@ ffi::Error NeighborTable(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> cell_buffer
           dc = dc < -half ? dc + nc : dc;
           const T dx = T(dc) * w + (x_local[j] - x_local[i]);
           const T dz = z[j] - z[i];
-          const T reach = T(0.5) * (diameter[i] + diameter[j]) + s;
+          const T reach = T(0.5) * (diameter[i] + diameter[j]) + (margin[i] + margin[j]);
           if (!(dx * dx + dz * dz < reach * reach)) continue;
           if (count < capacity) {
             // the spring of the pair in the old table (_remap_history: 0 for a new pair)
@@ -147,11 +151,11 @@ ffi::Error NeighborTable(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> cell_buffer
   ffi::Ffi::Bind()                                                                           \
       .Ctx<ffi::ThreadPool>()                                                                \
       .Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>()              \
-      .Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<ffi::PRED>>()                                   \
+      .Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<ffi::PRED>>().Arg<ffi::Buffer<D>>()              \
       .Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<D>>()                                    \
       .Ret<ffi::Buffer<ffi::S32>>().Ret<ffi::Buffer<D>>()                                    \
       .Ret<ffi::Buffer<ffi::S32>>().Ret<ffi::Buffer<ffi::S32>>()                             \
-      .Attr<double>("cell_height").Attr<double>("cell_width").Attr<double>("skin")           \
+      .Attr<double>("cell_height").Attr<double>("cell_width")                                \
       .Attr<int64_t>("window").Attr<int64_t>("n_cells")
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsedNeighborTableF32, (NeighborTable<float, ffi::F32>),

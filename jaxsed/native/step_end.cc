@@ -3,7 +3,8 @@
 // Same formulas and order of operations as the XLA formulation (MODEL.md 6): the accelerations
 // a = (F_contact + F_body)/m_eff and α = τ/I, the final half kick v = v½ + a Δt/2, the error
 // bits of each grain (state.ErrorCode) and what the step reduces over the grains: the OR of the
-// bits and the first grain that has one, the largest |v½|² (the Verlet list's travel), the
+// bits and the first grain that has one, the largest |v½|²/h² (h the grain's margin in the
+// Verlet list: the share of it the step uses, / Δt, squared), the
 // largest overlap and the horizontal force on the immovable bodies, Σ (glued: F_body,x;
 // mobile: −F_contact,x), summed in float64 block by block in a fixed order.
 //
@@ -26,7 +27,7 @@ namespace {
 template <typename T>
 struct Grains {
   const T *vx_half, *vz_half, *omega_half, *fx, *fz, *torque, *overlap, *bx, *bz;
-  const T *inv_mass, *inv_inertia, *z, *x_local, *radius;
+  const T *inv_mass, *inv_inertia, *z, *x_local, *radius, *pace_weight;
   const bool* fixed;
   T *vx, *vz, *omega, *ax, *az, *alpha;
   T half, max_overlap, top;
@@ -36,7 +37,7 @@ struct Grains {
 template <typename T>
 struct Partial {  // one block's reductions
   int32_t raised = 0, first = -1;
-  T speed2 = T(0), overlap = T(0);
+  T pace2 = T(0), overlap = T(0);
   double bottom = 0.0;
 };
 
@@ -73,6 +74,7 @@ void Block(const Grains<T>& g, int64_t lo, int64_t hi, Partial<T>* out) {
   const T* __restrict__ z = g.z;
   const T* __restrict__ x_local = g.x_local;
   const T* __restrict__ radius = g.radius;
+  const T* __restrict__ pace_weight = g.pace_weight;
   const uint8_t* __restrict__ fixed = reinterpret_cast<const uint8_t*>(g.fixed);
   T* __restrict__ vx = g.vx;
   T* __restrict__ vz = g.vz;
@@ -84,9 +86,9 @@ void Block(const Grains<T>& g, int64_t lo, int64_t hi, Partial<T>* out) {
   int32_t raised = 0;
   // maxima that skip a NaN (it raises NON_FINITE): the comparison is false for it, so the result
   // is the largest of the other values whatever the order of the lanes
-  T speed2 = T(0), deepest = T(0);
+  T pace2 = T(0), deepest = T(0);
   double bottom = 0.0;
-#pragma omp simd reduction(|: raised) reduction(max: speed2, deepest) reduction(+: bottom)
+#pragma omp simd reduction(|: raised) reduction(max: pace2, deepest) reduction(+: bottom)
   for (int64_t i = lo; i < hi; ++i) {
     const T a_x = (fx[i] + bx[i]) * inv_mass[i], a_z = (fz[i] + bz[i]) * inv_mass[i];
     const T a_rot = torque[i] * inv_inertia[i];
@@ -99,15 +101,15 @@ void Block(const Grains<T>& g, int64_t lo, int64_t hi, Partial<T>* out) {
     omega[i] = omega_half[i] + half * a_rot;
     raised |= CodeOf<T, CheckTop>(z[i], x_local[i], v_x, v_z, overlap[i], fixed[i], radius[i],
                                   g);
-    const T s = vx_half[i] * vx_half[i] + vz_half[i] * vz_half[i];
-    speed2 = s > speed2 ? s : speed2;
+    const T s = (vx_half[i] * vx_half[i] + vz_half[i] * vz_half[i]) * pace_weight[i];
+    pace2 = s > pace2 ? s : pace2;
     deepest = overlap[i] > deepest ? overlap[i] : deepest;
     const T f = fixed[i] != 0 ? bx[i] : -fx[i];
     bottom += double(f);
   }
   Partial<T> r;
   r.raised = raised;
-  r.speed2 = speed2;
+  r.pace2 = pace2;
   r.overlap = deepest;
   r.bottom = bottom;
   for (int64_t i = lo; raised != 0 && i < hi; ++i) {  // rare: the block's first culprit
@@ -128,16 +130,17 @@ ffi::Error StepEnd(ffi::ThreadPool pool, ffi::Buffer<D> vx_half, ffi::Buffer<D> 
                    ffi::Buffer<D> torque, ffi::Buffer<D> overlap, ffi::Buffer<D> bx,
                    ffi::Buffer<D> bz, ffi::Buffer<D> inv_mass, ffi::Buffer<D> inv_inertia,
                    ffi::Buffer<D> z, ffi::Buffer<D> x_local, ffi::Buffer<D> radius,
-                   ffi::Buffer<ffi::PRED> fixed, ffi::Buffer<D> scalars,
+                   ffi::Buffer<ffi::PRED> fixed, ffi::Buffer<D> pace_weight,
+                   ffi::Buffer<D> scalars,
                    ffi::ResultBuffer<D> vx, ffi::ResultBuffer<D> vz, ffi::ResultBuffer<D> omega,
                    ffi::ResultBuffer<D> ax, ffi::ResultBuffer<D> az, ffi::ResultBuffer<D> alpha,
                    ffi::ResultBuffer<ffi::S32> raised, ffi::ResultBuffer<ffi::S32> culprit,
-                   ffi::ResultBuffer<D> speed2, ffi::ResultBuffer<D> max_overlap,
+                   ffi::ResultBuffer<D> pace2, ffi::ResultBuffer<D> max_overlap,
                    ffi::ResultBuffer<ffi::F64> bottom, int64_t non_finite, int64_t too_deep,
                    int64_t below_wall, int64_t fluid_top, bool check_top) {
   const int64_t n = z.element_count();
   for (const auto* b : {&vx_half, &vz_half, &omega_half, &fx, &fz, &torque, &overlap, &bx, &bz,
-                        &inv_mass, &inv_inertia, &x_local, &radius}) {
+                        &inv_mass, &inv_inertia, &x_local, &radius, &pace_weight}) {
     if (b->element_count() != n) {
       return ffi::Error::InvalidArgument("jaxsed_step_end: inconsistent shapes");
     }
@@ -152,6 +155,7 @@ ffi::Error StepEnd(ffi::ThreadPool pool, ffi::Buffer<D> vx_half, ffi::Buffer<D> 
   g.bz = bz.typed_data(); g.inv_mass = inv_mass.typed_data();
   g.inv_inertia = inv_inertia.typed_data(); g.z = z.typed_data();
   g.x_local = x_local.typed_data(); g.radius = radius.typed_data(); g.fixed = fixed.typed_data();
+  g.pace_weight = pace_weight.typed_data();
   g.vx = vx->typed_data(); g.vz = vz->typed_data(); g.omega = omega->typed_data();
   g.ax = ax->typed_data(); g.az = az->typed_data(); g.alpha = alpha->typed_data();
   const T* s = scalars.typed_data();
@@ -171,13 +175,13 @@ ffi::Error StepEnd(ffi::ThreadPool pool, ffi::Buffer<D> vx_half, ffi::Buffer<D> 
   for (int64_t b = 0; b < blocks; ++b) {
     all.raised |= p[b].raised;
     if (all.first < 0) all.first = p[b].first;
-    all.speed2 = all.speed2 > p[b].speed2 ? all.speed2 : p[b].speed2;
+    all.pace2 = all.pace2 > p[b].pace2 ? all.pace2 : p[b].pace2;
     all.overlap = all.overlap > p[b].overlap ? all.overlap : p[b].overlap;
     all.bottom += p[b].bottom;
   }
   *raised->typed_data() = all.raised;
   *culprit->typed_data() = all.first < 0 ? 0 : all.first;
-  *speed2->typed_data() = all.speed2;
+  *pace2->typed_data() = all.pace2;
   *max_overlap->typed_data() = all.overlap;
   *bottom->typed_data() = all.bottom;
   return ffi::Error::Success();
@@ -193,7 +197,7 @@ ffi::Error StepEnd(ffi::ThreadPool pool, ffi::Buffer<D> vx_half, ffi::Buffer<D> 
       .Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>()                     \
       .Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>()                     \
       .Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<ffi::PRED>>()             \
-      .Arg<ffi::Buffer<D>>()                                                                 \
+      .Arg<ffi::Buffer<D>>().Arg<ffi::Buffer<D>>()                                           \
       .Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>()                     \
       .Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>().Ret<ffi::Buffer<D>>()                     \
       .Ret<ffi::Buffer<ffi::S32>>().Ret<ffi::Buffer<ffi::S32>>()                             \

@@ -11,7 +11,8 @@ same 1 000-step chunk from the same start in interleaved rounds:
 
 - at the default skin and at larger ones (`Numerics.skin`: the table is rebuilt with it), with
   the rebuilds each makes and the table's width: a larger skin rebuilds less often for wider
-  slots;
+  slots; and with a skin per grain (`--bed-skins skin/bed_skin,…`: `Numerics.bed_skin`, the
+  skin of a grain at rest, the fastest grain's `skin`), each with its step and rebuild alone;
 - and its parts alone, each the fastest of several repeats (the host's scatter is one-sided: a
   repeat is only ever slowed): a step without maintenance, a rebuild (the native table and the
   springs carried over), a fluid update and a profile sample. The chunk's time is split as
@@ -26,6 +27,7 @@ Results: benchmarks/results/saltation-profile-<date>.json with the machine and v
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 from pathlib import Path
@@ -132,18 +134,25 @@ def saltation_start(size: str, dtype: str, state_path: str | None):
     return scene, numerics, state
 
 
-def with_skin(state, numerics, skin: float, extra_slots: int = 0):
-    """The state with its table rebuilt for `skin` (cells of largest diameter + skin), as wide
-    as that skin needs (with `numerics.capacity_safety`'s headroom, as a run sizes it) plus
-    `extra_slots`: a narrower skin has fewer slots for every step to pay for."""
+def with_skin(scene, state, numerics, skin: float, bed_skin: float | None = None,
+              extra_slots: int = 0):
+    """The state with its grains binned into the cells of `skin` (largest diameter + skin, as a
+    bed built with it has) and its table rebuilt for (skin, bed_skin), as wide as that needs
+    (with `numerics.capacity_safety`'s headroom, as a run sizes it) plus `extra_slots`: a
+    narrower skin has fewer slots for every step to pay for."""
     p, c = state.particles, state.contacts
-    cell_height = float(jnp.max(p.diameter)) + skin
-    sized = neighbors.new_contacts(p, cell_height, skin, numerics.capacity_safety, previous=c,
-                                   kernel="native")
-    contacts = neighbors.new_contacts(p, cell_height, skin, numerics.capacity_safety,
-                                      previous=c, kernel="native",
+    grid = neighbors.NeighborColumns(scene.length, float(jnp.max(p.diameter)), skin)
+    x = p.cell * p.cell_width + p.x_local
+    cell = jnp.minimum(jnp.floor(x / grid.cell_width).astype(jnp.int32), grid.n_cells - 1)
+    p = dataclasses.replace(p, cell=cell, x_local=x - cell * grid.cell_width,
+                            cell_width=grid.cell_width, n_cells=grid.n_cells)
+    sized = neighbors.new_contacts(p, grid.cell_height, skin, numerics.capacity_safety,
+                                   previous=c, kernel="native", bed_skin=bed_skin)
+    contacts = neighbors.new_contacts(p, grid.cell_height, skin, numerics.capacity_safety,
+                                      previous=c, kernel="native", bed_skin=bed_skin,
                                       at_least=(sized.window, sized.capacity + extra_slots))
-    return eqx.tree_at(lambda s: s.contacts, state, contacts), numerics.replace(skin=skin)
+    state = dataclasses.replace(state, particles=p, contacts=contacts)
+    return state, numerics.replace(skin=skin, bed_skin=bed_skin)
 
 
 def main():
@@ -153,6 +162,8 @@ def main():
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--skins", default="0.15,0.25,0.35,0.5")
+    parser.add_argument("--bed-skins", default="",
+                        help="skin/bed_skin pairs, e.g. 0.5/0.15,1.0/0.15 (a skin per grain)")
     parser.add_argument("--state", default=None, help="checkpoint of the spun-up saltation bed")
     parser.add_argument("--checkpoint", type=Path, default=None,
                         help="a campaign point's work/ folder or parked archive (its newest state)")
@@ -175,8 +186,12 @@ def main():
     sums = new_sums(scene, numerics, start)
     default = f"skin {numerics.skin:g}"
     variants = {default: (start, numerics)}  # the state as a campaign runs it
-    for skin in (float(s) for s in args.skins.split(",")):
-        variants.setdefault(f"skin {skin:g}", with_skin(start, numerics, skin))
+    for skin in (float(s) for s in args.skins.split(",") if s):
+        variants.setdefault(f"skin {skin:g}", with_skin(scene, start, numerics, skin))
+    for pair in (p for p in args.bed_skins.split(",") if p):
+        skin, bed_skin = (float(v) for v in pair.split("/"))
+        variants.setdefault(f"skin {skin:g} bed {bed_skin:g}",
+                            with_skin(scene, start, numerics, skin, bed_skin))
 
     if not args.no_dry:
         dry_scene, dry_bed, _ = throughput.dry_bed(args.size, args.dtype)
@@ -203,7 +218,8 @@ def main():
         extra = 0
         while error & (js.ErrorCode.NEIGHBOR_OVERFLOW | js.ErrorCode.WINDOW_OVERFLOW) and extra < 8:
             extra += 1
-            variants[name] = with_skin(start, numerics, variants[name][1].skin, extra)
+            nums = variants[name][1]
+            variants[name] = with_skin(scene, start, numerics, nums.skin, nums.bed_skin, extra)
             error, rebuilds[name] = chunk(name)
         assert error == 0, js.describe_error(error)
     walls = {name: [] for name in names}
@@ -215,8 +231,10 @@ def main():
 
     parts = part_seconds(arr, numerics, start, dt, sums, args.rounds)
     # a step alone at every skin: the table's width (its slots) is what a step pays for
-    step_ms = {name: 1e3 * part_seconds(arr, nums, first, dt, sums, args.rounds, ["step"])["step"]
-               for name, (first, nums) in variants.items()}
+    alone = {name: part_seconds(arr, nums, first, dt, sums, args.rounds, ["step", "rebuild"])
+             for name, (first, nums) in variants.items()}
+    step_ms = {name: 1e3 * v["step"] for name, v in alone.items()}
+    rebuild_ms = {name: 1e3 * v["rebuild"] for name, v in alone.items()}
     calls = dict(step=args.steps, rebuild=rebuilds[default],
                  fluid_update=args.steps / numerics.fluid_every,
                  profile_sample=args.steps / numerics.profile_every)
@@ -232,7 +250,7 @@ def main():
                          particle_steps_per_second=first.particles.count * args.steps / wall,
                          all_walls=walls[name], rebuilds_per_1000_steps=1000.0 * rebuilds[name]
                          / args.steps, neighbour_slots=first.contacts.capacity,
-                         step_ms=step_ms.get(name),
+                         step_ms=step_ms.get(name), rebuild_ms=rebuild_ms.get(name),
                          window=first.contacts.window))
     by = {r["variant"]: r for r in rows}
     shares = dict(
@@ -244,7 +262,8 @@ def main():
         print(f"{r['variant']:18s} N={r['particles']:5d} {r['particle_steps_per_second']:.3g} "
               f"particle-steps/s  rebuilds/1000 steps {r['rebuilds_per_1000_steps']:.0f}  "
               f"slots {r['neighbour_slots']}"
-              + ("" if r["step_ms"] is None else f"  a step alone {r['step_ms']:.3f} ms"),
+              + ("" if r["step_ms"] is None else f"  a step alone {r['step_ms']:.3f} ms, "
+                 f"a rebuild {r['rebuild_ms']:.2f} ms"),
               flush=True)
     print(f"at the default skin, the fastest chunk {fastest_chunk:.3f} s = "
           + ", ".join(f"{calls[k]:g} × {name} {1e3 * parts[k]:.3f} ms ({100 * split[k]:.1f} %)"

@@ -172,9 +172,10 @@ def points(spec: Spec) -> list[Point]:
             scene = (preset_scene(cond["preset"], **params) if "preset" in cond
                      else Scene(**params))
             numerics = Numerics(dtype=run["dtype"], **run["numerics"])
-            # the stiffness and skin of the scene's flights, each unless the spec sets it
+            # the stiffness and skins of the scene's flights, each unless the spec sets it
             numerics = numerics_for(scene, numerics).replace(
-                **{k: getattr(numerics, k) for k in ("stiffness", "skin") if k in run["numerics"]})
+                **{k: getattr(numerics, k) for k in ("stiffness", "skin", "bed_skin")
+                   if k in run["numerics"]})
             label = cond.get("name") or (f"s{float(scene.s):g}-Ga{float(scene.Ga):g}-"
                                          f"e{float(scene.e):g}")
             speed = default_kick_speed(scene) if run["kick"] is None else float(run["kick"])

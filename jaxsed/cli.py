@@ -259,12 +259,12 @@ def _numerics(args, js):
 
 
 def _regime_numerics(args, js, scene):
-    """`_numerics` with the stiffness and the skin the scene's flights need
-    (`js.presets.numerics_for`), each unless given (--stiffness, --skin)."""
+    """`_numerics` with the stiffness and the skins the scene's flights need
+    (`js.presets.numerics_for`), each unless given (--stiffness, --skin, --bed-skin)."""
     numerics = _numerics(args, js)
     given = _given(args, "numerics")
     raised = js.presets.numerics_for(scene, numerics)
-    raised = raised.replace(**{k: getattr(numerics, k) for k in ("stiffness", "skin")
+    raised = raised.replace(**{k: getattr(numerics, k) for k in ("stiffness", "skin", "bed_skin")
                                if k in given})
     if raised.stiffness != numerics.stiffness:
         print(f"stiffness {raised.stiffness:.4g} (not {numerics.stiffness:g}): the fastest "
@@ -274,7 +274,9 @@ def _regime_numerics(args, js, scene):
     if raised.skin != numerics.skin:
         print(f"skin {raised.skin:g} (not {numerics.skin:g}): grains flying at the wind's "
               f"speed would rebuild the neighbour table every few steps "
-              f"(js.presets.flight_skin; --skin S sets it)")
+              f"(js.presets.flight_skin; --skin S sets it)"
+              + ("" if raised.bed_skin is None else
+                 f"; grains at rest keep {raised.bed_skin:g} (--bed-skin B sets it)"))
     return raised
 
 

@@ -92,14 +92,18 @@ def impact_stiffness(scene: Scene) -> float:
     return default if speed is None else max(default, 0.5 * (speed / IMPACT_OVERLAP) ** 2)
 
 
-FLIGHT_SKIN = 0.5
-"""Verlet skin (d) of turbulent saltation, whose grains fly at the wind's speed: the table is
-rebuilt once the fastest grain may have crossed half the skin, and grains at ≈ 100 √(g̃ d) high
-in the cloud cross the default 0.15 d's half in ≈ 5 steps. 4 002 grains at Θ = 0.1
-(benchmarks/saltation_profile.py, 2026-12-20): 166 rebuilds per 1 000 steps at 0.15 d (27 % of
-the chunk), 90 / 55 / 39 at 0.3 / 0.5 / 0.7 d; the chunk 0.41 / 0.29 / 0.28 / 0.25 s at best
-of 9, 0.50 / 0.44 / 0.44 / 0.42 s median; 0.5 d widens the table from 8 to 9 slots, 0.7 d to
-12 (docs/model-notes.md 19)."""
+FLIGHT_SKIN = 1.0
+"""Verlet skin (d) of the fastest grain in saltation, whose grains fly at the wind's speed (the
+grains at rest keep the default 0.15 d: `numerics_for` sets `Numerics.bed_skin`). The table is
+rebuilt once a grain may have crossed its margin, and grains at ≈ 100–300 √(g̃ d) high in the
+cloud cross the default 0.15 d's half in ≈ 5 steps. One skin for all (2026-12-20, 4 002 grains
+at Θ = 0.1): 166 rebuilds per 1 000 steps at 0.15 d, 55 at 0.5 d for a table 9 slots wide
+instead of 8; 0.5 d was the best single skin (docs/model-notes.md 19). A skin per grain keeps
+the bed's 8 slots at any flight skin (docs/model-notes.md 27; viscous saltation Θ = 0.45, 14 999
+grains, benchmarks/results/saltation-profile-20261221-222728.json, -222833.json): the chunk
+at best of 3 1.50–1.63 s at 0.5 d for all, 1.46 s at 0.5 / 0.15, 1.36 at 0.8 / 0.15,
+1.23–1.26 at 1.0 / 0.15 (55 rebuilds instead of 111), 1.17 at 1.3, 1.15 at 1.6: 1.0 d takes
+most of the gain while the cells (largest diameter + skin) stay small."""
 
 
 def flight_skin(scene: Scene) -> float:
@@ -114,10 +118,16 @@ def numerics_for(scene: Scene, numerics: Numerics | None = None) -> Numerics:
     """`numerics` (default `Numerics()`) with the stiffness raised to `impact_stiffness(scene)`
     and the skin to `flight_skin(scene)` where those are higher: numerics that hold over the
     scene's impacts and do not rebuild the neighbour table every few steps (`jaxsed run` and
-    `jaxsed campaign` use it unless the stiffness / the skin is given)."""
+    `jaxsed campaign` use it unless the stiffness / the skin / the bed skin is given). Where
+    the skin is raised, the grains at rest keep the skin they had (`Numerics.bed_skin`, unless
+    set): only the fast grains get the wider one (docs/model-notes.md 27)."""
     numerics = Numerics() if numerics is None else numerics
+    skin = max(numerics.skin, flight_skin(scene))
+    bed_skin = numerics.bed_skin
+    if bed_skin is None and skin > numerics.skin:
+        bed_skin = numerics.skin
     return numerics.replace(stiffness=max(numerics.stiffness, impact_stiffness(scene)),
-                            skin=max(numerics.skin, flight_skin(scene)))
+                            skin=skin, bed_skin=bed_skin)
 
 
 def _lookup(name: str):

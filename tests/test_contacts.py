@@ -232,7 +232,11 @@ def test_impact_stiffness_holds_the_fastest_impact_at_its_overlap():
     assert viscous[1].skin == js.presets.FLIGHT_SKIN
     # the grains that make the impacts fast cross the default skin in a few steps
     assert numerics.skin == js.presets.FLIGHT_SKIN
-    assert js.presets.numerics_for(scene, js.Numerics(skin=0.8)).skin == 0.8
+    assert js.presets.numerics_for(scene, js.Numerics(skin=1.5)).skin == 1.5
+    # ... while the grains at rest keep the skin they had (a skin per grain), unless it is set
+    assert numerics.bed_skin == 0.15 and viscous[1].bed_skin == 0.15
+    assert viscous[0].bed_skin is None  # one skin where it is not raised
+    assert js.presets.numerics_for(scene, js.Numerics(bed_skin=0.1)).bed_skin == 0.1
     # below Θ = 0.1 the fastest impacts stay as fast (a 200 d run at Θ = 0.03 passed 8.4 u*)
     low, floor = (js.presets.impact_stiffness(js.presets.get("turbulent-saltation", theta=t))
                   for t in (0.03, 0.1))

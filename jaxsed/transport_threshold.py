@@ -20,7 +20,13 @@ With seeds, every member is one point of the fit and the error of a point is the
 scatter pooled over all Θ (a variance estimated from 3 seeds at each Θ alone made 2σ intervals
 hold the truth only 75 % of the time on synthetic data; pooled: tests/test_threshold.py). The
 pooling assumes that scatter does not change much with Θ; `chi2_reduced` says whether the line
-fits the means within it.
+fits the means within it. Where it does not (χ²_red > 1: M(Θ) bends within the ladder, or the
+points' errors are too small), the errors of Θ_t and of the slope are scaled by √χ²_red (the
+Birge ratio, as the PDG scales a poor average): a line that misses its points by more than
+their errors cannot place its intercept better than it fits them (viscous saltation,
+2026-12-21: four stages 0.14–0.45 at χ²_red = 17.2 gave Θ_t = 0.095 ± 0.0045 unscaled, ±
+0.019 scaled; the three lower stages alone 0.114 ± 0.004 at χ²_red 0.7). `error_scale` says
+how much.
 """
 
 from __future__ import annotations
@@ -61,6 +67,9 @@ class ThresholdFit:
     """Scatter of the means about the line over the seeds' scatter (or the points' errors),
     per degree of freedom: ≈ 1 when the line describes M(Θ), ≫ 1 when M bends (Θ too close to
     Θ_t or too large). 1 by construction when the errors come from the residuals."""
+    error_scale: float = 1.0
+    """√χ²_red where it is above 1, else 1: the factor already in theta_t_err and slope_err
+    (module docstring)."""
 
     @property
     def mu_b_estimate(self) -> float:
@@ -147,8 +156,10 @@ def threshold(res=None, *, theta=None, M=None, alive=None, status=None, steady=N
         if grad @ propagated @ grad > grad @ fitted @ grad:
             source, fitted, errs = "point errors", propagated, sigma
             chi2 = float(np.sum((resid / sigma) ** 2)) / (levels.size - 2)
+    scale = float(np.sqrt(chi2)) if np.isfinite(chi2) and chi2 > 1.0 else 1.0
+    fitted = fitted * scale**2
     return ThresholdFit(theta_t=float(theta_t), theta_t_err=float(np.sqrt(grad @ fitted @ grad)),
                         slope=float(slope), slope_err=float(np.sqrt(fitted[1, 1])), theta=levels,
                         M=means, M_err=errs, used=used, rejected=rejected,
-                        errors_from=source, chi2_reduced=float(chi2))
+                        errors_from=source, chi2_reduced=float(chi2), error_scale=scale)
 

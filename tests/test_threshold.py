@@ -115,3 +115,20 @@ def test_point_error_coverage_is_honest_for_one_seed():
         fit = js.threshold(theta=theta, M=M, M_err=np.full(theta.size, NOISE))
         inside += abs(fit.theta_t - THETA_T) < 2 * fit.theta_t_err
     assert 0.94 < inside / draws <= 1.0
+
+
+def test_a_bent_ladder_widens_the_errors_by_the_misfit():
+    """Means that bend away from a line by more than the seeds' scatter (χ²_red ≫ 1) scale Θ_t's
+    and the slope's errors by √χ²_red; a ladder on its line keeps them (scale 1)."""
+    rng = np.random.default_rng(7)
+    theta = np.repeat(LADDER, 3)
+    straight = SLOPE * (theta - THETA_T) + rng.normal(0.0, 0.002, theta.size)
+    bent = straight - 8.0 * np.maximum(theta - 0.1, 0.0) ** 2  # M bends at the top
+    fits = [js.threshold(theta=theta, M=m) for m in (straight, bent)]
+    assert fits[0].chi2_reduced < 3 and fits[0].error_scale == pytest.approx(
+        max(1.0, np.sqrt(fits[0].chi2_reduced)))
+    assert fits[1].chi2_reduced > 10
+    assert fits[1].error_scale == pytest.approx(np.sqrt(fits[1].chi2_reduced))
+    # the unscaled error would not reach the truth, the scaled one does
+    assert abs(fits[1].theta_t - THETA_T) > 2 * fits[1].theta_t_err / fits[1].error_scale
+    assert abs(fits[1].theta_t - THETA_T) < 3 * fits[1].theta_t_err

@@ -23,7 +23,7 @@ SPLIT = textwrap.dedent("""
     from jaxsed.bed import kick
 
     scene = js.presets.get("turbulent-bedload", theta=0.3, length=20.0)
-    base = js.Numerics()
+    base = js.Numerics(skin=0.5, bed_skin=0.15)  # a margin per grain: each device its rows'
     start = kick(js.init(scene, base, seed=0), fraction=0.1, speed=2.0, seed=1)
     out = {}
     for devices in (1, 2):
@@ -32,6 +32,7 @@ SPLIT = textwrap.dedent("""
         p = sol.state.particles
         out[devices] = dict(
             n=p.count, rebuilds=int(sol.state.contacts.n_rebuilds),
+            margin=np.asarray(sol.state.contacts.margin).tolist(),
             on_devices=len(p.z.sharding.device_set),
             z=np.asarray(p.z).tolist(), vx=np.asarray(p.vx).tolist(),
             omega=np.asarray(p.omega).tolist(), xi=np.asarray(sol.state.contacts.xi).tolist(),
@@ -59,6 +60,10 @@ def test_a_run_split_over_devices_follows_the_one_device_run(tmp_path):
     one, got = out["1"], out["2"]
     assert one["n"] % 3 != 0 and "Numerics.devices = 3 does not divide" in out["error"]
     assert one["rebuilds"] > 0  # the table was rebuilt inside the split chunks
+    # with margins of every size, each device keeping its own rows' (at the last rebuild)
+    assert min(one["margin"]) == 0.075 and 0.075 < max(one["margin"]) <= 0.25
+    assert got["rebuilds"] == one["rebuilds"]
+    np.testing.assert_allclose(got["margin"], one["margin"], rtol=0, atol=1e-9)
     assert got["on_devices"] == 1  # simulate hands the state back on one device
     # float64 rounding of sums taken in another order, grown over 0.5 time units of a sheared
     # bed (velocities ≈ 4e-12 apart after one unit, measured); a wrong row is O(0.1)
@@ -69,7 +74,7 @@ def test_a_run_split_over_devices_follows_the_one_device_run(tmp_path):
     assert got["n_contacts"] == one["n_contacts"]
     np.testing.assert_allclose(got["phi"], one["phi"], rtol=0, atol=1e-9)
     # its checkpoint restores here, on one device, under any device count
-    restored = js.load_checkpoint(saved, numerics=js.Numerics())
+    restored = js.load_checkpoint(saved, numerics=js.Numerics(skin=0.5, bed_skin=0.15))
     np.testing.assert_array_equal(np.asarray(restored.particles.z), got["z"])
 
 

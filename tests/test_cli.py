@@ -249,3 +249,19 @@ def test_invalid_sweep_options_exit_nonzero_naming_the_option(argv, option, caps
     assert code != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert err and option in err[-1]
+
+
+def test_regime_numerics_raise_the_flight_skin_and_keep_the_bed_skin(capsys):
+    """`jaxsed run` on turbulent saltation: the fastest grains' skin is raised to the flight skin,
+    the grains at rest keep the default (said on stdout), and --bed-skin / --skin set them."""
+    import jaxsed as js
+    from jaxsed.cli import _parser, _regime_numerics
+
+    scene = js.presets.get("turbulent-saltation", theta=0.06)
+    raised = _regime_numerics(_parser().parse_args(["run"]), js, scene)
+    assert (raised.skin, raised.bed_skin) == (js.presets.FLIGHT_SKIN, 0.15)
+    assert "grains at rest keep 0.15 (--bed-skin B sets it)" in capsys.readouterr().out
+    given = _regime_numerics(_parser().parse_args(["run", "--bed-skin", "0.1"]), js, scene)
+    assert (given.skin, given.bed_skin) == (js.presets.FLIGHT_SKIN, 0.1)
+    wide = _regime_numerics(_parser().parse_args(["run", "--skin", "1.5"]), js, scene)
+    assert (wide.skin, wide.bed_skin) == (1.5, None)  # a skin given: one for all

@@ -200,6 +200,35 @@ def test_a_skin_per_grain_narrows_the_table_and_moves_the_grains_the_same():
                                    rtol=0, atol=1e-7)
 
 
+def test_fast_grains_fired_into_a_bed_hit_it_as_with_one_narrow_skin():
+    """Saltation's case for a skin per grain: grains at ≈ 30 √(g̃ d) fired into a bed at rest,
+    which they kick into motion (grains with a bed margin that speed up at once). With skins
+    1.0 / 0.15 they follow the one-skin 0.15 d run to round-off, with fewer rebuilds."""
+    scene, _, bed = _bed()
+    p = bed.particles
+    top = float(np.max(np.asarray(p.z)))
+    x = np.concatenate([np.asarray(p.x), [1.0, 4.0, 7.0, 10.0]])
+    z = np.concatenate([np.asarray(p.z), [top + 3.0, top + 4.5, top + 3.0, top + 4.5]])
+    vx = np.concatenate([np.zeros(p.count), [25.0, 28.0, 22.0, 30.0]])
+    vz = np.concatenate([np.zeros(p.count), [-15.0, -18.0, -12.0, -16.0]])
+    d = np.concatenate([np.asarray(p.diameter), [1.0, 1.1, 0.9, 1.0]])
+    fixed = np.concatenate([np.asarray(p.fixed), np.zeros(4, bool)])
+    runs = {}
+    for skin, bed_skin in ((0.15, None), (1.0, 0.15)):
+        nums = js.Numerics(stiffness=20000.0, skin=skin, bed_skin=bed_skin)
+        start = js.init_particles(scene, nums, x=x, z=z, vx=vx, vz=vz, diameter=d, fixed=fixed)
+        runs[skin] = js.simulate(scene, start, 1.0, nums, save_every=0.25, average=0)
+    narrow, per_grain = (runs[key].state for key in (0.15, 1.0))
+    kicked = np.abs(np.asarray(narrow.particles.vx[: p.count])) > 0.5
+    assert kicked.sum() >= 4  # the impacts set bed grains moving
+    rebuilds = [int(s.contacts.n_rebuilds) for s in (narrow, per_grain)]
+    assert rebuilds[1] < 0.7 * rebuilds[0], rebuilds
+    for field in ("x", "z", "vx", "vz", "omega"):
+        np.testing.assert_allclose(getattr(per_grain.particles, field),
+                                   getattr(narrow.particles, field), rtol=0, atol=1e-7,
+                                   err_msg=field)
+
+
 def test_a_run_adopts_the_numerics_bed_skin():
     """`js.simulate` rebuilds a state's table for its numerics' bed_skin (an execution choice:
     a checkpoint resumes under any value), keeping the springs."""

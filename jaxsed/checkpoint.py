@@ -19,10 +19,12 @@ import dataclasses
 import pickle
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from .neighbors import _slot_constants
 from .scene import EXECUTION_FIELDS, Numerics, PhysicalScales, Scene
 from .sharding import on_one_device
 from .state import Contacts, SimState
@@ -30,10 +32,16 @@ from .state import Contacts, SimState
 __all__ = ["Checkpoint", "save_checkpoint", "load_checkpoint", "read_checkpoint", "Manager",
            "CheckpointMismatch", "field_values"]
 
-FORMAT = 3
+FORMAT = 4
 """Checkpoint layout version (2 since SimState lost its unused PRNG key, 2026-12-18; 3 since
-the neighbour table keeps a margin per grain, 2026-12-21). Layout 2 still restores
-(`_from_layout_2`)."""
+the neighbour table keeps a margin per grain, 2026-12-21; 4 since the table's slot constants
+are recomputed on restore instead of saved, 2026-12-21). Layouts 2 and 3 still restore
+(`_from_layout_2`; a layout-3 checkpoint holds its slot constants)."""
+
+_DERIVED = ("reach", "sqrt_m_red")
+"""`Contacts` arrays that follow from the table and the grains (`neighbors._slot_constants`):
+not saved (two [K, N] arrays, a third of a saltation bed's checkpoint), recomputed on restore,
+bit for bit."""
 
 
 class CheckpointMismatch(ValueError):
@@ -63,6 +71,8 @@ def field_values(module) -> dict:
 
 def _items(state: SimState, scene: Scene, numerics: Numerics, sums, extra):
     # saved from one device, so that a run split over devices restores under any device count
+    state = eqx.tree_at(lambda s: [getattr(s.contacts, k) for k in _DERIVED], state,
+                        [None] * len(_DERIVED))
     tree = on_one_device({"state": state, "sums": sums})
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
     meta = dict(format=FORMAT, scene=field_values(scene), numerics=field_values(numerics),
@@ -102,16 +112,27 @@ def _from_layout_2(tree: dict, old) -> dict:
     return {**tree, "state": dataclasses.replace(state, contacts=contacts)}
 
 
+def _with_slot_constants(tree: dict) -> dict:
+    """The restored tree with the `_DERIVED` arrays its layout-4 checkpoint did not hold."""
+    state = tree["state"]
+    c = state.contacts
+    reach, sqrt_m_red = _slot_constants(state.particles, c.nbr)
+    contacts = dataclasses.replace(c, reach=reach, sqrt_m_red=sqrt_m_red)
+    return {**tree, "state": dataclasses.replace(state, contacts=contacts)}
+
+
 def _restore(meta: dict, read_arrays) -> Checkpoint:
     layout = meta.get("format")
-    if layout not in (2, FORMAT):
-        raise CheckpointMismatch(f"checkpoint format {layout!r} is not {FORMAT} (nor 2)")
+    if layout not in (2, 3, FORMAT):
+        raise CheckpointMismatch(f"checkpoint format {layout!r} is not {FORMAT} (nor 2 or 3)")
     abstract = pickle.loads(base64.b64decode(meta["skeleton"]))
     if layout == 2:
         abstract, old = _layout_2_skeleton(abstract)
     tree = read_arrays(abstract)
     if layout == 2:
         tree = _from_layout_2(tree, old)
+    elif layout == FORMAT:
+        tree = _with_slot_constants(tree)
     scene = dict(meta["scene"])
     if scene.get("scales") is not None:
         scene["scales"] = PhysicalScales(**scene["scales"])

@@ -109,3 +109,21 @@ def test_a_layout_2_checkpoint_restores_and_runs_on_as_it_did():
     for name, value in (("z", later.particles.z), ("vx", later.particles.vx),
                         ("x", later.particles.x)):
         np.testing.assert_allclose(value, expected[name], rtol=0, atol=1e-9, err_msg=name)
+
+
+def test_the_table_slot_constants_are_recomputed_not_saved(run, tmp_path):
+    """A checkpoint leaves out the table's reach and reduced masses (they follow from the table
+    and the grains) and restores them bit for bit."""
+    import json
+
+    scene, numerics, state, _ = run
+    js.save_checkpoint(tmp_path / "c", state, scene, numerics)
+    saved = json.loads((tmp_path / "c" / "arrays" / "_METADATA").read_text())["tree_metadata"]
+    kinds = {key: entry["value_metadata"]["value_type"] for key, entry in saved.items()}
+    assert kinds["('state', 'contacts', 'reach')"] == "None"  # an empty entry, no array
+    assert kinds["('state', 'contacts', 'sqrt_m_red')"] == "None"
+    assert kinds["('state', 'contacts', 'nbr')"] == "jax.Array"
+    restored = js.load_checkpoint(tmp_path / "c")
+    for name in ("reach", "sqrt_m_red", "nbr", "xi", "margin"):
+        np.testing.assert_array_equal(getattr(restored.contacts, name),
+                                      getattr(state.contacts, name), err_msg=name)

@@ -200,10 +200,12 @@ def test_a_skin_per_grain_narrows_the_table_and_moves_the_grains_the_same():
                                    rtol=0, atol=1e-7)
 
 
-def test_fast_grains_fired_into_a_bed_hit_it_as_with_one_narrow_skin():
+@pytest.mark.parametrize("kernel", ["auto", "xla"])
+def test_fast_grains_fired_into_a_bed_hit_it_as_with_one_narrow_skin(kernel):
     """Saltation's case for a skin per grain: grains at ≈ 30 √(g̃ d) fired into a bed at rest,
     which they kick into motion (grains with a bed margin that speed up at once). With skins
-    1.0 / 0.15 they follow the one-skin 0.15 d run to round-off, with fewer rebuilds."""
+    1.0 / 0.15 they follow the one-skin 0.15 d run to round-off, with fewer rebuilds (native
+    kernels where they build, and the XLA formulation)."""
     scene, _, bed = _bed()
     p = bed.particles
     top = float(np.max(np.asarray(p.z)))
@@ -215,7 +217,7 @@ def test_fast_grains_fired_into_a_bed_hit_it_as_with_one_narrow_skin():
     fixed = np.concatenate([np.asarray(p.fixed), np.zeros(4, bool)])
     runs = {}
     for skin, bed_skin in ((0.15, None), (1.0, 0.15)):
-        nums = js.Numerics(stiffness=20000.0, skin=skin, bed_skin=bed_skin)
+        nums = js.Numerics(stiffness=20000.0, skin=skin, bed_skin=bed_skin, kernel=kernel)
         start = js.init_particles(scene, nums, x=x, z=z, vx=vx, vz=vz, diameter=d, fixed=fixed)
         runs[skin] = js.simulate(scene, start, 1.0, nums, save_every=0.25, average=0)
     narrow, per_grain = (runs[key].state for key in (0.15, 1.0))

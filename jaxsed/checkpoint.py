@@ -97,9 +97,9 @@ def _layout_2_skeleton(abstract: dict) -> tuple[dict, object]:
 
 
 def _from_layout_2(tree: dict, old) -> dict:
-    """A layout-2 state in layout 3: the one skin of its table as every grain's margin (h = skin/2,
-    the same table) and its travel, a displacement bound in d, as the share of h it used (`old`:
-    the skeleton's contacts, whose static fields are right)."""
+    """A layout-2 state in today's layout: the one skin of its table as every grain's margin
+    (h = skin/2, the same table) and its travel, a displacement bound in d, as the share of h it
+    used (`old`: the skeleton's contacts, whose static fields are right)."""
     import jax.numpy as jnp
 
     state = tree["state"]

@@ -255,11 +255,11 @@ def _first_nonzero(codes):
 
 
 def _step_end_xla(k: StepConstants, p: Particles, half_kicked, res, bx, bz, top,
-                  pace_weight) -> StepEnd:
+                  margin) -> StepEnd:
     """The end of a step in XLA, the reference of `_step_end_native`: accelerations from the
     forces at the moved grains `p`, the final half kick of the velocities `half_kicked` (v½,
-    ω½), the error bits of the kicked grains and the step's reductions (`pace_weight` [N]:
-    1/h² of each grain's margin)."""
+    ω½), the error bits of the kicked grains and the step's reductions (`margin` [N]: each
+    grain's h, `Contacts.margin`)."""
     ax, az, alpha = _divide(k, res, bx, bz)
     vx_half, vz_half, omega_half = half_kicked
     half = 0.5 * k.dt
@@ -270,7 +270,7 @@ def _step_end_xla(k: StepConstants, p: Particles, half_kicked, res, bx, bz, top,
     return StepEnd(vx=vx, vz=vz, omega=omega_half + half * alpha, ax=ax, az=az, alpha=alpha,
                    raised=raised, culprit=culprit,
                    pace2=_max_skipping_nan((vx_half * vx_half + vz_half * vz_half)
-                                           * pace_weight),
+                                           / (margin * margin)),
                    overlap=_max_skipping_nan(res.overlap), bottom=bottom)
 
 
@@ -282,7 +282,7 @@ def _max_skipping_nan(values):
 
 @jax.custom_jvp
 def _step_end_native(k: StepConstants, p: Particles, half_kicked, res, bx, bz,
-                     top, pace_weight) -> StepEnd:
+                     top, margin) -> StepEnd:
     """`_step_end_xla` as the CPU custom call of `jaxsed/native/step_end.cc`: one pass over the
     grains instead of a dozen fusions and four reductions. Derivatives: the XLA formulation's
     (custom JVP)."""
@@ -298,8 +298,7 @@ def _step_end_native(k: StepConstants, p: Particles, half_kicked, res, bx, bz,
     scalars = jnp.stack([jnp.asarray(v, dtype) for v in (
         0.5 * k.dt, k.max_overlap, jnp.inf if top is None else top)])
     out = call(*half_kicked, res.fx, res.fz, res.torque, res.overlap, bx, bz,
-               k.inv_mass, k.inv_inertia, p.z, p.x_local, k.radius, p.fixed, pace_weight,
-               scalars,
+               k.inv_mass, k.inv_inertia, p.z, p.x_local, k.radius, p.fixed, margin, scalars,
                non_finite=np.int64(ErrorCode.NON_FINITE), too_deep=np.int64(ErrorCode.OVERLAP),
                below_wall=np.int64(ErrorCode.BELOW_WALL),
                fluid_top=np.int64(ErrorCode.FLUID_TOP), check_top=top is not None)
@@ -312,10 +311,10 @@ def _step_end_native_jvp(primals, tangents):
 
 
 def _step_end(k: StepConstants, p: Particles, half_kicked, res, bx, bz, top,
-              pace_weight) -> StepEnd:
+              margin) -> StepEnd:
     """`StepEnd` by XLA or by the native kernel (`ContactParams.kernel`)."""
     end = _step_end_native if k.contact.kernel == "native" else _step_end_xla
-    return end(k, p, half_kicked, res, bx, bz, top, pace_weight)
+    return end(k, p, half_kicked, res, bx, bz, top, margin)
 
 
 def step(k: StepConstants, state: SimState) -> SimState:
@@ -333,8 +332,7 @@ def step(k: StepConstants, state: SimState) -> SimState:
                          omega_half + half * p.alpha))
     res, bx, bz = _forces(k, moved, c, state.fluid)
     top = None if k.fluid is None else state.fluid.grid.top
-    end = _step_end(k, moved, (vx_half, vz_half, omega_half), res, bx, bz, top,
-                    1.0 / (c.margin * c.margin))
+    end = _step_end(k, moved, (vx_half, vz_half, omega_half), res, bx, bz, top, c.margin)
     t = state.t + dt.astype(state.t.dtype)
 
     particles = eqx.tree_at(lambda q: (q.vx, q.vz, q.omega, q.ax, q.az, q.alpha), moved,

@@ -193,17 +193,17 @@ def test_native_step_end_equals_xla_step_end(dtype):
                         overlap=jnp.asarray(rng.uniform(0.0, 0.01, n), dtype), n_contacts=None)
     half_kicked, bx, bz = (rows(), rows(), rows()), rows(0.1), rows(0.1) - 0.5
     top = float(jnp.max(p.z)) + 1.0
-    pace_weight = jnp.asarray(1.0 / rng.uniform(0.01, 0.25, n) ** 2, dtype)  # 1/h², h per grain
+    margin = jnp.asarray(rng.uniform(0.01, 0.25, n), dtype)  # h per grain
 
     @functools.partial(jax.jit, static_argnums=(0, 5, 6))
     def end(kernel, p, half_kicked, res, bx, top, jvp=False):
         k = make_constants(scene_arrays(scene, dtype), numerics, p, jnp.asarray(1e-3, dtype))
         f = _step_end_native if kernel == "native" else _step_end_xla
         if jvp:  # the derivative in bx: a_x changes by 1/m_eff
-            _, t = jax.jvp(lambda b: f(k, p, half_kicked, res, b, bz, top, pace_weight), (bx,),
+            _, t = jax.jvp(lambda b: f(k, p, half_kicked, res, b, bz, top, margin), (bx,),
                            (jnp.ones_like(bx),))
             return t.ax, k.inv_mass
-        return f(k, p, half_kicked, res, bx, bz, top, pace_weight)
+        return f(k, p, half_kicked, res, bx, bz, top, margin)
 
     def both(p, res, half_kicked, top):
         ends = [end(kernel, p, half_kicked, res, bx, top) for kernel in ("xla", "native")]
@@ -211,7 +211,10 @@ def test_native_step_end_equals_xla_step_end(dtype):
                      "overlap"):
             x, y = (np.asarray(getattr(end, name)) for end in ends)
             assert x.dtype == y.dtype, name  # a custom JVP needs the same dtypes
-            np.testing.assert_array_equal(y, x, err_msg=name)
+            if name != "pace2":
+                np.testing.assert_array_equal(y, x, err_msg=name)
+        # |v|²/h²: XLA may round the division by h² otherwise (1 ulp in float32, measured)
+        np.testing.assert_allclose(ends[1].pace2, ends[0].pace2, rtol=4 * np.finfo(dtype).eps)
         np.testing.assert_allclose(ends[1].bottom, ends[0].bottom, rtol=1e-12)
         return ends[1]
 

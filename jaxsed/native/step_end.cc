@@ -27,7 +27,7 @@ namespace {
 template <typename T>
 struct Grains {
   const T *vx_half, *vz_half, *omega_half, *fx, *fz, *torque, *overlap, *bx, *bz;
-  const T *inv_mass, *inv_inertia, *z, *x_local, *radius, *pace_weight;
+  const T *inv_mass, *inv_inertia, *z, *x_local, *radius, *margin;
   const bool* fixed;
   T *vx, *vz, *omega, *ax, *az, *alpha;
   T half, max_overlap, top;
@@ -74,7 +74,7 @@ void Block(const Grains<T>& g, int64_t lo, int64_t hi, Partial<T>* out) {
   const T* __restrict__ z = g.z;
   const T* __restrict__ x_local = g.x_local;
   const T* __restrict__ radius = g.radius;
-  const T* __restrict__ pace_weight = g.pace_weight;
+  const T* __restrict__ margin = g.margin;
   const uint8_t* __restrict__ fixed = reinterpret_cast<const uint8_t*>(g.fixed);
   T* __restrict__ vx = g.vx;
   T* __restrict__ vz = g.vz;
@@ -101,7 +101,7 @@ void Block(const Grains<T>& g, int64_t lo, int64_t hi, Partial<T>* out) {
     omega[i] = omega_half[i] + half * a_rot;
     raised |= CodeOf<T, CheckTop>(z[i], x_local[i], v_x, v_z, overlap[i], fixed[i], radius[i],
                                   g);
-    const T s = (vx_half[i] * vx_half[i] + vz_half[i] * vz_half[i]) * pace_weight[i];
+    const T s = (vx_half[i] * vx_half[i] + vz_half[i] * vz_half[i]) / (margin[i] * margin[i]);
     pace2 = s > pace2 ? s : pace2;
     deepest = overlap[i] > deepest ? overlap[i] : deepest;
     const T f = fixed[i] != 0 ? bx[i] : -fx[i];
@@ -130,7 +130,7 @@ ffi::Error StepEnd(ffi::ThreadPool pool, ffi::Buffer<D> vx_half, ffi::Buffer<D> 
                    ffi::Buffer<D> torque, ffi::Buffer<D> overlap, ffi::Buffer<D> bx,
                    ffi::Buffer<D> bz, ffi::Buffer<D> inv_mass, ffi::Buffer<D> inv_inertia,
                    ffi::Buffer<D> z, ffi::Buffer<D> x_local, ffi::Buffer<D> radius,
-                   ffi::Buffer<ffi::PRED> fixed, ffi::Buffer<D> pace_weight,
+                   ffi::Buffer<ffi::PRED> fixed, ffi::Buffer<D> margin,
                    ffi::Buffer<D> scalars,
                    ffi::ResultBuffer<D> vx, ffi::ResultBuffer<D> vz, ffi::ResultBuffer<D> omega,
                    ffi::ResultBuffer<D> ax, ffi::ResultBuffer<D> az, ffi::ResultBuffer<D> alpha,
@@ -140,7 +140,7 @@ ffi::Error StepEnd(ffi::ThreadPool pool, ffi::Buffer<D> vx_half, ffi::Buffer<D> 
                    int64_t below_wall, int64_t fluid_top, bool check_top) {
   const int64_t n = z.element_count();
   for (const auto* b : {&vx_half, &vz_half, &omega_half, &fx, &fz, &torque, &overlap, &bx, &bz,
-                        &inv_mass, &inv_inertia, &x_local, &radius, &pace_weight}) {
+                        &inv_mass, &inv_inertia, &x_local, &radius, &margin}) {
     if (b->element_count() != n) {
       return ffi::Error::InvalidArgument("jaxsed_step_end: inconsistent shapes");
     }
@@ -155,7 +155,7 @@ ffi::Error StepEnd(ffi::ThreadPool pool, ffi::Buffer<D> vx_half, ffi::Buffer<D> 
   g.bz = bz.typed_data(); g.inv_mass = inv_mass.typed_data();
   g.inv_inertia = inv_inertia.typed_data(); g.z = z.typed_data();
   g.x_local = x_local.typed_data(); g.radius = radius.typed_data(); g.fixed = fixed.typed_data();
-  g.pace_weight = pace_weight.typed_data();
+  g.margin = margin.typed_data();
   g.vx = vx->typed_data(); g.vz = vz->typed_data(); g.omega = omega->typed_data();
   g.ax = ax->typed_data(); g.az = az->typed_data(); g.alpha = alpha->typed_data();
   const T* s = scalars.typed_data();

@@ -698,7 +698,8 @@ def _campaign_status(campaign, spec, args) -> int:
         rows = [by_key[p.key] for p in campaign.select(campaign.shard_points(spec, args.shard),
                                                        args.only)]
     # per condition: seconds per unit of load × time (load = L/Δt, campaign.point_load) of its
-    # finished points, and their mean run time; else its started points' pace
+    # latest finished point (the code's pace now: older points ran slower code), and the mean
+    # run time of all its finished ones; else its started points' pace
     finished: dict = {}
     started: dict = {}
     for row in every:
@@ -716,7 +717,8 @@ def _campaign_status(campaign, spec, args) -> int:
             extra = " " + campaign.outcome(row["steady"], row["died_at"])
         elif condition in finished:
             done = finished[condition]
-            pace = sum(r["wall_s"] for r in done) / sum(r["t"] * r["load"] for r in done)
+            latest = max(done, key=lambda r: r.get("finished") or "")
+            pace = latest["wall_s"] / (latest["t"] * latest["load"])
             typical = sum(r["t"] for r in done) / len(done)
             left += max(0.0, pace * typical * row["load"] - row["wall_s"])
         elif condition in started:  # none finished: its started ones' pace, to the longest run
@@ -733,7 +735,8 @@ def _campaign_status(campaign, spec, args) -> int:
         del counts["parked"]
     jobs = campaign.default_jobs() if args.jobs is None else args.jobs
     estimate = (f"≈ {left / 3600 / jobs:.1f} h left at {jobs} at a time (each point as long as "
-                "its condition's finished ones, scaled by its grains and steps per time unit)")
+                "its condition's finished ones at the pace of the latest, scaled by its grains "
+                "and steps per time unit)")
     if paced:
         estimate += (f", and ≤ {bound / 3600 / jobs:.1f} h for {paced} point(s) of conditions "
                      "with none finished (at their started points' pace, each to its longest "

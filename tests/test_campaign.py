@@ -372,6 +372,28 @@ def test_status_times_a_condition_none_finished_by_its_started_points_pace(
 
 
 
+def test_status_paces_a_condition_by_its_latest_finished_point(tmp_path, monkeypatch, capsys):
+    """Points that finished on older, slower code do not slow the estimate: the pace is the
+    latest finished point's (turbulent saltation: 15 675 s for 0.03 before the grain-wise skin,
+    4 603 s for 0.06 after), the run length the mean of all finished ones."""
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(json.dumps(SPEC))
+    hour = 3600.0
+    rows = [dict(key="a/p1", state="done", t=400.0, wall_s=8 * hour, averaged=200.0,
+                 longest=500.0, load=1.0, steady=True, died_at=None,
+                 finished="2026-12-21T05:19:25"),
+            dict(key="a/p2", state="done", t=200.0, wall_s=1 * hour, averaged=200.0,
+                 longest=500.0, load=1.0, steady=True, died_at=None,
+                 finished="2026-12-22T00:00:15"),  # 18 s per unit
+            dict(key="a/p3", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0,
+                 load=1.0)]  # 300 units (the mean) at 18 s: 1.5 h
+    monkeypatch.setattr(campaign, "status", lambda *args, **kwargs: rows)
+    assert main(["campaign", str(spec_file), "--out", str(tmp_path), "--status",
+                 "--jobs", "1"]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "≈ 1.5 h left at 1 at a time" in last, last
+
+
 def test_only_picks_points_by_key_pattern_in_the_patterns_order(tmp_path, capsys):
     """`--only` (campaign.select): the points whose keys match, ordered by the first pattern
     each matches (a queue), the spec's order within one; a pattern matching none is an error

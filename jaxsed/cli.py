@@ -720,11 +720,15 @@ def _campaign_status(campaign, spec, args) -> int:
             latest = max(done, key=lambda r: r.get("finished") or "")
             pace = latest["wall_s"] / (latest["t"] * latest["load"])
             typical = sum(r["t"] for r in done) / len(done)
-            left += max(0.0, pace * typical * row["load"] - row["wall_s"])
+            share = max(0.0, pace * typical * row["load"] - row["wall_s"])
+            left += share
+            extra = f", ≈ {share / 3600:.1f} h left"
         elif condition in started:  # none finished: its started ones' pace, to the longest run
             pace = sum(started[condition]) / len(started[condition])
-            bound += max(0.0, pace * row["longest"] * row["load"] - row["wall_s"])
+            share = max(0.0, pace * row["longest"] * row["load"] - row["wall_s"])
+            bound += share
             paced += 1
+            extra = f", ≤ {share / 3600:.1f} h left"
         else:
             untimed += 1
         print(f"  {row['key']}: {row['state']}{where}{extra} ({row['wall_s'] / 60:.0f} min, "

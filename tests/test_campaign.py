@@ -390,8 +390,9 @@ def test_status_paces_a_condition_by_its_latest_finished_point(tmp_path, monkeyp
     monkeypatch.setattr(campaign, "status", lambda *args, **kwargs: rows)
     assert main(["campaign", str(spec_file), "--out", str(tmp_path), "--status",
                  "--jobs", "1"]) == 0
-    last = capsys.readouterr().out.strip().splitlines()[-1]
-    assert "≈ 1.5 h left at 1 at a time" in last, last
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert "≈ 1.5 h left at 1 at a time" in lines[-1], lines[-1]
+    assert lines[2].startswith("  a/p3: to run, ≈ 1.5 h left ("), lines[2]  # each point's share
 
 
 def test_only_picks_points_by_key_pattern_in_the_patterns_order(tmp_path, capsys):

@@ -486,6 +486,7 @@ def _finish(point: Point, out: Path, run, resumed_at, say, batch_members: int = 
         correlation_time_Q=summary["correlation_time_Q"],
         averaged_time=summary["averaged_time"], slides=summary["slides"],
         averaged_from=summary["averaged_from"], particles=int(run.state.particles.count),
+        largest_overlap=largest_overlap(run.samples),
         run_info=dict(finished=datetime.datetime.now().isoformat(timespec="seconds"),
                       wall_s=share, cpu_s=run.cpu_time / batch_members, **build,
                       particle_steps_per_second=run.particle_steps_per_second * batch_members,
@@ -511,6 +512,16 @@ def _finish(point: Point, out: Path, run, resumed_at, say, batch_members: int = 
     say(f"{point.key}: {'STEADY' if run.steady else 'NOT STEADY'}: {run.reason} "
         f"({share:.0f} s)")
     return result
+
+
+def largest_overlap(samples: dict) -> float | None:
+    """The largest contact overlap of a whole run (d; its samples' "max_overlap", each the
+    largest since the sample before): what tells whether the point's stiffness held its
+    impacts, against `Numerics.max_overlap`'s stop and `presets.IMPACT_OVERLAP`'s aim (None
+    without samples)."""
+    overlaps = np.asarray(samples.get("max_overlap", []), float)
+    overlaps = overlaps[np.isfinite(overlaps)]
+    return float(overlaps.max()) if overlaps.size else None
 
 
 def _batch_key(point: Point):
@@ -810,6 +821,11 @@ def _cpu_seconds(runs: list[dict]) -> float | None:
     return float(sum(a + b for a, b in parts))
 
 
+def _largest_of(values: list) -> float | None:
+    """The largest of the seeds' values, None where some seed has none."""
+    return None if any(v is None for v in values) else float(max(values))
+
+
 def _bed_top(point_file: Path) -> float:
     """`diagnostics.bed_top` of a point's saved profiles (NaN without them)."""
     saved = point_file.with_suffix(".npz")
@@ -827,7 +843,9 @@ def collect(out, write: bool = True) -> dict:
     [{"theta", "length", "seeds", "steady", "died_at", "averaged", "batches" (each seed's
     batches behind its errors: `SteadyRun.batches`), "wall_s" (the seeds' run times summed),
     "cpu_s" (the seeds' process CPU times, their beds' building included, summed; null unless
-    every seed was timed: points finished since 2026-12-21),
+    every seed was timed: points finished since 2026-12-21), "largest_overlap" (the seeds'
+    largest contact overlap, d; null unless every seed has one: points finished since
+    2026-12-22),
     field, field_err, …, "P_zx_r", "P_zx_r_err", "z_r_above_bed" (z_r minus
     `diagnostics.bed_top` of the saved profiles, seeds' mean)}]}], "point_time_s": the sum of
     every point's wall time (beds' building not in it), "cpu_time_s": the sum of the timed points'
@@ -856,7 +874,8 @@ def collect(out, write: bool = True) -> dict:
                        averaged=sum(r["averaged_time"] for r in runs),
                        batches=[r["batches"] for r in runs],
                        wall_s=sum(r["run_info"]["wall_s"] for r in runs),
-                       cpu_s=_cpu_seconds(runs))
+                       cpu_s=_cpu_seconds(runs),
+                       largest_overlap=_largest_of([r.get("largest_overlap") for r in runs]))
             for f in fields:
                 whole = [_number((r["bagnold"] or {}).get(f)) for r in runs]
                 row[f] = float(np.mean(whole))

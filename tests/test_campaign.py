@@ -108,6 +108,9 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
              for p in (first, second)]
     assert [_physics(r) for r in results] == [_physics(r) for r in whole]
     assert results[1]["run_info"]["resumed_at"] == pytest.approx(2.0, abs=0.01)
+    # the run's largest overlap, over its spin-up and average: the same across the kill
+    for r in whole:
+        assert 0.0 < r["largest_overlap"] < r["numerics"]["max_overlap"], r["largest_overlap"]
     # CPU time and the bed's building are timed, and carried across the kill by the checkpoints
     for info in [r["run_info"] for r in results + whole]:
         assert info["cpu_s"] > 0 and info["build_s"] > 0 and info["build_cpu_s"] > 0, info
@@ -120,6 +123,7 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
     assert pooled["cpu_time_s"] == pytest.approx(sum(
         r["run_info"]["cpu_s"] + r["run_info"]["build_cpu_s"] for r in whole))
     assert pooled["cpu_timed_runs"] == 2
+    assert [r["largest_overlap"] for r in rows] == [w["largest_overlap"] for w in whole]
 
 
 def test_a_point_commit_waits_out_another_commit_and_says_when_it_cannot(tmp_path, monkeypatch):

@@ -55,7 +55,7 @@ from pathlib import Path
 import numpy as np
 
 from .bed import default_kick_speed, init, kick
-from .checkpoint import field_values
+from .checkpoint import Manager, field_values
 from .diagnostics import BagnoldInterface, bed_top
 from .parking import park, parked_meta, parked_path, unpark
 from .presets import get as preset_scene
@@ -65,6 +65,7 @@ from .batch import batch_states, member
 from .steady import (SteadyCriteria, SteadyProgress, batch_stderr, load_progress, run_to_steady,
                      save_progress)
 from .steady_batch import run_to_steady_batch
+from .state import ErrorCode, SimulationError
 from .step import time_step
 from .transport_threshold import threshold
 
@@ -397,45 +398,105 @@ def run_point(point: Point, out, progress: bool | None = False, say=say_now,
         return _run_locked(point, out, progress, say, park_every, commit)
 
 
+STIFFENING = 2.0
+"""Factor on a point's contact stiffness each time its run stops on an overlap beyond
+`Numerics.max_overlap` (an impact faster than its stiffness was chosen for: `run_point`
+resumes it from its last checkpoint at STIFFENING × k_n, the same impact then overlapping
+1/√2 as deep). The stiffness is a numerical choice, the campaign's ladders already use 5 000 to
+373 000 for results that do not depend on it (docs/model-notes.md 19); a point's hours of run
+are worth more than one window at the softer k_n."""
+
+MAX_STIFFENINGS = 3
+"""Stiffenings of one point before its overlap stop is raised (8 × its stiffness)."""
+
+
 def _run_locked(point: Point, out: Path, progress, say, park_every, commit) -> dict:
     wall, cpu = time.perf_counter(), time.process_time()
-    state, resume = _start(point, out, say)
+    state, resume, numerics, stiffened = _start(point, out, say)
     resumed_at = None if resume is None else float(resume.state.t)  # resume moves on as it runs
     if resume is None:  # a fresh start: its bed's building is timed into its checkpoints
         resume = SteadyProgress(state, [], [], [], setup_wall=time.perf_counter() - wall,
                                 setup_cpu=time.process_time() - cpu)
-    run = run_to_steady(point.scene, state, point.numerics, average=point.average,
-                        criteria=point.criteria, average_inertia=point.average_inertia,
-                        progress=progress, on_window=_reporter(point, say),
-                        resume=resume, on_progress=_saver(point, out, park_every, commit, say))
-    return _finish(point, out, run, resumed_at, say)
-
-
-def _saver(point: Point, out: Path, park_every: float | None, commit: bool, say):
-    """A running point's checkpoint writer (`on_progress`): `save_progress` after every window
-    and, once `park_every` seconds have passed since the run began or last parked (None:
-    never), `park_point`."""
     _, _, work = _paths(out, point)
+    while True:
+        saver = _saver(point, out, park_every, commit, say, numerics, stiffened)
+        try:
+            run = run_to_steady(point.scene, None, numerics, average=point.average,
+                                criteria=point.criteria, average_inertia=point.average_inertia,
+                                progress=progress, on_window=_reporter(point, say),
+                                resume=resume, on_progress=saver)
+            break
+        except SimulationError as error:
+            if error.code != ErrorCode.OVERLAP or len(stiffened) >= MAX_STIFFENINGS:
+                raise
+            # from the last checkpoint (or the start), the lost window's time still counted
+            lost_wall, lost_cpu = saver.since_saved()
+            resume = load_progress(work, point.scene, numerics) or resume
+            resume = dataclasses.replace(resume, wall=resume.wall + lost_wall,
+                                         cpu=resume.cpu + lost_cpu)
+            numerics = numerics.replace(stiffness=STIFFENING * numerics.stiffness)
+            stiffened = stiffened + [dict(t=float(resume.state.t), stopped_at=error.time,
+                                          particle=error.particle,
+                                          stiffness=numerics.stiffness)]
+            say(f"{point.key}: stopped at t = {error.time:.4g} on an overlap beyond "
+                f"{numerics.max_overlap:g} d (particle {error.particle}); resuming at "
+                f"t = {float(resume.state.t):.4g} with the stiffness ×{STIFFENING:g}, k_n = "
+                f"{numerics.stiffness:.4g}")
+    return _finish(point, out, run, resumed_at, say, numerics=numerics, stiffened=stiffened)
+
+
+def _saver(point: Point, out: Path, park_every: float | None, commit: bool, say,
+           numerics: Numerics | None = None, stiffened: list | None = None):
+    """A running point's checkpoint writer (`on_progress`): `save_progress` after every window
+    (with `numerics`, default the point's, and the `stiffened` record in its "extra") and,
+    once `park_every` seconds have passed since the run began or last parked (None: never),
+    `park_point`. Its `since_saved()` gives the (wall, CPU) seconds since its last save."""
+    _, _, work = _paths(out, point)
+    numerics = point.numerics if numerics is None else numerics
+    extra = {"stiffened": stiffened} if stiffened else None
     last = time.monotonic()
+    saved = [time.perf_counter(), time.process_time()]
 
     def save(progress):
         nonlocal last
-        save_progress(work, progress, point.scene, point.numerics)
+        save_progress(work, progress, point.scene, numerics, extra=extra)
+        saved[:] = time.perf_counter(), time.process_time()
         if park_every is not None and time.monotonic() - last >= park_every:
             park_point(point, out, commit, say)
             last = time.monotonic()
 
+    save.since_saved = lambda: (time.perf_counter() - saved[0], time.process_time() - saved[1])
     return save
 
 
+def _stiffened_numerics(point: Point, work: Path) -> tuple[Numerics, list]:
+    """The numerics a started point runs with, and its stiffenings: its own, or those of its
+    checkpoint where `run_point` raised the stiffness on an overlap stop (the same numerics but
+    a stiffer k_n, recorded in the checkpoint's "stiffened"). Anything else in the checkpoint
+    is checked against the point by `load_progress`."""
+    if not work.exists():
+        return point.numerics, []
+    manager = Manager(work)
+    try:
+        meta = manager.meta() if manager.latest() is not None else None
+    finally:
+        manager.close()
+    stiffened = [] if meta is None else list(meta.get("extra", {}).get("stiffened") or [])
+    if not stiffened:
+        return point.numerics, []
+    return point.numerics.replace(stiffness=float(stiffened[-1]["stiffness"])), stiffened
+
+
 def _start(point: Point, out: Path, say, fresh=True):
-    """(state, None) of a point not started (its bed built unless `fresh` is False: then
-    state is None), or (None, its SteadyProgress) from its last checkpoint (a parked one,
-    `jaxsed.parking`, when work/ holds none)."""
+    """(state, None, numerics, []) of a point not started (its bed built unless `fresh` is
+    False: then state is None), or (None, its SteadyProgress, numerics, stiffenings) from its
+    last checkpoint (a parked one, `jaxsed.parking`, when work/ holds none), the numerics
+    stiffened where `run_point` stiffened them (`_stiffened_numerics`)."""
     _, _, work = _paths(out, point)
     if unpark(parked_path(out, point.key), work):
         say(f"{point.key}: unparked {parked_path(out, point.key)}")
-    resume = load_progress(work, point.scene, point.numerics)
+    numerics, stiffened = _stiffened_numerics(point, work)
+    resume = load_progress(work, point.scene, numerics)
     state = None
     if resume is None and fresh:
         say(f"{point.key}: building its bed (L = {float(point.scene.length):g} d; minutes at "
@@ -448,8 +509,10 @@ def _start(point: Point, out: Path, say, fresh=True):
         say(f"{point.key}: started ({state.particles.count} grains, bed built in "
             f"{time.perf_counter() - tic:.0f} s)")
     if resume is not None:
-        say(f"{point.key}: resumed at t = {float(resume.state.t):.4g}")
-    return state, resume
+        stiffer = (f" (k_n = {numerics.stiffness:.4g}, stiffened {len(stiffened)} time(s))"
+                   if stiffened else "")
+        say(f"{point.key}: resumed at t = {float(resume.state.t):.4g}{stiffer}")
+    return state, resume, numerics, stiffened
 
 
 def _reporter(point: Point, say):
@@ -460,10 +523,13 @@ def _reporter(point: Point, say):
     return report
 
 
-def _finish(point: Point, out: Path, run, resumed_at, say, batch_members: int = 1) -> dict:
+def _finish(point: Point, out: Path, run, resumed_at, say, batch_members: int = 1,
+            numerics: Numerics | None = None, stiffened: list | None = None) -> dict:
     """Write the point's result file and profiles (atomically), drop its checkpoints; returns
     the result. In a batch of `batch_members` the member's wall time is its share of the
-    batch's (`wall_s`; the whole in `batch_wall_s`)."""
+    batch's (`wall_s`; the whole in `batch_wall_s`). `numerics`: what the run ended with (the
+    point's, or stiffened on an overlap stop: then "stiffened" lists each raise {"t" (where it
+    resumed), "stopped_at", "particle", "stiffness"} and "numerics" gives the last)."""
     import jax
 
     result_path, profile_path, work = _paths(out, point)
@@ -476,7 +542,8 @@ def _finish(point: Point, out: Path, run, resumed_at, say, batch_members: int = 
     result = dict(
         key=point.key, condition=point.condition, theta=point.theta, seed=point.seed,
         length=float(point.scene.length), scene=field_values(point.scene),
-        numerics=field_values(point.numerics),
+        numerics=field_values(point.numerics if numerics is None else numerics),
+        **({"stiffened": stiffened} if stiffened else {}),
         schedule=dict(average=point.average, criteria=dataclasses.asdict(point.criteria),
                       kick=point.kick, average_inertia=point.average_inertia,
                       settle_friction=point.settle_friction),
@@ -565,8 +632,15 @@ def run_points_batched(todo: list[Point], out, say=say_now, vectorize: bool | No
                     if on_result is not None:
                         on_result(results[-1])
                     continue
+                _, resume, numerics, stiffened = _start(point, out, say, fresh=False)
+                if stiffened:  # its own stiffness now: it cannot share the group's program
+                    locks.close()
+                    raise ValueError(
+                        f"{point.key} was stiffened on an overlap stop (k_n = "
+                        f"{numerics.stiffness:g}, its spec's {point.numerics.stiffness:g}): "
+                        "run it without --batch")
                 members.append(point)
-                resumes.append(_start(point, out, say, fresh=False)[1])
+                resumes.append(resume)
             resumed_at = [None if r is None else float(r.state.t) for r in resumes]
             if not members:
                 continue
@@ -734,8 +808,6 @@ def status(spec: Spec, out, shard: tuple[int, int] = (0, 1),
     and smallest grain, `point_load`), and for a finished point "steady", "died_at" and
     "finished" (its ISO end time, None in files without one)}."""
     import fcntl
-
-    from .checkpoint import Manager
 
     out = Path(out)
     rows = []

@@ -659,9 +659,10 @@ _WINDOW_SCALARS = ("t0", "t1", "Q", "M", "fluid_momentum", "bottom_impulse", "z_
 
 
 def save_progress(folder, progress: SteadyProgress, scene: Scene, numerics: Numerics,
-                  keep: int = 2) -> None:
+                  keep: int = 2, extra: dict | None = None) -> None:
     """Checkpoint `progress` into `folder` (numbered by the windows run, the last `keep` kept;
-    atomic: orbax writes a temporary folder and renames it), for `load_progress`."""
+    atomic: orbax writes a temporary folder and renames it), for `load_progress`; `extra`
+    (JSON-able: a caller's own bookkeeping) is saved beside it in the checkpoint's "extra"."""
     from .checkpoint import Manager
 
     grids: list = []  # the distinct grids of the windows' φ (they grow with the fluid column)
@@ -694,7 +695,7 @@ def save_progress(folder, progress: SteadyProgress, scene: Scene, numerics: Nume
         # numbered in order of saving (a death drops averaged windows, a slide adds none)
         manager.save((manager.latest() or 0) + 1, progress.state, scene,
                      numerics, sums=[w.sums for w in progress.averaged] or None,
-                     extra={"steady_progress": meta})
+                     extra={**(extra or {}), "steady_progress": meta})
     finally:
         manager.close()
 

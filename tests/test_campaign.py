@@ -126,6 +126,43 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
     assert [r["largest_overlap"] for r in rows] == [w["largest_overlap"] for w in whole]
 
 
+def test_an_overlap_stop_stiffens_the_point_and_resumes_it_from_its_checkpoint(
+        tmp_path, monkeypatch):
+    """A point whose run stops on an overlap beyond Numerics.max_overlap is not lost: it
+    resumes from its last checkpoint at twice the stiffness (campaign.STIFFENING), says so, and
+    its result records the raise; killed after it, the rerun resumes at the stiffer k_n from
+    the checkpoint (not the spec's, which the checkpoint would refuse) to the same result.
+    Here the tiny bed's largest overlap, 0.0189 d at t = 2.5 (k_n = 5000), passes a bound of
+    0.015 d after its checkpoint at t = 2; at 10 000 it stays below."""
+    spec = campaign.load_spec(SPEC)
+    base = campaign.points(spec)[0]
+    point = dataclasses.replace(base, numerics=base.numerics.replace(max_overlap=0.015))
+    lines = []
+    whole = campaign.run_point(point, tmp_path / "whole", say=lines.append)
+    stops = [line for line in lines if "on an overlap beyond 0.015 d" in line]
+    assert len(stops) == 1 and "resuming at t = 2 with the stiffness ×2, k_n = 1e+04" in stops[0]
+    assert whole["numerics"]["stiffness"] == 2 * base.numerics.stiffness
+    [raised] = whole["stiffened"]
+    assert raised["t"] == pytest.approx(2.0, abs=0.01) and 2.0 < raised["stopped_at"] < 3.0
+    assert raised["stiffness"] == 10000.0
+    assert whole["largest_overlap"] < 0.015
+    assert whole["run_info"]["wall_s"] > 0
+
+    # killed at the first checkpoint after the raise; the rerun takes the checkpoint's k_n
+    _, undo = _die_after_saves(monkeypatch, 3)
+    with pytest.raises(KeyboardInterrupt):
+        campaign.run_point(point, tmp_path / "killed", say=lambda line: None)
+    undo()
+    assert campaign.status(spec, tmp_path / "killed")[0]["state"] == "started"
+    lines = []
+    again = campaign.run_point(point, tmp_path / "killed", say=lines.append)
+    assert any("resumed at t = 3 (k_n = 1e+04, stiffened 1 time(s))" in line
+               for line in lines), lines
+    assert not any("on an overlap" in line for line in lines), lines
+    assert _physics(again) == _physics(whole)
+
+
+
 def test_a_point_commit_waits_out_another_commit_and_says_when_it_cannot(tmp_path, monkeypatch):
     """commit_point, as a shard finishing beside another's commit sees it: a held index.lock is
     waited out (the files land once it goes), a folder named relative to the working directory

@@ -31,7 +31,9 @@ With ``--batch`` the points of each condition and domain run together as one
 `js.run_to_steady_batch` (one vmapped program on an accelerator), each member checkpointing
 and finishing as a point of its own. A rerun skips finished points and resumes a started one
 from its last checkpoint; the physics of a resumed point equals an uninterrupted one (the state
-is restored exactly). Split across
+is restored exactly). A point whose run stops on an overlap beyond `Numerics.max_overlap`
+resumes from its last checkpoint at twice the stiffness (`STIFFENING`; its result file's
+"stiffened" says where). Split across
 machines with ``--shard i/n`` (point k belongs to shard k mod n: a SLURM job array, or any batch
 system), across the cores of one machine with ``--jobs`` (one process per core by default:
 `default_jobs`). `collect` pools the seeds of each

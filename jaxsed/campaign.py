@@ -636,7 +636,6 @@ def run_points_batched(todo: list[Point], out, say=say_now, vectorize: bool | No
                     continue
                 _, resume, numerics, stiffened = _start(point, out, say, fresh=False)
                 if stiffened:  # its own stiffness now: it cannot share the group's program
-                    locks.close()
                     raise ValueError(
                         f"{point.key} was stiffened on an overlap stop (k_n = "
                         f"{numerics.stiffness:g}, its spec's {point.numerics.stiffness:g}): "

@@ -806,8 +806,9 @@ def status(spec: Spec, out, shard: tuple[int, int] = (0, 1),
     time, or the run's end), "wall_s" (so far), "averaged" (time averaged so far), "longest"
     (the time a run may take at most: its spin-up bound plus its average), "load" (its cost
     per time unit up to a constant: L/Δt, its grains ∝ L and its steps ∝ 1/Δt at its stiffness
-    and smallest grain, `point_load`), and for a finished point "steady", "died_at" and
-    "finished" (its ISO end time, None in files without one)}."""
+    and smallest grain, `point_load`), and for a finished point "steady", "died_at",
+    "finished" (its ISO end time) and "cpu_s" (its run's process CPU time; both None in files
+    without one)}."""
     import fcntl
 
     out = Path(out)
@@ -820,7 +821,8 @@ def status(spec: Spec, out, shard: tuple[int, int] = (0, 1),
             r = json.loads(result_path.read_text())
             row.update(state="done", steady=r["steady"]["reached"], died_at=r["steady"]["died_at"],
                        wall_s=r["run_info"]["wall_s"], averaged=r["averaged_time"],
-                       t=_run_end(r), finished=r["run_info"].get("finished"))
+                       t=_run_end(r), finished=r["run_info"].get("finished"),
+                       cpu_s=r["run_info"].get("cpu_s"))
             rows.append(row)
             continue
         lock = work.with_name(work.name + ".lock")

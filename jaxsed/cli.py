@@ -708,6 +708,18 @@ def _campaign_status(campaign, spec, args) -> int:
             finished.setdefault(condition, []).append(row)
         elif row["state"] != "done" and row["t"]:
             started.setdefault(condition, []).append(row["wall_s"] / (row["t"] * row["load"]))
+    jobs = campaign.default_jobs() if args.jobs is None else args.jobs
+    cores = campaign.default_jobs()
+
+    def at_once(run) -> float:
+        """How many points like `run` (a finished one) run at once at `jobs`: as many as the
+        cores hold, by the cores one of them kept busy (CPU / wall time: 1.8 of 2 for a
+        1 181 d saltation point alone, where a second adds nothing, benchmarks/RESULTS.md;
+        ≈ 1 for a 300 d bed or a point that shared the cores, whose pace then is the shared one)."""
+        busy = 1.0 if not run.get("cpu_s") else min(max(run["cpu_s"] / run["wall_s"], 1.0),
+                                                     cores)
+        return max(1.0, min(jobs, cores / busy))
+
     left, bound, paced, untimed = 0.0, 0.0, 0, 0
     for row in rows:
         where = "" if row["t"] is None else f" at t = {row['t']:.4g}"
@@ -721,12 +733,12 @@ def _campaign_status(campaign, spec, args) -> int:
             pace = latest["wall_s"] / (latest["t"] * latest["load"])
             typical = sum(r["t"] for r in done) / len(done)
             share = max(0.0, pace * typical * row["load"] - row["wall_s"])
-            left += share
+            left += share / at_once(latest)
             extra = f", ≈ {share / 3600:.1f} h left"
         elif condition in started:  # none finished: its started ones' pace, to the longest run
             pace = sum(started[condition]) / len(started[condition])
             share = max(0.0, pace * row["longest"] * row["load"] - row["wall_s"])
-            bound += share
+            bound += share / jobs
             paced += 1
             extra = f", ≤ {share / 3600:.1f} h left"
         else:
@@ -737,12 +749,12 @@ def _campaign_status(campaign, spec, args) -> int:
                                                               "parked", "to run")}
     if not counts["parked"]:  # a fresh clone's state: named where there is one
         del counts["parked"]
-    jobs = campaign.default_jobs() if args.jobs is None else args.jobs
-    estimate = (f"≈ {left / 3600 / jobs:.1f} h left at {jobs} at a time (each point as long as "
+    estimate = (f"≈ {left / 3600:.1f} h left at {jobs} at a time (each point as long as "
                 "its condition's finished ones at the pace of the latest, scaled by its grains "
-                "and steps per time unit)")
+                "and steps per time unit; as many at once as the cores hold by the cores the "
+                "latest kept busy)")
     if paced:
-        estimate += (f", and ≤ {bound / 3600 / jobs:.1f} h for {paced} point(s) of conditions "
+        estimate += (f", and ≤ {bound / 3600:.1f} h for {paced} point(s) of conditions "
                      "with none finished (at their started points' pace, each to its longest "
                      "run: spin-up bound + average)")
     if untimed:

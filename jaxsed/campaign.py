@@ -14,6 +14,8 @@ schedule::
     numerics = {}           # Numerics fields (stiffness: js.presets.impact_stiffness if absent)
     average_inertia = 0.01  # the fluid's inertia factor while averaging (1 = the model's)
     settle_friction = 0.0   # contact friction while the bed is deposited (js.init)
+    ignite = {theta = 0.03, time = 50.0}  # optional: points below Θ = 0.03 start from a cloud
+                            # grown at 0.03 for 50 units (a cessation threshold's protocol)
 
     [[condition]]
     preset = "turbulent-bedload"   # optional base scene; any Scene field overrides it
@@ -59,6 +61,7 @@ import numpy as np
 from .bed import default_kick_speed, init, kick
 from .checkpoint import Manager, field_values
 from .diagnostics import BagnoldInterface, bed_top
+from .driver import simulate
 from .parking import park, parked_meta, parked_path, unpark
 from .presets import get as preset_scene
 from .presets import numerics_for
@@ -79,7 +82,7 @@ log = logging.getLogger("jaxsed")
 
 RUN_KEYS = {"length": 200.0, "seeds": 2, "dtype": "float64", "average": 100.0,
             "max_spinup": 300.0, "window": 5.0, "windows": 6, "numerics": {}, "kick": None,
-            "average_inertia": LIGHT_FLUID, "settle_friction": 0.0}
+            "average_inertia": LIGHT_FLUID, "settle_friction": 0.0, "ignite": None}
 """The keys of a spec's run block, with their defaults (each may be overridden per condition)."""
 
 PROFILE_FIELDS = ("z", "dz", "phi", "vx", "ux", "P_zz", "P_zx", "Pt_zz", "gamma_dot", "mu",
@@ -107,6 +110,11 @@ class Point:
     settle_friction: float = 0.0
     """Contact friction while the bed is deposited (`js.init`; 0: frictionless, then the
     scene's friction, docs/model-notes.md 4)."""
+    ignite: tuple[float, float] | None = None
+    """(Θ_i, time): the kicked bed first runs `time` units at the higher Θ_i (light fluid),
+    and the point's run starts from the transport grown there (None: from the kicked bed).
+    Saltation near its threshold does not grow from a kick but lives once grown: the
+    threshold measured is the cessation one (docs/model-notes.md 29)."""
 
     @property
     def key(self) -> str:
@@ -184,12 +192,35 @@ def points(spec: Spec) -> list[Point]:
             speed = default_kick_speed(scene) if run["kick"] is None else float(run["kick"])
             criteria = SteadyCriteria(window=float(run["window"]), windows=int(run["windows"]),
                                       max_time=float(run["max_spinup"]))
+            ignite = _ignition(run["ignite"], scene, numerics, label)
             for seed in seeds:
                 out.append(Point(label, float(theta), seed, scene, numerics,
                                  float(run["average"]), criteria, speed,
                                  float(run["average_inertia"]),
-                                 float(run["settle_friction"])))
+                                 float(run["settle_friction"]), ignite))
     return out
+
+
+def _ignition(ignite, scene: Scene, numerics: Numerics, label: str):
+    """A point's `Point.ignite` from its spec's {"theta", "time"} (None where it has none, or
+    where its Θ is not below the ignition's); ValueError naming what is wrong."""
+    if ignite is None:
+        return None
+    if not (isinstance(ignite, dict) and set(ignite) == {"theta", "time"} and all(
+            isinstance(ignite[k], (int, float)) and math.isfinite(ignite[k]) and ignite[k] > 0
+            for k in ("theta", "time"))):
+        raise ValueError(f"campaign spec: condition {label!r}: ignite = {ignite!r} is invalid: "
+                         "allowed is {theta = Θ_i > 0, time = T > 0}")
+    theta_i = float(ignite["theta"])
+    if float(scene.theta) >= theta_i:
+        return None
+    needed = numerics_for(scene.replace(theta=theta_i)).stiffness
+    if needed > numerics.stiffness:
+        raise ValueError(f"campaign spec: condition {label!r}: ignite at Θ = {theta_i:g} needs "
+                         f"a stiffness of {needed:g} (js.presets.impact_stiffness), its points "
+                         f"below it run at {numerics.stiffness:g}: ignite lower, or set "
+                         "numerics.stiffness")
+    return theta_i, float(ignite["time"])
 
 
 def shard_points(spec: Spec, shard: tuple[int, int] = (0, 1)) -> list[Point]:
@@ -508,6 +539,8 @@ def _start(point: Point, out: Path, say, fresh=True):
                      settle_friction=point.settle_friction)
         if point.kick > 0:
             state = kick(state, fraction=0.05, speed=point.kick, seed=point.seed)
+        if point.ignite is not None:
+            state = _ignite(point, state, say)
         say(f"{point.key}: started ({state.particles.count} grains, bed built in "
             f"{time.perf_counter() - tic:.0f} s)")
     if resume is not None:
@@ -515,6 +548,18 @@ def _start(point: Point, out: Path, say, fresh=True):
                    if stiffened else "")
         say(f"{point.key}: resumed at t = {float(resume.state.t):.4g}{stiffer}")
     return state, resume, numerics, stiffened
+
+
+def _ignite(point: Point, state, say):
+    """`state` run `point.ignite`'s time at its Θ_i, the fluid light as in a spin-up (its
+    clock goes on: the point's windows start at t = that time)."""
+    theta_i, duration = point.ignite
+    sol = simulate(point.scene.replace(theta=theta_i), state, duration,
+                   point.numerics.light_fluid(LIGHT_FLUID), save_every=min(duration, 1.0),
+                   average=0.0, progress=False)
+    say(f"{point.key}: ignited at Θ = {theta_i:g} for {duration:g} units (Q = "
+        f"{float(sol.samples['Q'][-1]):.4g} at its end)")
+    return sol.state
 
 
 def _reporter(point: Point, say):
@@ -548,7 +593,9 @@ def _finish(point: Point, out: Path, run, resumed_at, say, batch_members: int = 
         **({"stiffened": stiffened} if stiffened else {}),
         schedule=dict(average=point.average, criteria=dataclasses.asdict(point.criteria),
                       kick=point.kick, average_inertia=point.average_inertia,
-                      settle_friction=point.settle_friction),
+                      settle_friction=point.settle_friction,
+                      ignite=(None if point.ignite is None
+                              else dict(theta=point.ignite[0], time=point.ignite[1]))),
         steady=summary["steady"], bagnold=summary["bagnold"],
         bagnold_stderr=summary["bagnold_stderr"], batches=summary["batches"],
         batch_length=summary["batch_length"], batch_values=run.batch_values,
@@ -647,6 +694,10 @@ def run_points_batched(todo: list[Point], out, say=say_now, vectorize: bool | No
                 continue
             states = [None] * len(members)
             fresh = [i for i, r in enumerate(resumes) if r is None]
+            ignited = [members[i].key for i in fresh if members[i].ignite is not None]
+            if ignited:
+                raise ValueError(f"{', '.join(ignited)}: an ignited start (`ignite`) is built "
+                                 "point by point: run these without --batch")
             if fresh:
                 first = members[fresh[0]]
                 built = batch_states([members[i].scene for i in fresh], first.numerics,

@@ -163,6 +163,35 @@ def test_an_overlap_stop_stiffens_the_point_and_resumes_it_from_its_checkpoint(
 
 
 
+def test_an_ignited_point_starts_from_the_transport_grown_at_the_higher_theta(tmp_path):
+    """`ignite = {theta, time}`: a point below Θ_i first runs `time` units at Θ_i from its
+    kicked bed (saltation near threshold does not grow from a kick: turbulent saltation at
+    Θ = 0.015 died at t = 15.5 from one), then its own run from there; a point at or above Θ_i
+    starts as before. Bad values and an ignition stiffer than the points' stiffness are
+    refused, naming the key."""
+    spec = campaign.load_spec({**SPEC, "ignite": {"theta": 0.4, "time": 1.0}})
+    low, high = campaign.points(spec)
+    assert (low.theta, low.ignite, high.ignite) == (0.3, (0.4, 1.0), None)
+    lines = []
+    result = campaign.run_point(low, tmp_path, say=lines.append)
+    assert any("ignited at Θ = 0.4 for 1 units" in line for line in lines), lines
+    assert result["schedule"]["ignite"] == {"theta": 0.4, "time": 1.0}
+    # its windows start where the ignition left the clock; without it, at the bed's t = 0
+    plain = campaign.run_point(campaign.points(campaign.load_spec(SPEC))[0], tmp_path / "plain",
+                               say=lambda line: None)
+    assert plain["schedule"]["ignite"] is None
+    checked = [r["steady"]["criteria"]["checked_at"] for r in (result, plain)]
+    assert checked[0] == pytest.approx(checked[1] + 1.0, abs=0.01), checked
+    assert _physics(result) != _physics(plain)
+    for bad in ({"theta": 0.4}, {"theta": -1.0, "time": 1.0}, 0.4):
+        with pytest.raises(ValueError, match="ignite = .* is invalid"):
+            campaign.load_spec({**SPEC, "ignite": bad})
+    with pytest.raises(ValueError, match="ignite at Θ = 0.3 needs a stiffness"):
+        campaign.load_spec({**SPEC, "condition": [{"preset": "turbulent-saltation",
+                                                   "theta": [0.015], "ignite": {
+                                                       "theta": 0.3, "time": 5.0}}]})
+
+
 def test_a_point_commit_waits_out_another_commit_and_says_when_it_cannot(tmp_path, monkeypatch):
     """commit_point, as a shard finishing beside another's commit sees it: a held index.lock is
     waited out (the files land once it goes), a folder named relative to the working directory

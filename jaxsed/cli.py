@@ -716,8 +716,8 @@ def _campaign_status(campaign, spec, args) -> int:
         cores hold, by the cores one of them kept busy (CPU / wall time: 1.8 of 2 for a
         1 181 d saltation point alone, where a second adds nothing, benchmarks/RESULTS.md;
         ≈ 1 for a 300 d bed or a point that shared the cores, whose pace then is the shared one)."""
-        busy = 1.0 if not run.get("cpu_s") else min(max(run["cpu_s"] / run["wall_s"], 1.0),
-                                                     cores)
+        timed = run.get("cpu_s") and run["wall_s"] > 0
+        busy = min(max(run["cpu_s"] / run["wall_s"], 1.0), cores) if timed else 1.0
         return max(1.0, min(jobs, cores / busy))
 
     left, bound, paced, untimed = 0.0, 0.0, 0, 0

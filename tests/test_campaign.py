@@ -163,7 +163,8 @@ def test_an_overlap_stop_stiffens_the_point_and_resumes_it_from_its_checkpoint(
 
 
 
-def test_an_ignited_point_starts_from_the_transport_grown_at_the_higher_theta(tmp_path):
+def test_an_ignited_point_starts_from_the_transport_grown_at_the_higher_theta(tmp_path,
+                                                                            monkeypatch):
     """`ignite = {theta, time}`: a point below Θ_i first runs `time` units at Θ_i from its
     kicked bed (saltation near threshold does not grow from a kick: turbulent saltation at
     Θ = 0.015 died at t = 15.5 from one), then its own run from there; a point at or above Θ_i
@@ -172,9 +173,19 @@ def test_an_ignited_point_starts_from_the_transport_grown_at_the_higher_theta(tm
     spec = campaign.load_spec({**SPEC, "ignite": {"theta": 0.4, "time": 1.0}})
     low, high = campaign.points(spec)
     assert (low.theta, low.ignite, high.ignite) == (0.3, (0.4, 1.0), None)
+    ignitions = []
+    real_simulate = campaign.simulate
+
+    def spy(scene, state, duration, numerics, **kwargs):  # what the ignition runs
+        ignitions.append((float(scene.theta), duration, numerics.fluid_inertia))
+        return real_simulate(scene, state, duration, numerics, **kwargs)
+
+    monkeypatch.setattr(campaign, "simulate", spy)
     lines = []
     result = campaign.run_point(low, tmp_path, say=lines.append)
     assert any("ignited at Θ = 0.4 for 1 units" in line for line in lines), lines
+    # at Θ_i, not the point's Θ, with the spin-up's light fluid
+    assert ignitions == [(0.4, 1.0, low.numerics.light_fluid().fluid_inertia)], ignitions
     assert result["schedule"]["ignite"] == {"theta": 0.4, "time": 1.0}
     # its windows start where the ignition left the clock; without it, at the bed's t = 0
     plain = campaign.run_point(campaign.points(campaign.load_spec(SPEC))[0], tmp_path / "plain",
@@ -182,7 +193,7 @@ def test_an_ignited_point_starts_from_the_transport_grown_at_the_higher_theta(tm
     assert plain["schedule"]["ignite"] is None
     checked = [r["steady"]["criteria"]["checked_at"] for r in (result, plain)]
     assert checked[0] == pytest.approx(checked[1] + 1.0, abs=0.01), checked
-    assert _physics(result) != _physics(plain)
+    assert len(ignitions) == 1  # the plain point ran no ignition
     for bad in ({"theta": 0.4}, {"theta": -1.0, "time": 1.0}, 0.4):
         with pytest.raises(ValueError, match="ignite = .* is invalid"):
             campaign.load_spec({**SPEC, "ignite": bad})

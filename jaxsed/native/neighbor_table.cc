@@ -25,6 +25,7 @@ namespace {
 
 constexpr int64_t kKeySpace = 2147483647;  // neighbors._KEY_SPACE
 constexpr int64_t kBlock = 2048;
+constexpr int64_t kChunk = 32;  // candidates tested together
 
 template <typename T, ffi::DataType D>
 ffi::Error NeighborTable(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> cell_buffer,
@@ -82,51 +83,98 @@ ffi::Error NeighborTable(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> cell_buffer
     std::vector<int32_t> next(column_start.begin(), column_start.end() - 1);
     for (int64_t i = 0; i < n; ++i) order[next[cell[i]]++] = int32_t(i);
   }
-  std::vector<int32_t> sorted_cz(n);
   for (int64_t col = 0; col < n_cells; ++col) {
     auto first = order.begin() + column_start[col], last = order.begin() + column_start[col + 1];
     std::sort(first, last, [&cz](int32_t a, int32_t b) {
       return cz[a] < cz[b] || (cz[a] == cz[b] && a < b);
     });
   }
-  for (int64_t pos = 0; pos < n; ++pos) sorted_cz[pos] = cz[order[pos]];
+  // the candidates' data in sorted order, so that a window is read as contiguous memory
+  std::vector<int32_t> sorted_cz(n), sorted_cell(n);
+  std::vector<T> sorted_x(n), sorted_z(n), sorted_diameter(n), sorted_margin(n);
+  std::vector<uint8_t> sorted_fixed(n);
+  for (int64_t pos = 0; pos < n; ++pos) {
+    const int32_t j = order[pos];
+    sorted_cz[pos] = cz[j];
+    sorted_cell[pos] = cell[j];
+    sorted_x[pos] = x_local[j];
+    sorted_z[pos] = z[j];
+    sorted_diameter[pos] = diameter[j];
+    sorted_margin[pos] = margin[j];
+    sorted_fixed[pos] = fixed[j];
+  }
 
   const int64_t blocks = (n + kBlock - 1) / kBlock;
   std::vector<int64_t> widest(blocks, 0), fullest(blocks, 0);
   const T w = T(cell_width);
   const int32_t nc = int32_t(n_cells), half = nc / 2;
+  // Rows [lo, hi) of the sorted order: grain i = order[at]. Consecutive grains of one column
+  // come in ascending z-cell, so each of the three windows (z-cells cz − 1 … cz + 1 of columns
+  // c − 1, c, c + 1) only moves up: its bounds are searched once per column and block and then
+  // advanced. A grain's candidates and slots are those of the table's definition above.
   auto rows = [&](int64_t lo, int64_t hi) {
     int64_t largest_window = 0, largest_count = 0;
-    for (int64_t i = lo; i < hi; ++i) {
+    int32_t column = -1;
+    int64_t start[3] = {0, 0, 0}, stop[3] = {0, 0, 0}, end[3] = {0, 0, 0};
+    for (int64_t at = lo; at < hi; ++at) {
+      const int32_t i = order[at];
+      const int32_t zc = cz[i];
+      if (cell[i] != column) {  // a new column: its three windows searched
+        column = cell[i];
+        for (int32_t offset = -1; offset <= 1; ++offset) {
+          int32_t col = column + offset;  // periodic in x
+          col = col < 0 ? col + nc : (col >= nc ? col - nc : col);
+          const auto first = sorted_cz.begin() + column_start[col];
+          const auto last = sorted_cz.begin() + column_start[col + 1];
+          start[offset + 1] = std::lower_bound(first, last, zc - 1) - sorted_cz.begin();
+          stop[offset + 1] = std::upper_bound(first, last, zc + 1) - sorted_cz.begin();
+          end[offset + 1] = column_start[col + 1];
+        }
+      } else {
+        for (int64_t o = 0; o < 3; ++o) {
+          while (start[o] < end[o] && sorted_cz[start[o]] < zc - 1) ++start[o];
+          if (stop[o] < start[o]) stop[o] = start[o];
+          while (stop[o] < end[o] && sorted_cz[stop[o]] <= zc + 1) ++stop[o];
+        }
+      }
+      const T xi_i = x_local[i], zi = z[i], di = diameter[i], mi = margin[i];
+      const int32_t ci = cell[i];
+      const bool fi = fixed[i];
       int64_t count = 0;
-      for (int32_t offset = -1; offset <= 1; ++offset) {
-        int32_t col = cell[i] + offset;  // periodic in x
-        col = col < 0 ? col + nc : (col >= nc ? col - nc : col);
-        const auto first = sorted_cz.begin() + column_start[col];
-        const auto last = sorted_cz.begin() + column_start[col + 1];
-        const int64_t start = std::lower_bound(first, last, cz[i] - 1) - sorted_cz.begin();
-        const int64_t stop = std::upper_bound(first, last, cz[i] + 1) - sorted_cz.begin();
-        largest_window = std::max(largest_window, stop - start);
-        for (int64_t pos = start; pos < std::min(stop, start + window); ++pos) {
-          const int32_t j = order[pos];
-          if (j == i || (fixed[i] && fixed[j])) continue;
-          int32_t dc = cell[j] - cell[i];  // minimum image (neighbors.branch), no division
-          dc = dc >= nc - half ? dc - nc : dc;
-          dc = dc < -half ? dc + nc : dc;
-          const T dx = T(dc) * w + (x_local[j] - x_local[i]);
-          const T dz = z[j] - z[i];
-          const T reach = T(0.5) * (diameter[i] + diameter[j]) + (margin[i] + margin[j]);
-          if (!(dx * dx + dz * dz < reach * reach)) continue;
-          if (count < capacity) {
-            // the spring of the pair in the old table (_remap_history: 0 for a new pair)
-            T spring = T(0);
-            for (int64_t k = 0; k < old_capacity; ++k) {
-              spring += old_nbr[k * n + i] == j ? old_xi[k * n + i] : T(0);
-            }
-            nbr[count * n + i] = j;
-            xi[count * n + i] = spring;
+      for (int64_t o = 0; o < 3; ++o) {
+        largest_window = std::max(largest_window, stop[o] - start[o]);
+        const int64_t last = std::min(stop[o], start[o] + window);
+        // the candidates tested kChunk at a time without branches (vectorised), then the kept
+        // ones written in order
+        for (int64_t base = start[o]; base < last; base += kChunk) {
+          const int64_t m = std::min<int64_t>(kChunk, last - base);
+          uint8_t keep[kChunk];
+#pragma omp simd
+          for (int64_t u = 0; u < m; ++u) {
+            const int64_t pos = base + u;
+            int32_t dc = sorted_cell[pos] - ci;  // minimum image (neighbors.branch)
+            dc = dc >= nc - half ? dc - nc : dc;
+            dc = dc < -half ? dc + nc : dc;
+            const T dx = T(dc) * w + (sorted_x[pos] - xi_i);
+            const T dz = sorted_z[pos] - zi;
+            const T reach = T(0.5) * (di + sorted_diameter[pos]) + (mi + sorted_margin[pos]);
+            keep[u] = uint8_t((dx * dx + dz * dz < reach * reach) & (pos != at) &
+                              !(fi & (sorted_fixed[pos] != 0)));
           }
-          ++count;
+          for (int64_t u = 0; u < m; ++u) {
+            if (!keep[u]) continue;
+            if (count < capacity) {
+              const int32_t j = order[base + u];
+              // the spring of the pair in the old table (_remap_history: 0 for a new pair)
+              T spring = T(0);
+              for (int64_t k = 0; k < old_capacity; ++k) {
+                spring += old_nbr[k * n + i] == j ? old_xi[k * n + i] : T(0);
+              }
+              nbr[count * n + i] = j;
+              xi[count * n + i] = spring;
+            }
+            ++count;
+          }
         }
       }
       for (int64_t k = std::min(count, capacity); k < capacity; ++k) {

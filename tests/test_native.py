@@ -345,6 +345,31 @@ def test_native_neighbor_table_equals_xla_table(dry_bed, dtype):
     assert pairs == {(j, i) for i, j in pairs}
 
 
+def test_native_neighbor_table_equals_xla_table_over_several_blocks():
+    """The same on 6 000 grains scattered over a 150 d × 40 d box, some glued at the bottom, a
+    margin per grain: the native pass walks the grains in (column, z-cell) order in blocks of
+    2 048, so blocks begin inside a column and the windows of its first grain are searched
+    while the others' are advanced; the overflow counts stay exact across blocks."""
+    rng = np.random.default_rng(11)
+    n = 6000
+    z = np.concatenate([rng.uniform(0.5, 1.0, 300), rng.uniform(0.5, 40.0, n - 300)])
+    fixed = np.arange(n) < 300
+    state = js.init_particles(js.Scene(fluid=False, length=150.0), XLA,
+                              x=rng.uniform(0.0, 150.0, n), z=z,
+                              diameter=rng.uniform(0.8, 1.2, n), fixed=fixed)
+    p, c = state.particles, state.contacts
+    springs = jnp.where(c.nbr < n, jnp.asarray(rng.normal(0, 1, c.nbr.shape)), 0)
+    c = eqx.tree_at(lambda q: q.xi, c, springs.astype(c.xi.dtype))
+    margin = jnp.asarray(rng.uniform(0.005, 0.5 * c.skin, n), p.z.dtype)
+    small_table = eqx.tree_at(lambda q: (q.nbr, q.xi), c, (c.nbr[:2], c.xi[:2]))
+    for contacts in (c, small_table):
+        xla = jax.jit(neighbors._table_xla)(p, contacts, margin)
+        ours = jax.jit(neighbors._table_native)(p, contacts, margin)
+        for x, y, name in zip(xla, ours, ("table", "springs", "window", "count")):
+            np.testing.assert_array_equal(y, x, err_msg=name)
+    assert int(jnp.sum(ours[0] < n)) > 2000 and int(ours[3]) > 2  # pairs found; overflow seen
+
+
 def test_native_sizing_and_new_buffers_equal_xla_ones(dry_bed):
     """`required_capacity` and `new_contacts` (fresh, and grown with the springs carried over)
     by the native call equal XLA's: the same window and count, table and springs."""

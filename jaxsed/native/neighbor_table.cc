@@ -111,7 +111,8 @@ ffi::Error NeighborTable(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> cell_buffer
   // Rows [lo, hi) of the sorted order: grain i = order[at]. Consecutive grains of one column
   // come in ascending z-cell, so each of the three windows (z-cells cz − 1 … cz + 1 of columns
   // c − 1, c, c + 1) only moves up: its bounds are searched once per column and block and then
-  // advanced. A grain's candidates and slots are those of the table's definition above.
+  // advanced (the stop passes every z-cell ≤ cz + 1, so it never falls behind the start). A
+  // grain's candidates and slots are those of the table's definition above.
   auto rows = [&](int64_t lo, int64_t hi) {
     int64_t largest_window = 0, largest_count = 0;
     int32_t column = -1;
@@ -133,7 +134,6 @@ ffi::Error NeighborTable(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> cell_buffer
       } else {
         for (int64_t o = 0; o < 3; ++o) {
           while (start[o] < end[o] && sorted_cz[start[o]] < zc - 1) ++start[o];
-          if (stop[o] < start[o]) stop[o] = start[o];
           while (stop[o] < end[o] && sorted_cz[stop[o]] <= zc + 1) ++stop[o];
         }
       }

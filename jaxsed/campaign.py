@@ -854,7 +854,8 @@ def status(spec: Spec, out, shard: tuple[int, int] = (0, 1),
     stands, without running anything: {"key", "state": "done" | "running" (another process
     holds its lock) | "started" (a checkpoint, nobody on it) | "parked" (a parked checkpoint
     only: `park_point`; it resumes from it) | "to run", "t" (the checkpoint's
-    time, or the run's end), "wall_s" (so far), "averaged" (time averaged so far), "longest"
+    time, or the run's end), "wall_s" (so far), "averaged" (time averaged so far), "length"
+    (its domain, d), "longest"
     (the time a run may take at most: its spin-up bound plus its average), "load" (its cost
     per time unit up to a constant: L/Δt, its grains ∝ L and its steps ∝ 1/Δt at its stiffness
     and smallest grain, `point_load`), and for a finished point "steady", "died_at",
@@ -867,7 +868,8 @@ def status(spec: Spec, out, shard: tuple[int, int] = (0, 1),
     for point in select(shard_points(spec, shard), only):
         result_path, _, work = _paths(out, point)
         row = dict(key=point.key, state="to run", t=None, wall_s=0.0, averaged=0.0,
-                   longest=point.criteria.max_time + point.average, load=point_load(point))
+                   longest=point.criteria.max_time + point.average, load=point_load(point),
+                   length=float(point.scene.length))
         if result_path.exists():
             r = json.loads(result_path.read_text())
             row.update(state="done", steady=r["steady"]["reached"], died_at=r["steady"]["died_at"],

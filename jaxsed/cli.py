@@ -711,13 +711,21 @@ def _campaign_status(campaign, spec, args) -> int:
     jobs = campaign.default_jobs() if args.jobs is None else args.jobs
     cores = campaign.default_jobs()
 
+    def timed(run) -> bool:
+        return bool(run.get("cpu_s")) and run["wall_s"] > 0
+
     def at_once(run) -> float:
         """How many points like `run` (a finished one) run at once at `jobs`: as many as the
         cores hold, by the cores one of them kept busy (CPU / wall time: 1.8 of 2 for a
         1 181 d saltation point alone, where a second adds nothing, benchmarks/RESULTS.md;
-        ≈ 1 for a 300 d bed or a point that shared the cores, whose pace then is the shared one)."""
-        timed = run.get("cpu_s") and run["wall_s"] > 0
-        busy = min(max(run["cpu_s"] / run["wall_s"], 1.0), cores) if timed else 1.0
+        ≈ 1 for a 300 d bed or a point that shared the cores, whose pace then is the shared one).
+        A run without its CPU time (files before 2026-12-21) is taken to keep busy what the
+        latest timed run on its domain length did (1 if none did)."""
+        if not timed(run):
+            alike = [r for r in every if r["state"] == "done" and timed(r)
+                     and r.get("length") == run.get("length")]
+            run = max(alike, key=lambda r: r.get("finished") or "") if alike else None
+        busy = 1.0 if run is None else min(max(run["cpu_s"] / run["wall_s"], 1.0), cores)
         return max(1.0, min(jobs, cores / busy))
 
     left, bound, paced, untimed = 0.0, 0.0, 0, 0

@@ -475,7 +475,9 @@ def test_status_paces_a_condition_by_its_latest_finished_point(tmp_path, monkeyp
     assert "≈ 1.5 h left at 1 at a time" in lines[-1], lines[-1]
     assert lines[2].startswith("  a/p3: to run, ≈ 1.5 h left ("), lines[2]  # each point's share
     # two at a time on 2 cores: twice as fast where the latest point kept one core busy (or
-    # its CPU time is unknown), by 2 / 1.6 where it kept 1.6 busy (a 1 181 d point alone)
+    # its CPU time is unknown and no run on its length was timed), by 2 / 1.6 where it kept 1.6
+    # busy (a 1 181 d point alone), or where an untimed one's length had a timed run keep 1.6
+    # busy (the latest such run, of any condition)
     monkeypatch.setattr(campaign, "default_jobs", lambda: 2)
     for cpu_s, expected in ((None, "≈ 0.8 h"), (1.0 * hour, "≈ 0.8 h"), (1.6 * hour, "≈ 1.2 h")):
         rows[1]["cpu_s"] = cpu_s
@@ -483,6 +485,19 @@ def test_status_paces_a_condition_by_its_latest_finished_point(tmp_path, monkeyp
                      "--jobs", "2"]) == 0
         last = capsys.readouterr().out.strip().splitlines()[-1]
         assert f"{expected} left at 2 at a time" in last, (cpu_s, last)
+    rows[1]["cpu_s"] = None
+    others = [dict(key="z/p1", state="done", t=100.0, wall_s=hour, averaged=100.0, longest=500.0,
+                   load=1.0, steady=True, died_at=None, finished=when, cpu_s=cpu, length=length)
+              for when, cpu, length in (("2026-12-20T00:00:00", 1.0 * hour, 1181.0),
+                                        ("2026-12-21T00:00:00", 1.6 * hour, 1181.0),
+                                        ("2026-12-22T00:00:00", 1.0 * hour, 300.0))]
+    for row in rows:
+        row["length"] = 1181.0
+    rows.extend(others)
+    assert main(["campaign", str(spec_file), "--out", str(tmp_path), "--status",
+                 "--jobs", "2"]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "≈ 1.2 h left at 2 at a time" in last, last
 
 
 def test_only_picks_points_by_key_pattern_in_the_patterns_order(tmp_path, capsys):

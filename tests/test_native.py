@@ -563,6 +563,20 @@ def test_native_contact_sample_equals_xla_sample(dry_bed, dtype):
     for a, b in zip(ours, xla):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(b))))
         assert float(jnp.max(jnp.abs(b))) > 0
+    # ten copies of the bed side by side (5 080 grains): the kernel's blocks of ≥ 2 048 grains,
+    # each summed into its own rows and added at the end, against XLA and ten times one copy
+    n, copies = p.count, 10
+    partner = jnp.concatenate([jnp.where(pf.partner < n, pf.partner + c * n, copies * n)
+                               for c in range(copies)], axis=1)
+    tiled = (*(jnp.tile(a, copies) for a in (z, vx, vz)), partner,
+             *(jnp.tile(a, (1, copies)) for a in (pf.fx, pf.fz, pf.dx, pf.dz)),
+             jnp.tile(pf.wall_fx, copies), jnp.tile(pf.wall_fz, copies))
+    many = jax.jit(functools.partial(_contact_rows_native, bins))(*tiled)
+    many_xla = jax.jit(functools.partial(_contact_rows_xla, bins))(*tiled)
+    for a, b, one in zip(many, many_xla, ours):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(b))))
+        np.testing.assert_allclose(a, copies * one, rtol=0,
+                                   atol=1e-10 * float(jnp.max(jnp.abs(b))))
 
     probe = [jnp.asarray(rng.normal(0, 1, r.shape)) for r in xla]
 

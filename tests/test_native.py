@@ -345,19 +345,29 @@ def test_native_neighbor_table_equals_xla_table(dry_bed, dtype):
     assert pairs == {(j, i) for i, j in pairs}
 
 
-def test_native_neighbor_table_equals_xla_table_over_several_blocks():
-    """The same on 6 000 grains scattered over a 150 d × 40 d box, some glued at the bottom, a
-    margin per grain: the native pass walks the grains in (column, z-cell) order in blocks of
-    2 048, so blocks begin inside a column and the windows of its first grain are searched
-    while the others' are advanced; the overflow counts stay exact across blocks."""
-    rng = np.random.default_rng(11)
-    n = 6000
+SCATTERED = js.Scene(fluid=False, length=150.0)
+
+
+def _scattered(n=6000, seed=11):
+    """`n` grains scattered at random over a 150 d × 40 d box (SCATTERED), moving, the first
+    300 glued at the bottom: more grains than a block of the native kernels (2 048)."""
+    rng = np.random.default_rng(seed)
     z = np.concatenate([rng.uniform(0.5, 1.0, 300), rng.uniform(0.5, 40.0, n - 300)])
     fixed = np.arange(n) < 300
-    state = js.init_particles(js.Scene(fluid=False, length=150.0), XLA,
-                              x=rng.uniform(0.0, 150.0, n), z=z,
-                              diameter=rng.uniform(0.8, 1.2, n), fixed=fixed)
+    return rng, js.init_particles(SCATTERED, XLA, x=rng.uniform(0.0, 150.0, n), z=z,
+                                  vx=np.where(fixed, 0.0, rng.normal(0.0, 1.0, n)),
+                                  vz=np.where(fixed, 0.0, rng.normal(0.0, 1.0, n)),
+                                  diameter=rng.uniform(0.8, 1.2, n), fixed=fixed)
+
+
+def test_native_neighbor_table_equals_xla_table_over_several_blocks():
+    """The same on 6 000 scattered grains with a margin per grain: the native pass walks the
+    grains in (column, z-cell) order in blocks of 2 048, so blocks begin inside a column and
+    the windows of its first grain are searched while the others' are advanced; the overflow
+    counts stay exact across blocks."""
+    rng, state = _scattered()
     p, c = state.particles, state.contacts
+    n = p.count
     springs = jnp.where(c.nbr < n, jnp.asarray(rng.normal(0, 1, c.nbr.shape)), 0)
     c = eqx.tree_at(lambda q: q.xi, c, springs.astype(c.xi.dtype))
     margin = jnp.asarray(rng.uniform(0.005, 0.5 * c.skin, n), p.z.dtype)
@@ -368,6 +378,23 @@ def test_native_neighbor_table_equals_xla_table_over_several_blocks():
         for x, y, name in zip(xla, ours, ("table", "springs", "window", "count")):
             np.testing.assert_array_equal(y, x, err_msg=name)
     assert int(jnp.sum(ours[0] < n)) > 2000 and int(ours[3]) > 2  # pairs found; overflow seen
+
+
+def test_native_forces_equal_xla_forces_over_several_blocks():
+    """The contact forces of 6 000 scattered grains (three blocks of the kernel, each of 32
+    tiles), springs set at random: the same per grain, and the touching pairs counted across
+    the blocks."""
+    rng, state = _scattered(seed=12)
+    c = state.contacts
+    springs = jnp.where(c.nbr < c.nbr.shape[1], jnp.asarray(rng.normal(0, 0.01, c.nbr.shape)), 0)
+    state = eqx.tree_at(lambda s: s.contacts.xi, state, springs.astype(c.xi.dtype))
+    a = _forces(SCATTERED, XLA, state, "xla")
+    b = _forces(SCATTERED, XLA, state, "native")
+    assert int(a.n_contacts) > 2000 and int(b.n_contacts) == int(a.n_contacts)
+    for name in ("fx", "fz", "torque", "xi", "overlap", "xi_wall"):
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        np.testing.assert_allclose(y, x, rtol=0, atol=1e-12 * max(np.max(np.abs(x)), 1e-30),
+                                   err_msg=name)
 
 
 def test_native_sizing_and_new_buffers_equal_xla_ones(dry_bed):

@@ -25,7 +25,8 @@ schedule::
 Every point (condition, Θ, seed) is a `js.run_to_steady` from `js.init(scene, seed=seed)`,
 checkpointed after every window in ``DIR/work/…`` and written, when done, as one small JSON file
 ``DIR/points/<condition>/theta<Θ>-L<L>-seed<seed>.json`` (atomically: written beside and
-renamed), with the averaged profiles beside it (``.npz``, float32, up to 40 d above z_r).
+renamed), with the averaged profiles beside it (``.npz``, float32, up to 40 d above z_r) and,
+since 2026-12-22, the run's series of Q (``series_t``, ``series_Q``, ``series_phase``).
 Its "run_info" says what the point cost, summed over every process that ran a part of it:
 "wall_s" (the steady run, wall clock), "cpu_s" (its process CPU time, every thread's),
 "build_s" and "build_cpu_s" (its bed's building, not in the other two).
@@ -90,6 +91,10 @@ PROFILE_FIELDS = ("z", "dz", "phi", "vx", "ux", "P_zz", "P_zx", "Pt_zz", "gamma_
 """Averaged profiles written beside each point's result (the paper's Fig. 2 needs these)."""
 PROFILE_HEIGHT = 40.0
 """Height above z_r (d) up to which a point's profiles are written."""
+SERIES_FIELDS = ("t", "Q", "phase")
+"""The run's samples written beside its profiles as ``series_<field>`` (t, Q, and phase: 0 spin-up,
+1 averaged), over the whole run, resumes included: what Q's correlation time and the drift test
+can be recomputed from without rerunning (docs/model-notes.md 30)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -611,17 +616,19 @@ def _finish(point: Point, out: Path, run, resumed_at, say, batch_members: int = 
                       backend=jax.default_backend(),
                       **(dict(batch_members=batch_members, batch_wall_s=run.wall_time)
                          if batch_members > 1 else {})))
+    arrays = {f"series_{f}": np.asarray(run.samples[f], np.float64 if f == "t" else np.float32)
+              for f in SERIES_FIELDS if f in run.samples}
     if run.sums is not None:
         prof = run.profiles(point.scene)
         keep = np.asarray(prof.z) <= float(run.bagnold.z_r) + PROFILE_HEIGHT
-        arrays = {f: np.asarray(getattr(prof, f))[keep].astype(np.float32)
-                  for f in PROFILE_FIELDS}
-
-        def write_profiles(path):
+        arrays.update({f: np.asarray(getattr(prof, f))[keep].astype(np.float32)
+                       for f in PROFILE_FIELDS})
+    if arrays:
+        def write_arrays(path):
             with open(path, "wb") as handle:
                 np.savez_compressed(handle, **arrays)
 
-        _write_atomic(profile_path, write_profiles)
+        _write_atomic(profile_path, write_arrays)
     _write_atomic(result_path, lambda p: p.write_text(_json(result)))
     shutil.rmtree(work, ignore_errors=True)
     parked_path(out, point.key).unlink(missing_ok=True)
@@ -960,6 +967,8 @@ def _bed_top(point_file: Path) -> float:
     if not saved.exists():
         return math.nan
     with np.load(saved) as arrays:
+        if "z" not in arrays:  # a run that averaged nothing: its series only
+            return math.nan
         return bed_top(dataclasses.make_dataclass("Saved", ["z", "dz", "phi"])(
             arrays["z"], arrays["dz"], arrays["phi"]))
 

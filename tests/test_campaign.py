@@ -75,9 +75,9 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
     log = _git(tmp_path, "log", "--format=%s", "--name-only").split()
     assert sum(line == "campaign:" for line in log) == 2, log
     for p in campaign.points(campaign.load_spec(spec_file)):
-        for suffix in (".json", ".npz"):  # profiles only where the point averaged some
-            written = (tmp_path / "whole" / "points" / (p.key + suffix)).exists()
-            assert (f"whole/points/{p.key}{suffix}" in log) == written, log
+        for suffix in (".json", ".npz"):  # the npz: the run's series, its profiles if averaged
+            assert (tmp_path / "whole" / "points" / (p.key + suffix)).exists(), p.key
+            assert f"whole/points/{p.key}{suffix}" in log, log
     assert _git(tmp_path, "diff", "--cached", "--name-only").split() == ["spec.json"]
 
     # killed once point 1 is done (3 windows) and point 2 has checkpointed twice
@@ -107,6 +107,23 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_results(tmp_path, monkey
     whole = [json.loads((tmp_path / "whole" / "points" / (p.key + ".json")).read_text())
              for p in (first, second)]
     assert [_physics(r) for r in results] == [_physics(r) for r in whole]
+    # the series of Q over the whole run, the resumed one's too: what τ_Q was measured on
+    for p, r in zip((first, second), whole):
+        with np.load(tmp_path / "killed" / "points" / (p.key + ".npz")) as killed, \
+                np.load(tmp_path / "whole" / "points" / (p.key + ".npz")) as uninterrupted:
+            for field in ("series_t", "series_Q", "series_phase"):
+                np.testing.assert_array_equal(killed[field], uninterrupted[field])
+            t, q, phase = (uninterrupted[f] for f in ("series_t", "series_Q", "series_phase"))
+        end = r["steady"]["spinup_time"] + r["averaged_time"]  # the run's end (`_run_end`)
+        assert np.all(np.diff(t) > 0) and t[-1] == pytest.approx(end, abs=0.01), (t[-1], end)
+        assert set(phase.tolist()) <= {0.0, 1.0} and phase[0] == 0.0
+        main_ = phase == 1
+        if main_.any():  # where it averaged, its τ_Q is the series' (steady._summarise)
+            tau = steady.correlation_time(q[main_], float(np.median(np.diff(t[main_])))
+                                          if main_.sum() > 1 else math.nan)
+            expected = r["correlation_time_Q"]
+            assert (math.isnan(tau) if expected is None
+                    else tau == pytest.approx(expected, rel=1e-5)), (tau, expected)
     assert results[1]["run_info"]["resumed_at"] == pytest.approx(2.0, abs=0.01)
     # the run's largest overlap, over its spin-up and average: the same across the kill
     for r in whole:

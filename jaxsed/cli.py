@@ -699,7 +699,9 @@ def _campaign_status(campaign, spec, args) -> int:
                                                        args.only)]
     # per condition: seconds per unit of load × time (load = L/Δt, campaign.point_load) of its
     # latest finished point (the code's pace now: older points ran slower code), and the mean
-    # run time of all its finished ones; else its started points' pace
+    # run time of all its finished ones; else its started points' pace. Where some of a
+    # condition's finished points share the row's domain length, only those (viscous
+    # saltation's 800 d stages run shorter and thinner than its 1 181 d ones)
     finished: dict = {}
     started: dict = {}
     for row in every:
@@ -708,6 +710,11 @@ def _campaign_status(campaign, spec, args) -> int:
             finished.setdefault(condition, []).append(row)
         elif row["state"] != "done" and row["t"]:
             started.setdefault(condition, []).append(row["wall_s"] / (row["t"] * row["load"]))
+
+    def finished_like(row) -> list:
+        done = finished[row["key"].split("/")[0]]
+        same = [r for r in done if r.get("length") == row.get("length")]
+        return same or done
     jobs = campaign.default_jobs() if args.jobs is None else args.jobs
     cores = campaign.default_jobs()
 
@@ -736,7 +743,7 @@ def _campaign_status(campaign, spec, args) -> int:
         if row["state"] == "done":
             extra = " " + campaign.outcome(row["steady"], row["died_at"])
         elif condition in finished:
-            done = finished[condition]
+            done = finished_like(row)
             latest = max(done, key=lambda r: r.get("finished") or "")
             pace = latest["wall_s"] / (latest["t"] * latest["load"])
             typical = sum(r["t"] for r in done) / len(done)

@@ -517,6 +517,34 @@ def test_status_paces_a_condition_by_its_latest_finished_point(tmp_path, monkeyp
     assert "≈ 1.2 h left at 2 at a time" in last, last
 
 
+def test_status_paces_a_point_by_its_conditions_runs_on_its_length(tmp_path, monkeypatch,
+                                                                   capsys):
+    """Where a condition's finished points run on two lengths (viscous saltation: 800 d below
+    Θ = 0.3, 1 181 d above), a point is paced and timed by those on its own length only, the
+    others' where none is."""
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(json.dumps(SPEC))
+    hour = 3600.0
+    rows = [dict(key="a/p1", state="done", t=400.0, wall_s=4 * hour, averaged=200.0,
+                 longest=500.0, load=1.0, steady=True, died_at=None, length=1181.0,
+                 finished="2026-12-21T00:00:00"),  # 36 s per unit over 400 units
+            dict(key="a/p2", state="done", t=200.0, wall_s=0.1 * hour, averaged=200.0,
+                 longest=500.0, load=1.0, steady=True, died_at=None, length=800.0,
+                 finished="2026-12-22T00:00:00"),  # the latest, fast and short
+            dict(key="a/p3", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0,
+                 load=1.0, length=1181.0),  # 400 units at 36 s: 4.0 h
+            dict(key="a/p4", state="to run", t=None, wall_s=0.0, averaged=0.0, longest=500.0,
+                 load=1.0, length=600.0)]  # no run on 600 d: the latest's pace, the mean run:
+    # 300 units at 1.8 s: 0.15 h
+    monkeypatch.setattr(campaign, "status", lambda *args, **kwargs: rows)
+    assert main(["campaign", str(spec_file), "--out", str(tmp_path), "--status",
+                 "--jobs", "1"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[2].startswith("  a/p3: to run, ≈ 4.0 h left ("), lines[2]
+    assert lines[3].startswith("  a/p4: to run, ≈ 0.1 h left ("), lines[3]
+    assert "≈ 4.2 h left at 1 at a time" in lines[-1], lines[-1]
+
+
 def test_only_picks_points_by_key_pattern_in_the_patterns_order(tmp_path, capsys):
     """`--only` (campaign.select): the points whose keys match, ordered by the first pattern
     each matches (a queue), the spec's order within one; a pattern matching none is an error

@@ -110,6 +110,16 @@ def main():
     best = best_of(build, 10)
     label = f"one neighbour rebuild ({kernel})"
     print(f"{label:44s} {best * 1e3:7.3f} ms  = {best / full:.2f} steps")
+    if kernel == "native":  # of it, the table's custom call (native/neighbor_table.cc) alone
+        from jaxsed.neighbors import _native_table, margins
+
+        def table(s):
+            c = s.contacts
+            return _native_table(s.particles, margins(s.particles, c.skin, c.bed_skin), c.nbr,
+                                 c.xi, c.cell_height, c.window, c.capacity)
+
+        best_table = best_of(jax.jit(table), 10)
+        print(f"{'  of which the native table call':44s} {best_table * 1e3:7.3f} ms")
     if args.case == "coupled":
         def update(s):
             k = step_module.make_constants(arr, numerics, s.particles, dt)
